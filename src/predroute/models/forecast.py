@@ -1,0 +1,275 @@
+"""The controlled forecasting model of RQ1/RQ2 (Sections 3-4; Appendix B.1, B.4, C.2-C.4, F).
+
+`ForecastModel` composes the visual stream (`models.vit`), an optional special-token stream, one
+prediction interface (`predroute.interfaces`), one target encoder (`predroute.targets`) and the
+motion-weighted loss (`predroute.objective`). One training step reads top to bottom (I-JEPA style):
+
+    y = target(cat(o_t, o_{t+h}))       # one batched no_grad forward for both frames
+    r = sg(y_{t+h} - y_t)               # residual targets, eq. (1)
+    r^ = H(z(encode(o_t)))              # interface-selected tokens z_i, token-wise head
+    loss, per_target = L_fut(r^, r)     # motion-weighted squared error
+    ... optimizer step ...; model.update_target()   # EMA step (no-op for frozen teachers)
+
+Randomness: `build_model(cfg, seed)` draws the initialization from `seed`; the shuffled routes draw
+one permutation per sample and step from `model.route_generator` (seeded by cfg.route_seed); save
+its `get_state()` for an exact resume. Diagnostics (`credit_terms`) use their own fixed generator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+from torch import Tensor
+
+from predroute.errors import UserError
+from predroute.interfaces import READOUT_SITES, SPECIAL_INDEX, PredictionInterface, special_positions
+from predroute.models.images import as_float_images, resize_images
+from predroute.models.vit import TwoStreamEncoder, VisionTransformer
+from predroute.objective import forecast_loss
+from predroute.targets import build_target, read_run_model_config, residual_target
+
+ROUTES = ("native", "block", "shuffle", "pool16", "pool4", "pool1")  # predroute.routing.ROUTES
+
+
+@dataclass(frozen=True)
+class ForecastModelConfig:
+    """Shape, interface, target and interventions of one controlled forecasting model."""
+
+    image_size: int = 128  # input side S: every entry point area-resizes frames to S x S
+    patch_size: int = 16  # patch side p; the token grid is (S/p) x (S/p), N = (S/p)^2
+    depth: int = 12  # Transformer blocks (per stream when untied)
+    width: int = 192  # token width D
+    heads: int = 3  # attention heads (D/heads must be even under RoPE)
+    mlp_ratio: float = 4.0  # MLP hidden width = mlp_ratio * D
+    positions: str = "learned"  # "learned" absolute embeddings | "rope" (1-D, raster patch order)
+    rope_base: float = 10000.0  # RoPE frequency base
+    interface: str = "vision"  # readout site: "vision" | "special" | "aligned" (Sections 3.2, 4)
+    gamma: float = 0.2  # aligned-path strength (aligned only; Table C.2's moderate path)
+    special_index: str = "learned"  # special-token RoPE index: "learned" (shared) | "anchored" (N+i) | "native"
+    untied: bool = False  # separate blocks and final norm for the special stream (Appendix C.3)
+    isolate_special: bool = False  # patch queries do not read special tokens (always so when untied)
+    horizon: int = 24  # h: frames between the current and the future observation
+    target: str = "ema"  # "ema" | "frozen-run:DIR" | "frozen-encoder:PATH" (Appendix B.4)
+    ema_momentum: float = 0.996  # m of the momentum target encoder
+    target_dim: int = 0  # PCA dims of a frozen-encoder teacher; 0 = width
+    teacher_image_size: int = 224  # input side of a frozen-encoder teacher
+    readout_route: str = "native"  # backward route of the visual tokens the head reads (C.1, C.4)
+    attn_route: str = "native"  # backward route of patch K/V read by special queries (C.3)
+    route_seed: int = 0  # seed of the shuffled routes' permutations
+    loss_eps: float = 1e-6  # eps of the motion-weight normalization (predroute.objective)
+
+    def __post_init__(self) -> None:
+        _check_choice("positions", self.positions, ("learned", "rope"))
+        _check_choice("interface", self.interface, READOUT_SITES)
+        _check_choice("special_index", self.special_index, SPECIAL_INDEX)
+        _check_choice("readout_route", self.readout_route, ROUTES)
+        _check_choice("attn_route", self.attn_route, ROUTES)
+        if self.image_size % self.patch_size:
+            raise UserError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.width % self.heads or (self.positions == "rope" and (self.width // self.heads) % 2):
+            raise UserError(f"width {self.width} must split into {self.heads} heads (of even size under RoPE)")
+        if self.special_index != "learned" and self.positions != "rope":
+            raise UserError(f"special_index={self.special_index!r} is a RoPE index: it needs positions='rope'")
+        special = self.interface != "vision"
+        if (self.untied or self.attn_route != "native") and not special:
+            raise UserError("untied / attn_route act on the special-token stream: use interface special or aligned")
+        if self.readout_route != "native" and self.interface == "special":
+            raise UserError("readout_route acts on the visual tokens the head reads: use interface vision or aligned")
+        if not 0.0 <= self.ema_momentum <= 1.0:
+            raise UserError(f"ema_momentum: expected a value in [0, 1], got {self.ema_momentum}")
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+
+def _check_choice(field: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise UserError(f"ForecastModelConfig.{field}: got {value!r}, expected one of {', '.join(choices)}")
+
+
+# Model shapes of the named presets (predroute.train.presets builds on these).
+PAPER_MODEL = ForecastModelConfig(image_size=128, patch_size=16, depth=12, width=192, heads=3)
+CPU_MODEL = ForecastModelConfig(image_size=64, patch_size=8, depth=4, width=96, heads=2)
+SMOKE_MODEL = ForecastModelConfig(image_size=32, patch_size=8, depth=2, width=32, heads=2, horizon=4)
+MODEL_PRESETS = {"paper": PAPER_MODEL, "cpu": CPU_MODEL, "smoke": SMOKE_MODEL}
+
+
+def visual_stream(cfg: ForecastModelConfig) -> VisionTransformer:
+    """The visual-stream ViT of a config (Table B.1 shapes)."""
+    return VisionTransformer(cfg.image_size, cfg.patch_size, cfg.depth, cfg.width, cfg.heads,
+                             cfg.positions, cfg.mlp_ratio, cfg.rope_base)
+
+
+def config_from_json(data: dict, where: str = "config.json") -> ForecastModelConfig:
+    """ForecastModelConfig from a JSON dict; unknown keys are an error naming them."""
+    names = {f.name for f in dataclasses.fields(ForecastModelConfig)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise UserError(f"{where}: unknown model field(s) {', '.join(unknown)}")
+    return ForecastModelConfig(**data)
+
+
+def load_visual_stream(run_dir: str | Path) -> VisionTransformer:
+    """The trained online visual stream of a run directory: `config.json` + `final/model.safetensors`."""
+    from safetensors.torch import load_file
+
+    cfg = config_from_json(read_run_model_config(run_dir), f"{run_dir}/config.json")
+    weights = Path(run_dir) / "final" / "model.safetensors"
+    if not weights.is_file():
+        raise UserError(f"frozen-run: {weights} not found (the run has not finished)")
+    prefix = "encoder.visual."
+    state = {k[len(prefix):]: v for k, v in load_file(str(weights)).items() if k.startswith(prefix)}
+    vit = visual_stream(cfg)
+    missing, unexpected = vit.load_state_dict(state, strict=False)
+    if missing:
+        raise UserError(f"frozen-run: {weights} lacks {len(missing)} visual-stream tensors, e.g. {prefix}{missing[0]}")
+    return vit
+
+
+def build_model(cfg: ForecastModelConfig, seed: int | None = None) -> ForecastModel:
+    """ForecastModel for cfg; with `seed`, the initialization is drawn from it (global RNG untouched)."""
+    if seed is None:
+        return ForecastModel(cfg)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return ForecastModel(cfg)
+
+
+class ForecastModel(nn.Module):
+    """Visual stream + prediction interface + target encoder + motion-weighted loss."""
+
+    def __init__(self, cfg: ForecastModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        visual = visual_stream(cfg)
+        self.encoder = TwoStreamEncoder(visual, cfg.untied, cfg.isolate_special, cfg.attn_route, cfg.mlp_ratio)
+        self.target = build_target(cfg.target, visual, visual.grid, cfg.ema_momentum, cfg.target_dim,
+                                   cfg.teacher_image_size)
+        self.interface = PredictionInterface(cfg.interface, visual.num_patches, cfg.width, self.target.dim, cfg.gamma)
+        n = visual.num_patches
+        self.register_buffer("special_pos", special_positions(cfg.special_index, n, n), persistent=False)
+        self.route_generator = torch.Generator().manual_seed(cfg.route_seed)
+        self.cpu_chunk_tokens = 2048  # see _chunks; 0 = never split the batch
+
+    # ------------------------------------------------------------------ interface gamma
+    @property
+    def interface_gamma(self) -> float:
+        """Aligned-path strength gamma; set it to 0 at evaluation to switch the path off (Appendix C.2)."""
+        return self.interface.gamma
+
+    @interface_gamma.setter
+    def interface_gamma(self, value: float) -> None:
+        if self.cfg.interface != "aligned" and value != 0.0:
+            raise UserError(f"interface_gamma: only the aligned interface has a path (this is {self.cfg.interface!r})")
+        self.interface.gamma = float(value)
+
+    # ------------------------------------------------------------------ pieces
+    def _images(self, images) -> Tensor:  # any accepted batch -> float (B, 3, S, S) on the model device
+        return resize_images(as_float_images(images, self.special_pos.device), self.cfg.image_size)
+
+    def _perm(self, batch: int, generator: torch.Generator | None = None) -> Tensor | None:
+        """(B, N) permutation for the shuffled routes: training draws from route_generator, every
+        other entry point from a fixed generator so it neither varies nor consumes training draws."""
+        if "shuffle" not in (self.cfg.readout_route, self.cfg.attn_route):
+            return None
+        from predroute.routing import draw_permutation
+
+        if generator is None:
+            generator = torch.Generator().manual_seed(self.cfg.route_seed)
+        return draw_permutation(batch, self.cfg.num_patches, generator).to(self.special_pos.device)
+
+    def _streams(self, acts: Tensor, perm: Tensor | None, need_weights: bool = False,
+                 final_norm: bool = True) -> dict:
+        special = self.interface.special(acts.shape[0]) if self.interface.uses_special else None
+        return self.encoder(acts, special, self.special_pos if special is not None else None, perm,
+                            need_weights, final_norm)
+
+    def readout_tokens(self, acts: Tensor, perm: Tensor | None = None, final_norm: bool = True) -> Tensor:
+        """z (B, N, D) as a function of the first-block input acts (B, N, D) (Appendix F.1, eq. F.1).
+
+        `final_norm=False` reads the residual streams before the final norms (Appendix F.4's X^(L)).
+        """
+        out = self._streams(acts, perm, final_norm=final_norm)
+        return self.interface.readout_tokens(out["visual"], out["special"], self.cfg.readout_route, perm)
+
+    def _chunks(self, batch: int, tokens: int) -> list[slice]:
+        """Sample slices processed together. On the CPU, blocks of about `cpu_chunk_tokens` tokens keep
+        each layer's activations in cache (at the cpu preset, 32-frame blocks made a one-thread training
+        step 5-15% faster than the whole batch of 64, and the 128-frame target pass faster still);
+        elsewhere the whole batch. The result does not depend on it beyond fp32 rounding."""
+        if self.special_pos.device.type != "cpu" or not self.cpu_chunk_tokens:
+            return [slice(0, batch)]
+        step = max(1, self.cpu_chunk_tokens // tokens)
+        return [slice(i, min(i + step, batch)) for i in range(0, batch, step)]
+
+    def _targets(self, raw_t: Tensor, raw_th: Tensor) -> Tensor:  # (B, 3, H, W) x 2 -> r (B, N, Dt)
+        # From the frames as given: a teacher with its own input size (224) resizes from the source.
+        size = self.target.image_size
+        x = torch.cat((resize_images(raw_t, size), resize_images(raw_th, size)))  # both frames, one pass
+        with torch.no_grad():
+            y = torch.cat([self.target(x[c]) for c in self._chunks(x.shape[0], self.cfg.num_patches)])
+        return residual_target(*y.chunk(2))
+
+    def _loss_terms(self, obs_t, obs_th, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
+        device = self.special_pos.device
+        raw_t, raw_th = as_float_images(obs_t, device), as_float_images(obs_th, device)
+        r = self._targets(raw_t, raw_th)
+        acts = self.encoder.visual.embed(resize_images(raw_t, self.cfg.image_size))
+        perm = self._perm(acts.shape[0], generator)
+        n_tokens = self.cfg.num_patches * (2 if self.interface.uses_special else 1)
+        # Slices of acts keep acts itself in the graph, so credit_terms differentiates at it.
+        r_hat = torch.cat([self.interface.head(self.readout_tokens(acts[c], None if perm is None else perm[c]))
+                           for c in self._chunks(acts.shape[0], n_tokens)])
+        _, per_target = forecast_loss(r_hat, r, self.cfg.loss_eps)
+        return acts, per_target, r
+
+    # ------------------------------------------------------------------ contract
+    def forward(self, obs_t, obs_th) -> tuple[Tensor, dict]:
+        """-> (L_fut, loss_dict) for uint8 (B, H, W, 3) / float (B, 3, H, W) batches at t and t + h.
+
+        loss_dict: "loss" (0-dim), "per_target" (B, N) the motion-weighted per-target losses l_i whose
+        mean is L_fut, "residual_norm" (0-dim) mean ||r_i||; all detached.
+        """
+        _, per_target, r = self._loss_terms(obs_t, obs_th, self.route_generator)
+        loss = per_target.mean()
+        return loss, {"loss": loss.detach(), "per_target": per_target.detach(),
+                      "residual_norm": r.norm(dim=-1).mean()}
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        """One EMA step of the target encoder after an optimizer step (no-op for frozen teachers)."""
+        self.target.update(self.encoder.visual)
+
+    def prepare(self, frames) -> None:
+        """Fit what a frozen teacher needs on training frames uint8 (n, H, W, 3) (PCA; no-op for EMA)."""
+        self.target.prepare(frames)
+
+    def encode(self, images) -> dict:
+        """-> dict(visual=(B, N, D) final-normed patch tokens, special=(B, M, D) or None)."""
+        acts = self.encoder.visual.embed(self._images(images))
+        out = self._streams(acts, self._perm(acts.shape[0]))
+        return {"visual": out["visual"], "special": out["special"]}
+
+    def target_features(self, images) -> Tensor:  # -> y (B, N, Dt), target space
+        return self.target(resize_images(as_float_images(images, self.special_pos.device), self.target.image_size))
+
+    def predict_residual(self, images) -> Tensor:  # -> r^ (B, N, Dt) from the current frame
+        acts = self.encoder.visual.embed(self._images(images))
+        return self.interface.head(self.readout_tokens(acts, self._perm(acts.shape[0])))
+
+    def credit_terms(self, obs_t, obs_th) -> tuple[Tensor, Tensor]:
+        """-> (acts (B, N, D) first-block input in the graph, per-target losses (B, N)) (Appendix C.1)."""
+        acts, per_target, _ = self._loss_terms(obs_t, obs_th, None)
+        return acts, per_target
+
+    @torch.no_grad()
+    def attention_maps(self, images) -> list[Tensor]:
+        """One (B, heads, L, L) softmax map per block; L = N (+ M), patches first (untied: per stream)."""
+        acts = self.encoder.visual.embed(self._images(images))
+        out = self._streams(acts, self._perm(acts.shape[0]), need_weights=True)
+        return out["attn"]

@@ -1,0 +1,120 @@
+"""`predroute train forecast`: train the controlled forecasting model (Appendix B.1)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Literal
+
+from predroute.errors import UserError
+
+
+def forecast(
+    preset: str = "cpu",
+    interface: Literal["vision", "special", "aligned"] | None = None,
+    gamma: float | None = None,
+    positions: Literal["learned", "rope"] | None = None,
+    special_index: Literal["learned", "native", "anchored"] | None = None,
+    untied: bool | None = None,
+    target: str | None = None,
+    seed: int = 0,
+    seeds: tuple[int, ...] | None = None,
+    horizon: int | None = None,
+    data: Path | None = None,
+    out: Path | None = None,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    lr: float | None = None,
+    warmup: int | None = None,
+    checkpoint_every: int | None = None,
+    device: Literal["auto", "cpu", "cuda"] | None = None,
+    num_threads: int | None = None,
+    launcher: Literal["local", "slurm"] = "local",
+    nproc: int = 1,
+    jobs: int = 1,
+    slurm_partition: str | None = None,
+    slurm_timeout_min: int = 240,
+    slurm_gpus: int = 1,
+) -> int:
+    """Train the forecasting model: one run, or one per seed (local processes or Slurm).
+
+    Args:
+        preset: named preset: paper (GPU), cpu (minutes), smoke (seconds); the flags below override it.
+        interface: prediction interface: vision | special | aligned (default: the preset's).
+        gamma: aligned-path strength (interface aligned).
+        positions: learned absolute positions or 1-D RoPE.
+        special_index: RoPE index of special token i: learned (shared), native (cumulative) or anchored (N + i).
+        untied: separate weights for the special-token stream.
+        target: ema | frozen-run:DIR | frozen-encoder:PATH.
+        seed: training seed of a single run (written to --out itself).
+        seeds: several training seeds; each trains into OUT/seed_<s>.
+        horizon: h, frames between the current and the future observation (clips and targets).
+        data: LIBERO-layout HDF5 file or folder; default: generate (and cache) the tabletop object suite.
+        out: run directory (default runs/forecast-<preset>-<interface>-<positions>).
+        steps: optimizer steps.
+        batch_size: global batch (split over --nproc ranks).
+        lr: peak learning rate.
+        warmup: warm-up steps.
+        checkpoint_every: steps between checkpoints.
+        device: auto | cpu | cuda.
+        num_threads: torch threads per process (0 = torch's default).
+        launcher: where several seeds (or --nproc > 1) run: local processes or Slurm (submitit).
+        nproc: DDP processes per run (torchrun locally, tasks per job on Slurm).
+        jobs: local runs at the same time.
+        slurm_partition: Slurm partition.
+        slurm_timeout_min: Slurm wall-clock limit per job, minutes.
+        slurm_gpus: GPUs per Slurm job.
+    """
+    from predroute.train.presets import get_preset
+
+    cfg = get_preset(preset)
+    model_over = dict(interface=interface, gamma=gamma, positions=positions, special_index=special_index,
+                      untied=untied, target=target, horizon=horizon)
+    train_over = dict(horizon=horizon, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
+                      checkpoint_every=checkpoint_every, num_threads=num_threads,
+                      data=None if data is None else str(data))
+    cfg = override(cfg, model_over, train_over)
+    root = Path(out) if out is not None else default_out(preset, cfg)
+    runs = [(dataclasses.replace(cfg, seed=s), root / f"seed_{s}") for s in seeds] if seeds else [
+        (dataclasses.replace(cfg, seed=seed), root)]
+    for run in launch_runs(runs, launcher, nproc, jobs, slurm_partition, slurm_timeout_min, slurm_gpus):
+        print(run)
+    return 0
+
+
+def override(cfg, model_over: dict, train_over: dict):
+    """`cfg` with the given (non-None) model and training fields replaced."""
+    model_over = {k: v for k, v in model_over.items() if v is not None}
+    train_over = {k: v for k, v in train_over.items() if v is not None}
+    try:
+        model = dataclasses.replace(cfg.model, **model_over)
+        return dataclasses.replace(cfg, model=model, **train_over)
+    except (TypeError, ValueError) as err:  # an unknown field or a value the config rejects
+        raise UserError(f"train forecast: {err}") from None
+
+
+def default_out(preset: str, cfg) -> Path:
+    name = f"forecast-{preset}-{cfg.model.interface}-{cfg.model.positions}"
+    if cfg.model.interface == "aligned":
+        name += f"-g{cfg.model.gamma:g}"
+    return Path("runs") / name
+
+
+def launch_runs(runs, launcher: str, nproc: int, jobs: int, partition, timeout_min: int, gpus: int) -> list:
+    """Train `runs` [(cfg, run_dir)]: in this process when it is one local single-process run."""
+    from predroute.train import launch
+
+    if nproc < 1 or jobs < 1:
+        raise UserError(f"--nproc {nproc} / --jobs {jobs}: expected positive integers")
+    if runs[0][0].batch_size % nproc:
+        raise UserError(f"--batch-size {runs[0][0].batch_size}: expected a multiple of --nproc {nproc}")
+    if launcher == "local" and nproc == 1 and len(runs) == 1:
+        from predroute.train.loop import train
+
+        return [train(*runs[0])]
+    dirs = launch.prepare_runs([c for c, _ in runs], [d for _, d in runs])
+    if launcher == "local":
+        return launch.launch_local(dirs, nproc=nproc, jobs=jobs)
+    options = launch.SlurmOptions(partition=partition, timeout_min=timeout_min, gpus_per_node=gpus)
+    jobs_ = launch.launch_slurm(dirs, nproc=nproc, options=options)
+    return [f"{d}  (slurm job {j.job_id})" for d, j in zip(dirs, jobs_, strict=True)]

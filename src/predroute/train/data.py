@@ -1,0 +1,84 @@
+"""The episodes a training run reads: a user's LIBERO-layout file, or cached tabletop episodes.
+
+Without `TrainConfig.data` the run generates the embedded tabletop suite (`object` by default,
+LIBERO-Object's counterpart: 500 episodes in the paper preset, Table B.1) once and caches it as one
+HDF5 file under `$PREDROUTE_CACHE` (default `~/.cache/predroute/`), keyed by suite, episode count,
+frame size and data seed. The file is written atomically (`write_episodes`), so concurrent runs
+of several seeds may race to generate it but never read a half-written file.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from predroute.data.schema import Episode
+from predroute.errors import UserError
+
+
+def cache_root() -> Path:
+    """`$PREDROUTE_CACHE`, else `~/.cache/predroute`."""
+    return Path(os.environ.get("PREDROUTE_CACHE") or Path.home() / ".cache" / "predroute")
+
+
+def tabletop_cache_path(suite: str, episodes: int, size: int, seed: int) -> Path:
+    return cache_root() / "tabletop" / f"{suite}_n{episodes}_s{size}_seed{seed}.hdf5"
+
+
+def generate_tabletop(suite: str, episodes: int, size: int, seed: int) -> Iterator[Episode]:
+    """`episodes` scripted-expert episodes, cycling over the suite's tasks (episode i: task i mod K).
+
+    Seeds follow `predroute data generate` (`predroute.data.cli.episode_seed`), so the cache holds
+    the same episodes as `predroute data generate --suite S --episodes N --size P --seed D`.
+    """
+    from predroute.data.cli import episode_seed
+    from predroute.data.tabletop import SUITES, generate_episode
+
+    if suite not in SUITES:
+        raise UserError(f"TrainConfig.data_suite: unknown suite {suite!r}, expected one of {sorted(SUITES)}")
+    n_tasks = len(SUITES[suite])
+    for i in tqdm(range(episodes), desc=f"generate tabletop {suite}", unit="episode", disable=None):
+        yield generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size)
+
+
+def cached_tabletop(suite: str, episodes: int, size: int, seed: int) -> Path:
+    """Path of the cached tabletop file, generating and writing it first when missing."""
+    from predroute.data.hdf5 import write_episodes
+
+    path = tabletop_cache_path(suite, episodes, size, seed)
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_episodes(path, generate_tabletop(suite, episodes, size, seed))
+    return path
+
+
+def data_path(cfg) -> Path:
+    """The file or folder the run trains on: `cfg.data`, or the (generated) tabletop cache."""
+    if cfg.data is not None:
+        path = Path(cfg.data).expanduser()
+        if not path.exists():
+            raise UserError(f"--data {cfg.data}: no such file or folder (expected LIBERO-layout HDF5)")
+        return path
+    return cached_tabletop(cfg.data_suite, cfg.data_episodes, cfg.data_size, cfg.data_seed)
+
+
+def load_episodes(path: Path, size: int) -> list[Episode]:
+    """Main-camera episodes of `path`, area-resized to size x size while reading (no wrist frames)."""
+    from predroute.data.hdf5 import read_episodes
+
+    episodes = read_episodes(path, image_size=size, wrist=False)
+    if not episodes:
+        raise UserError(f"{path}: holds no episodes")
+    return episodes
+
+
+def prepare_frames(episodes: list[Episode], ids, n: int, seed: int) -> np.ndarray:
+    """(n, H, W, 3) uint8 training frames for model.prepare, drawn without replacement by `seed`."""
+    index = [(e, t) for e in ids for t in range(len(episodes[e]))]
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(index), size=min(n, len(index)), replace=False)
+    return np.stack([episodes[index[k][0]].agentview[index[k][1]] for k in np.sort(pick)])

@@ -1,0 +1,256 @@
+"""One training loop for every preset (Appendix B.1, Table B.1; issue 3 item 6).
+
+`train(cfg, out_dir)` runs future-feature prediction alone (no action or language objective): each
+step draws a global batch of clips (o_t, o_{t+h}), takes one AdamW step on L_fut (Section 3.1) and
+then one EMA step of the target encoder. The run directory holds
+
+    config.json            the resolved TrainConfig (checked again on resume)
+    metrics.jsonl          one line per `log_every` steps: step, loss, lr, time, scalar loss parts
+    checkpoints/step_N/    model.safetensors + state.pt (optimizer, scheduler, sampler, RNG states)
+    final/model.safetensors
+
+Calling `train` again on a run directory with checkpoints resumes from the newest one; on the CPU
+the resumed run ends bitwise equal to an uninterrupted one. Under `torchrun` (WORLD_SIZE > 1) the
+same loop trains data-parallel (see `predroute.train.dist`); rank 0 writes every file.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_model
+from tqdm.auto import tqdm
+
+from predroute.errors import UserError
+from predroute.train import checkpoint as ckpt
+from predroute.train.data import data_path, load_episodes, prepare_frames
+from predroute.train.dist import (
+    DistEnv,
+    barrier,
+    broadcast,
+    init_distributed,
+    local_batch_size,
+    mean,
+    shard,
+    shutdown,
+)
+from predroute.train.presets import TrainConfig, config_to_dict, load_config, save_config
+from predroute.train.schedule import build_optimizer, build_scheduler
+
+CONFIG = "config.json"
+METRICS = "metrics.jsonl"
+# fields that change bookkeeping only, so a run may resume with other values of them
+RUNTIME_FIELDS = ("device", "num_threads", "log_every", "checkpoint_every", "keep_checkpoints")
+
+
+def train(cfg: TrainConfig, out_dir: str | Path) -> Path:
+    """Train `cfg` into the run directory `out_dir` (created, or resumed from its newest checkpoint).
+
+    Returns the run directory. A run directory whose `final/` exists is returned as it is.
+    """
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    env = init_distributed(cfg.device)
+    try:
+        return _train(cfg, Path(out_dir), env)
+    finally:
+        shutdown(env)
+
+
+def _train(cfg: TrainConfig, run: Path, env: DistEnv) -> Path:
+    local_batch_size(cfg.batch_size, env)  # fail early when the global batch does not split evenly
+    check_config(run, cfg)
+    if (run / ckpt.FINAL / ckpt.WEIGHTS).is_file():
+        return run
+    if env.is_main:
+        ckpt.clean_partial(run)
+        if not (run / CONFIG).is_file():
+            save_config(cfg, run / CONFIG)
+        path = data_path(cfg)  # rank 0 generates the cached data first; the others then read it
+    barrier(env)
+    episodes = load_episodes(path if env.is_main else data_path(cfg), cfg.data_size)
+    from predroute.data.clips import ClipSampler, episode_split
+    from predroute.models.forecast import build_model
+
+    train_ids, _ = episode_split(len(episodes))
+    seed_everything(cfg.seed)
+    model = build_model(cfg.model, seed=cfg.seed).to(env.device)
+    model.prepare(prepare_frames(episodes, train_ids, cfg.prepare_frames, cfg.seed))
+    sampler = ClipSampler(episodes, cfg.horizon, train_ids, seed=cfg.seed)
+    optimizer = build_optimizer(model, cfg)
+    scheduler = build_scheduler(optimizer, cfg)
+    start, elapsed = _resume(run, env, model, optimizer, scheduler, sampler)
+    if env.is_main:
+        _truncate_metrics(run / METRICS, start)
+    _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start, elapsed)
+    if env.is_main:
+        ckpt.save_final(run, model)
+    barrier(env)
+    return run
+
+
+def seed_everything(seed: int) -> None:
+    """Seed the python, numpy and torch global generators for every draw the step may make.
+
+    The model's initialisation has its own seed (`build_model(cfg, seed)`); the clip sampler and
+    the shuffled routes own generators too; these global ones cover anything else (e.g. dropout).
+    """
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def check_config(run: Path, cfg: TrainConfig) -> None:
+    """A run directory trains one config: refuse to resume it with another."""
+    if not (run / CONFIG).is_file():
+        return
+    saved = _flat(json.loads((run / CONFIG).read_text()))
+    wanted = _flat(json.loads(json.dumps(config_to_dict(cfg))))
+    differ = sorted(k for k in set(saved) | set(wanted) if k not in RUNTIME_FIELDS and saved.get(k) != wanted.get(k))
+    if differ:
+        raise UserError(
+            f"{run / CONFIG}: this run directory was started with another config (fields {', '.join(differ)} "
+            "differ); resume it with the same settings or choose a new --out"
+        )
+
+
+def _flat(config: dict) -> dict:
+    """{"model": {"interface": ...}} -> {"model.interface": ...}, so messages name the exact field."""
+    out = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            out.update({f"{key}.{k}": v for k, v in value.items()})
+        else:
+            out[key] = value
+    return out
+
+
+def _resume(run, env, model, optimizer, scheduler, sampler) -> tuple[int, float]:
+    """Load the newest checkpoint, if any, into everything; returns (completed steps, seconds so far)."""
+    found = ckpt.list_checkpoints(run)
+    latest = broadcast(str(found[-1]) if found else None, env)  # every rank resumes the same one
+    if latest is None:
+        return 0, 0.0
+    state = ckpt.load_checkpoint(Path(latest), model)
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    sampler.load_state_dict(state["sampler"])
+    ckpt.set_rng_state(state["rng"])
+    if state.get("route_generator") is not None:
+        model.route_generator.set_state(state["route_generator"])
+    return int(state["step"]), float(state["elapsed"])
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop log lines past the resume point (written by the killed run after its last checkpoint),
+    and a last line the kill may have cut short."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= step:
+                keep.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    ckpt.atomic_write_text(path, "".join(line + "\n" for line in keep))
+
+
+def _wrap(model: torch.nn.Module, env: DistEnv) -> torch.nn.Module:
+    """DDP over the ranks; static_graph lets parameters that an interface leaves unused stay unused."""
+    if env.world_size == 1:
+        return model
+    ids = [env.device.index] if env.device.type == "cuda" else None
+    return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, static_graph=True)
+
+
+def draw_batch(sampler, batch_size: int, env: DistEnv) -> tuple[torch.Tensor, torch.Tensor]:
+    """This rank's share of the next global batch: uint8 (B / world, H, W, 3) frames at t and t + h.
+
+    Every rank draws the same `batch_size` clip rows (same sampler, same seed, same call count) and
+    reads the frames of its own contiguous block of rows only (`predroute.train.dist`).
+    """
+    clips = shard(sampler.sample_clips(batch_size), env)  # (B / world, 2) [episode, t]
+    return tuple(torch.from_numpy(x).to(env.device) for x in sampler.frames(clips))
+
+
+def train_step(net, model, optimizer, scheduler, obs_t, obs_th):
+    """One optimizer step on a batch obs_t, obs_th uint8 (B, H, W, 3); returns (loss, loss_dict).
+
+    Order as in I-JEPA: L_fut forward/backward through `net` (the model, or its DDP wrapper, which
+    averages the gradients over ranks), the AdamW and scheduler steps, then the EMA target step on
+    the updated online weights (`model.update_target`).
+    """
+    loss, loss_dict = net(obs_t, obs_th)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    scheduler.step()
+    model.update_target()
+    return loss, loss_dict
+
+
+def _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start: int, elapsed: float) -> None:
+    net = _wrap(model, env)
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"train {run.name}", disable=None if env.is_main else True)
+    t0 = time.perf_counter() - elapsed
+    for step in range(start, cfg.steps):
+        lr = scheduler.get_last_lr()[0]
+        batch = draw_batch(sampler, cfg.batch_size, env)
+        loss, loss_dict = train_step(net, model, optimizer, scheduler, *batch)
+        done = step + 1
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            record = _record(done, loss, loss_dict, lr, time.perf_counter() - t0, env)
+            bar.set_postfix(loss=f"{record['loss']:.4g}", lr=f"{lr:.2e}")
+            if env.is_main:
+                with open(run / METRICS, "a") as f:
+                    f.write(json.dumps(record) + "\n")
+        if done % cfg.checkpoint_every == 0 and done < cfg.steps and env.is_main:
+            state = _state(done, model, optimizer, scheduler, sampler, time.perf_counter() - t0)
+            ckpt.save_checkpoint(run, done, model, state, cfg.keep_checkpoints)
+        bar.update(1)
+    bar.close()
+
+
+def _record(step: int, loss, loss_dict: dict, lr: float, seconds: float, env: DistEnv) -> dict:
+    """One metrics.jsonl line: the loss averaged over ranks (the global-batch loss) and scalar parts."""
+    record = {"step": step, "loss": mean(float(loss.detach()), env), "lr": lr, "time": round(seconds, 3)}
+    for key, value in loss_dict.items():
+        if isinstance(value, (int, float)) or (torch.is_tensor(value) and value.numel() == 1):
+            record[key] = mean(float(value), env)
+    if "per_target" in loss_dict:  # (B_local, N): the clips this rank actually trained on
+        record["local_batch"] = int(loss_dict["per_target"].shape[0])
+    return record
+
+
+def _state(step: int, model, optimizer, scheduler, sampler, seconds: float) -> dict:
+    generator = getattr(model, "route_generator", None)  # the shuffled routes' own draws
+    return {
+        "step": step,
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "sampler": sampler.state_dict(),
+        "rng": ckpt.rng_state(),
+        "elapsed": seconds,
+        "route_generator": generator.get_state() if generator is not None else None,
+    }
+
+
+def load_run(run_dir: str | Path) -> torch.nn.Module:
+    """The ForecastModel of a finished run, final weights loaded, in eval mode."""
+    from predroute.models.forecast import build_model
+
+    run = Path(run_dir)
+    cfg = load_config(run / CONFIG)
+    weights = run / ckpt.FINAL / ckpt.WEIGHTS
+    if not weights.is_file():
+        raise UserError(f"{weights}: no final weights (has the run in {run} finished? train it again to resume)")
+    model = build_model(cfg.model)
+    load_model(model, str(weights), strict=True)
+    return model.eval()

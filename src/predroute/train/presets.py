@@ -1,0 +1,144 @@
+"""Training configurations and the named presets (Appendix B.1, Table B.1).
+
+`TrainConfig` holds everything one forecasting run needs: the model (`ForecastModelConfig`), the
+optimisation of Table B.1 (AdamW, lr 1e-3, weight decay 0.05, 200 warm-up steps then cosine decay),
+the data, and the bookkeeping (checkpoints, logs, threads). Presets are named entries of `PRESETS`
+(openpi's `_CONFIGS_DICT` pattern); change a field with `dataclasses.replace(get_preset("cpu"), ...)`.
+
+- `paper`: the paper's setting, for a GPU: 128x128 input, 16x16 patches (8x8 grid), 12 blocks of
+  width 192 with 3 heads, batch 128, 4,000 steps, 500 tabletop `object` episodes at 128x128.
+- `cpu`: the same 8x8 token grid at 64x64 input with 8x8 patches, 4 blocks of width 96 with 2 heads,
+  batch 64, 1,000 steps, on 200 generated episodes at 64x64. 64x64 is the model's own input size, so
+  no frame is rendered at a resolution the model throws away. 200 episodes give 180 training
+  episodes with 21,240 clip starts (mean length 143 frames): the 64,000 clips that 1,000 steps of 64
+  draw visit each about 3 times, a multi-epoch regime like the paper's (4,000 x 128 draws over the
+  ~50k clips of 450 episodes, about 10 visits), where 500 episodes would give barely one pass; the
+  episodes take ~350 MB of memory (190 MB cached) and under a minute to generate (~0.15 s each).
+- `smoke`: a two-block 32x32 model on a handful of tiny episodes; finishes in seconds (tests).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+
+from predroute.errors import UserError
+from predroute.models.forecast import MODEL_PRESETS, ForecastModelConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One forecasting run: model, optimisation (Table B.1), data and bookkeeping."""
+
+    model: ForecastModelConfig  # encoder, interface, target and horizon
+    steps: int = 4000  # optimizer steps
+    batch_size: int = 128  # global batch: clips per optimizer step, split evenly over DDP ranks
+    lr: float = 1e-3  # peak AdamW learning rate, reached at the end of warm-up
+    weight_decay: float = 0.05  # AdamW decoupled weight decay, on Linear/Conv weight matrices only
+    betas: tuple[float, float] = (0.9, 0.999)  # AdamW moment coefficients (PyTorch defaults)
+    warmup: int = 200  # linear warm-up steps before the cosine decay to 0 at `steps`
+    seed: int = 0  # training seed: initialisation, clip order, every other random draw
+    horizon: int = 24  # h: frames between the current and the future observation (== model.horizon)
+    data: str | None = None  # LIBERO-layout HDF5 file or folder; None = generate the tabletop suite
+    data_suite: str = "object"  # tabletop suite generated when `data` is None
+    data_episodes: int = 500  # episodes generated when `data` is None (every tenth held out); a file is read whole
+    data_size: int = 128  # frame side in pixels: generated at this size, or area-resized to it on reading
+    data_seed: int = 0  # seed of the generated episodes (shared by all training seeds)
+    prepare_frames: int = 1024  # training frames handed to model.prepare (PCA of a frozen teacher)
+    device: str = "auto"  # "auto" (CUDA when present), "cpu" or "cuda"
+    num_threads: int = 1  # torch intra-op threads per process; 0 leaves torch's default
+    checkpoint_every: int = 500  # steps between checkpoints (resume points)
+    keep_checkpoints: int = 2  # most recent checkpoints kept on disk
+    log_every: int = 10  # steps between lines of metrics.jsonl
+
+    def __post_init__(self) -> None:
+        positive = ("steps", "batch_size", "checkpoint_every", "log_every", "keep_checkpoints")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise UserError(f"TrainConfig.{name}: expected a positive integer, got {getattr(self, name)}")
+        if self.warmup < 0:
+            raise UserError(f"TrainConfig.warmup: expected >= 0, got {self.warmup}")
+        model_h = getattr(self.model, "horizon", self.horizon)
+        if model_h != self.horizon:
+            raise UserError(
+                f"TrainConfig.horizon ({self.horizon}) must equal model.horizon ({model_h}): "
+                "the clips and the targets use the same h"
+            )
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise UserError(f"TrainConfig.device: expected auto, cpu or cuda, got {self.device!r}")
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(
+        model=MODEL_PRESETS["paper"],  # 128x128, 16x16 patches, 12 blocks x 192, 3 heads
+        steps=4000, batch_size=128, data_episodes=500, data_size=128, checkpoint_every=500,
+    ),
+    "cpu": TrainConfig(
+        model=MODEL_PRESETS["cpu"],  # 64x64, 8x8 patches, 4 blocks x 96, 2 heads
+        steps=1000, batch_size=64, data_episodes=200, data_size=64, checkpoint_every=100,
+    ),
+    "smoke": TrainConfig(
+        model=MODEL_PRESETS["smoke"],  # 32x32, 8x8 patches, 2 blocks x 32, 2 heads, h = 4
+        steps=6, batch_size=8, warmup=2, horizon=4, data_episodes=3, data_size=32,
+        prepare_frames=16, checkpoint_every=2, log_every=1,
+    ),
+}
+
+
+def get_preset(name: str) -> TrainConfig:
+    """The named preset; unknown names raise UserError listing the known ones."""
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r}: expected one of {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]
+
+
+def config_to_dict(cfg: TrainConfig) -> dict:
+    """JSON-ready dict of the resolved config (nested dataclasses become dicts)."""
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(data: dict, cls: type = TrainConfig, where: str = "config"):
+    """Inverse of `config_to_dict`: rebuilds nested dataclasses and tuples from JSON values."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise UserError(f"{where}: unknown field(s) {', '.join(unknown)} for {cls.__name__}")
+    return cls(**{k: _from_json(v, hints[k]) for k, v in data.items()})
+
+
+def _from_json(value, hint):
+    if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+        return config_from_dict(value, hint)
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):  # `X | None`: convert with the first arm that fits
+        for arm in typing.get_args(hint):
+            if arm is not type(None) and value is not None:
+                return _from_json(value, arm)
+        return value
+    if origin is tuple and isinstance(value, list):
+        return tuple(value)
+    return value
+
+
+def save_config(cfg: TrainConfig, path: Path) -> None:
+    """Write `cfg` as JSON, atomically."""
+    from predroute.train.checkpoint import atomic_write_text
+
+    atomic_write_text(Path(path), json.dumps(config_to_dict(cfg), indent=2, sort_keys=True) + "\n")
+
+
+def load_config(path: Path) -> TrainConfig:
+    """Read a config.json written by `save_config`."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such config file (expected a run directory's config.json)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise UserError(f"{path}: not valid JSON ({err})") from None
+    return config_from_dict(data, where=str(path))
