@@ -1,0 +1,200 @@
+"""`predroute audit credit`: where forecast credit lands, for a trained run or untrained initializations.
+
+    predroute audit credit RUN_DIR [--out DIR]
+    predroute audit credit --init --preset paper --interface vision|special|shuffled --seeds 0 1 2 --json
+
+Implements the measurement of Appendix C.1 (Table C.1, controlled model at initialization): the
+same-region gradient share and the centered gradient rank at the input of the first block, on a few
+clips of the embedded tabletop suite at the model's own image size. "shuffled" is the vision-token
+model with `readout_route="shuffle"` (the shuffled-route reference). Means and standard deviations
+(ddof = 1, as "mean +- std over initializations") are over seeds; every seed sees the same clips.
+The shuffled route's permutations come from the model's fixed diagnostic generator (route_seed, set
+to the seed here), so within one seed every batch of `--batch` clips reuses the same permutations.
+Clips whose forecast loss has no gradient (static clips: all motion weights zero) are left out of the
+means and counted in `undefined_clips`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json as jsonlib
+import math
+import os
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+import tyro
+from tqdm.auto import tqdm
+
+from predroute.diagnostics import credit
+from predroute.errors import UserError
+
+INTERFACES = ("vision", "special", "shuffled")
+
+
+def clip_batch(suite: str, size: int, horizon: int, clips: int, episodes: int, seed: int):
+    """`clips` (frame t, frame t + h) pairs uint8 (n, H, W, 3) from `episodes` fresh tabletop episodes."""
+    from predroute.data.clips import ClipSampler
+    from predroute.data.tabletop import SUITES, generate_episode
+
+    if suite not in SUITES:
+        raise UserError(f"--suite {suite!r}: expected one of {', '.join(sorted(SUITES))}")
+    n_tasks = len(SUITES[suite])
+    eps = [generate_episode(suite, i % n_tasks, seed * 1_000_003 + 7919 + i, size=size) for i in range(episodes)]
+    return ClipSampler(eps, horizon, seed=seed).sample(clips)
+
+
+def init_config(preset: str, interface: str):
+    """Model config of `preset` for one Table C.1 interface ("shuffled": vision tokens, shuffled route)."""
+    from predroute.train.presets import get_preset
+
+    if interface not in INTERFACES:
+        raise UserError(f"--interface {interface!r}: expected one of {', '.join(INTERFACES)}")
+    cfg = get_preset(preset)
+    model = cfg.model
+    if interface == "shuffled":
+        model = dataclasses.replace(model, interface="vision", readout_route="shuffle")
+    else:
+        model = dataclasses.replace(model, interface=interface)
+    return dataclasses.replace(cfg, model=model)
+
+
+def audit_model(model, frames_t, frames_th, grid: int, batch: int, seed: int) -> dict:
+    """Per-sample credit diagnostics of `model` (its `credit_terms`) over all clips, `batch` at a time."""
+    gen = torch.Generator().manual_seed(seed)
+    shares, shuffled, ranks, routing, regions = [], [], [], 0.0, 0.0
+    n = len(frames_t)
+    for start in tqdm(range(0, n, batch), desc="credit", disable=None, leave=False):
+        a = credit.audit_batch(model.credit_terms, frames_t[start:start + batch],
+                               frames_th[start:start + batch], grid=grid, generator=gen)
+        k = len(a.same_region_share)
+        shares.append(a.same_region_share)
+        shuffled.append(a.shuffled_share)
+        ranks.append(a.centered_grad_rank)
+        routing = routing + a.routing.nan_to_num() * k / n
+        regions = regions + a.regions.nan_to_num() * k / n
+    return {"share": torch.cat(shares), "shuffled": torch.cat(shuffled), "rank": torch.cat(ranks),
+            "routing": routing, "regions": regions}
+
+
+def _summary(values: list[float]) -> dict:
+    arr = np.asarray(values, dtype=np.float64)
+    std = float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
+    # NaN (a blocked route has no share) becomes JSON null
+    return {"mean": _nan_safe(float(arr.mean())), "std": _nan_safe(std),
+            "per_seed": [_nan_safe(float(v)) for v in arr]}
+
+
+def _write_outputs(out: Path, result: dict, routing, regions, grid: int, source: int, name: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    share = {name: result["same_region_share"]["mean"]}
+    credit.plot_credit_maps({name: credit.credit_map(routing, source)}, source, grid,
+                            out / "credit_map.png", share)
+    credit.plot_region_matrices({name: regions}, out / "region_routing.png", share)
+    tmp = out / "credit.json.tmp"
+    tmp.write_text(jsonlib.dumps(result, indent=2) + "\n")
+    os.replace(tmp, out / "credit.json")
+
+
+def audit_credit(
+    run: Annotated[Path | None, tyro.conf.Positional] = None,
+    init: bool = False,
+    preset: str = "paper",
+    interface: Literal["vision", "special", "shuffled"] = "vision",
+    seeds: tuple[int, ...] = (0,),
+    clips: int = 16,
+    episodes: int = 4,
+    suite: str = "object",
+    data_seed: int = 12345,
+    batch: int = 8,
+    grid: int = 4,
+    source: int = 5,
+    out: Path | None = None,
+    json: bool = False,
+) -> dict:
+    """Same-region gradient share and centered gradient rank of a run or of initializations (App. C.1).
+
+    Args:
+        run: a training run directory (loaded with predroute.train.load_run); omit with --init.
+        init: audit untrained initializations of --preset/--interface, one per --seeds.
+        preset: model-shape preset for --init (smoke, cpu, paper).
+        interface: vision, special (unindexed special tokens) or shuffled (vision, shuffled route).
+        seeds: initialization seeds for --init.
+        clips: number of (t, t + h) clips audited.
+        episodes: fresh tabletop episodes the clips are drawn from.
+        suite: tabletop suite of those episodes.
+        data_seed: seed of the episodes and of the clip draw (kept apart from training data seeds).
+        batch: clips per batched backward (memory: grid^2 x batch backward passes at once).
+        grid: region grid side (4: the paper's 4x4 grid, chance = 1/16).
+        source: forecast region drawn in the credit-map figure (5: a central 2x2-patch region).
+        out: folder for credit.json, credit_map.png and region_routing.png.
+        json: print the result as one JSON object.
+    """
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
+    if clips < 1 or batch < 1 or episodes < 1:
+        raise UserError("--clips, --batch and --episodes: expected positive integers")
+    if not 0 <= source < grid * grid:
+        raise UserError(f"--source {source}: expected a region index in 0..{grid * grid - 1}")
+    if init == (run is not None):
+        raise UserError("audit credit: give either a RUN directory or --init (not both)")
+    models, name, cfg = (_init_models(preset, interface, seeds) if init else _run_model(run))
+    frames_t, frames_th = clip_batch(suite, cfg.model.image_size, cfg.horizon, clips, episodes, data_seed)
+    per_seed, routing, regions = [], 0.0, 0.0
+    for seed, model in models:
+        a = audit_model(model, frames_t, frames_th, grid, batch, seed)
+        per_seed.append(a)
+        routing, regions = routing + a["routing"], regions + a["regions"]
+    routing, regions = routing / len(per_seed), regions / len(per_seed)  # averaged over initializations
+    result = {
+        "source": "init" if init else str(run), "preset": preset if init else None, "interface": name,
+        "seeds": list(seeds) if init else None, "clips": clips, "grid": grid, "chance": 1 / grid**2,
+        "same_region_share": _summary([a["share"].nanmean().item() for a in per_seed]),
+        "centered_grad_rank": _summary([a["rank"].nanmean().item() for a in per_seed]),
+        "shuffled_reference_share": _summary([a["shuffled"].nanmean().item() for a in per_seed]),
+        # clips without forecast credit (static: all motion weights zero) are left out of the means
+        "undefined_clips": [int(a["share"].isnan().sum()) for a in per_seed],
+    }
+    if out is not None:
+        _write_outputs(Path(out), result, routing, regions, grid, source, name)
+    if json:
+        print(jsonlib.dumps(result))
+    else:
+        s, r = result["same_region_share"], result["centered_grad_rank"]
+        fmt = lambda c, d: "n/a" if c["mean"] is None else f"{c['mean']:.{d}f} +- {c['std'] or 0.0:.{d}f}"
+        print(f"{name}: same-region share {fmt(s, 3)} (chance {1 / grid**2:.4f}), "
+              f"centered gradient rank {fmt(r, 2)}")
+    return result
+
+
+def _init_models(preset: str, interface: str, seeds: tuple[int, ...]):
+    from predroute.models.forecast import build_model
+
+    cfg = init_config(preset, interface)
+    if not seeds:
+        raise UserError("--seeds: expected at least one seed")
+
+    def gen():
+        for seed in seeds:
+            # the initialization and the shuffled route's permutations both come from the seed
+            yield seed, build_model(dataclasses.replace(cfg.model, route_seed=seed), seed=seed).eval()
+
+    return gen(), interface, cfg
+
+
+def _run_model(run: Path):
+    from predroute.train import load_run
+    from predroute.train.presets import load_config
+
+    run = Path(run)
+    if not run.is_dir():
+        raise UserError(f"{run}: no such run directory")
+    cfg = load_config(run / "config.json")
+    model = load_run(run)
+    name = cfg.model.interface if cfg.model.readout_route == "native" else f"{cfg.model.interface}+{cfg.model.readout_route}"
+    return iter([(0, model)]), name, cfg
+
+
+def _nan_safe(x: float) -> float | None:
+    return None if math.isnan(x) else x

@@ -1,0 +1,373 @@
+"""The RQ2 study: does forecast credit reach the visual stream, and does its route matter? (Section 5,
+Appendix C, Tables C.1-C.5, Figure C.1.)
+
+Four parts, each a list of conditions (ForecastModelConfig overrides of the preset) x seeds:
+
+- credit   (Table C.1, controlled rows; Figure C.1(a) credit maps): untrained initializations of the
+           vision-token, shuffled-route and unindexed special-token models and of the aligned path at
+           gamma in {0.05, 0.2, 1}: same-region share, centered gradient rank, credit maps
+           (`predroute.diagnostics.credit`); no training;
+- aligned  (Tables C.2, C.3): special-token (gamma = 0), aligned gamma in {0.05, 0.2, 1} and
+           vision-token runs; init share, effective rank, spatial-tail probes, gap closure with the
+           path on and, for the aligned runs, off (gamma set to 0 after training, same decoder, no
+           further optimization);
+- backward (Table C.4): the M = N special-token model under 1-D RoPE with anchored indices, untied
+           and shared streams, attention route native / blocked / shuffled (Appendix C.3), with the
+           vision-token model on the same RoPE encoder and the RQ1 unindexed special-token model as
+           references; plus the check that special token i attends most strongly to patch i;
+- pool     (Table C.5): the vision-token model with readout_route pool16 / pool4 / pool1 / shuffle /
+           block (Appendix C.4), and the vision- and special-token references.
+
+Output folder:  runs/<part>/<condition>_seed<s>/ (training runs), diagnostics/<part>/<run>.json (cached
+per-run results), results_<part>.json, table_<part>.md, figures (credit_maps.png, region_routing.png).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from predroute.errors import UserError
+
+PARTS = ("credit", "aligned", "backward", "pool")
+GAMMAS = (0.05, 0.2, 1.0)
+ROPE_SPECIAL = dict(interface="special", positions="rope", special_index="anchored")
+CREDIT_CLIPS = {"paper": 256, "cpu": 64, "smoke": 4}  # clips of the initialization credit audit
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One row of a table: a model variant trained (or audited) once per seed."""
+
+    name: str  # row label, as in the paper
+    model: dict = field(default_factory=dict)  # ForecastModelConfig overrides of the preset
+    path_off: bool = False  # also evaluate with the aligned path switched off (gamma = 0)
+    group: str = ""  # table section (Table C.4: untied / shared / references)
+
+
+def conditions(part: str) -> list[Condition]:
+    """The conditions of one part, in table order."""
+    aligned = [Condition(f"gamma={g:g}", dict(interface="aligned", gamma=g), path_off=True) for g in GAMMAS]
+    if part == "credit":
+        return [Condition("Vision-token", dict(interface="vision")),
+                Condition("Shuffled route", dict(interface="vision", readout_route="shuffle")),
+                Condition("Special-token", dict(interface="special")),
+                *[dataclasses.replace(c, path_off=False) for c in aligned]]
+    if part == "aligned":
+        return [Condition("Special-token (gamma=0)", dict(interface="special")), *aligned,
+                Condition("Vision-token", dict(interface="vision"))]
+    if part == "backward":
+        rows = []
+        for untied, group in ((True, "Untied special-token stream"), (False, "Shared block weights")):
+            for route, label in (("native", "Native credit"), ("block", "Credit blocked"), ("shuffle", "Credit shuffled")):
+                rows.append(Condition(label, dict(ROPE_SPECIAL, untied=untied, attn_route=route), group=group))
+        return rows + [Condition("Vision-token, same RoPE encoder", dict(interface="vision", positions="rope"),
+                                 group="References"),
+                       Condition("RQ1 special-token, unindexed", dict(interface="special"), group="References")]
+    if part == "pool":
+        routes = (("pool16", "Pool-16"), ("pool4", "Pool-4"), ("pool1", "Pool-1"), ("shuffle", "Shuffle"),
+                  ("block", "Block"))
+        return [Condition("Vision-token", dict(interface="vision")),
+                *[Condition(label, dict(interface="vision", readout_route=r)) for r, label in routes],
+                Condition("Special-token", dict(interface="special"))]
+    raise UserError(f"--part {part!r}: expected one of {', '.join(PARTS)}")
+
+
+def slug(cond: Condition) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", f"{cond.group} {cond.name}".lower()).strip("-")
+
+
+def run_config(preset: str, cond: Condition, seed: int, steps: int | None = None):
+    """TrainConfig of one condition and seed (the preset, its model overridden by the condition)."""
+    from predroute.studies.rq1 import SCALES
+    from predroute.train.presets import get_preset
+
+    base = get_preset(preset)
+    if steps is not None:
+        base = dataclasses.replace(base, steps=steps, warmup=min(base.warmup, steps // 5))
+    if base.data is None and base.data_episodes < SCALES[preset].min_episodes:
+        base = dataclasses.replace(base, data_episodes=SCALES[preset].min_episodes)
+    model = dataclasses.replace(base.model, route_seed=seed, **cond.model)
+    return dataclasses.replace(base, model=model, seed=seed)
+
+
+def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,), out: str = "runs/rq2",
+         steps: int | None = None, device: str = "auto") -> dict:
+    """RQ2: credit at initialization, aligned-path sweep, backward-only routing, gradient pooling.
+
+    Args:
+        part: credit (no training), aligned, backward or pool.
+        preset: paper (GPU), cpu (minutes per run), smoke (seconds).
+        seeds: initialization and training seeds.
+        out: the study's output folder.
+        steps: training steps instead of the preset's (a shorter study; runs are named by it).
+        device: auto | cpu | cuda, for the frozen diagnostics.
+    """
+    from predroute.studies.rq1 import SCALES
+
+    if preset not in SCALES:
+        raise UserError(f"--preset {preset!r}: expected one of {', '.join(SCALES)}")
+    if not seeds:
+        raise UserError("--seeds: expected at least one seed")
+    conds = conditions(part)
+    root = Path(out)
+    if part == "credit":
+        results = credit_part(conds, preset, seeds, root)
+    else:
+        results = trained_part(part, conds, preset, seeds, root, steps, _device(device))
+    table = TABLES[part](results)
+    _atomic_text(root / f"results_{part}.json", json.dumps(_json_safe(results), indent=1) + "\n")
+    _atomic_text(root / f"table_{part}.md", table)
+    print(f"RQ2 {part} written to {root}\n\n{table}")
+    return results
+
+
+def _device(device: str) -> str:
+    import torch
+
+    if device not in ("auto", "cpu", "cuda"):
+        raise UserError(f"--device {device!r}: expected auto, cpu or cuda")
+    return ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+
+
+# ----------------------------------------------------------------------------- credit at initialization
+
+
+def init_audit(cfg, seed: int, clips) -> dict:
+    """Credit diagnostics of the untrained model of `cfg` (Appendix C.1), one seed."""
+    from predroute.diagnostics.credit_cli import audit_model
+    from predroute.models.forecast import build_model
+
+    model = build_model(cfg.model, seed=seed).eval()
+    a = audit_model(model, clips[0], clips[1], grid=4, batch=8, seed=seed)
+    return {"share": a["share"].nanmean().item(), "rank": a["rank"].nanmean().item(),
+            "shuffled": a["shuffled"].nanmean().item(), "routing": a["routing"], "regions": a["regions"]}
+
+
+def credit_part(conds: list[Condition], preset: str, seeds, root: Path) -> dict:
+    """Table C.1 (controlled, initialization) and the Figure C.1(a) credit maps."""
+    from predroute.diagnostics import credit
+    from predroute.diagnostics.credit_cli import clip_batch
+
+    rows, maps, mats, shares = {}, {}, {}, {}
+    clips = None
+    for cond in conds:
+        cfg = run_config(preset, cond, seeds[0])
+        clips = clips or clip_batch("object", cfg.model.image_size, cfg.horizon, CREDIT_CLIPS[preset],
+                                    max(2, CREDIT_CLIPS[preset] // 4), 12345)
+        per = [init_audit(run_config(preset, cond, s), s, clips) for s in seeds]
+        rows[cond.name] = {k: seed_stats([p[k] for p in per]) for k in ("share", "rank", "shuffled")}
+        routing = sum(p["routing"].nan_to_num() for p in per) / len(per)  # averaged over initializations
+        maps[cond.name] = credit.credit_map(routing, source=5)
+        mats[cond.name] = sum(p["regions"].nan_to_num() for p in per) / len(per)
+        shares[cond.name] = rows[cond.name]["share"]["mean"]
+    root.mkdir(parents=True, exist_ok=True)
+    credit.plot_credit_maps(maps, 5, 4, root / "credit_maps.png", shares)
+    credit.plot_region_matrices(mats, root / "region_routing.png", shares)
+    return {"study": dict(part="credit", preset=preset, seeds=list(seeds), clips=CREDIT_CLIPS[preset]),
+            "rows": rows}
+
+
+# ----------------------------------------------------------------------------- trained parts
+
+
+def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Path, steps, device: str) -> dict:
+    """Train every condition and seed (reusing finished runs), then the frozen diagnostics."""
+    from predroute.diagnostics.credit_cli import clip_batch
+    from predroute.studies.rq1 import SCALES, load_study_data
+    from predroute.train import train
+
+    scale = SCALES[preset]
+    data, clips, rows = None, None, {}
+    for cond in conds:
+        per = []
+        for seed in seeds:
+            cfg = run_config(preset, cond, seed, steps)
+            run_dir = root / "runs" / part / f"{slug(cond)}_seed{seed}"
+            train(cfg, run_dir)
+            cache = root / "diagnostics" / part / f"{run_dir.name}.json"
+            record = _read_json(cache, dataclasses.asdict(scale))
+            if record is None:
+                data = data or load_study_data(cfg)
+                clips = clips or clip_batch("object", cfg.model.image_size, cfg.horizon, CREDIT_CLIPS[preset],
+                                            max(2, CREDIT_CLIPS[preset] // 4), 12345)
+                record = diagnose(run_dir, cfg, cond, data, scale, device, part)
+                record["init_share"] = init_audit(cfg, seed, clips)["share"]
+                _atomic_text(cache, json.dumps(_json_safe({"scale": dataclasses.asdict(scale), **record})))
+            per.append(record)
+        key = f"{cond.group}: {cond.name}" if cond.group else cond.name  # row names repeat across groups
+        rows[key] = {"name": cond.name, "group": cond.group,
+                     **{k: seed_stats([p.get(k) for p in per]) for k in METRICS}}
+    return {"study": dict(part=part, preset=preset, seeds=list(seeds), steps=steps), "rows": rows}
+
+
+METRICS = ("init_share", "gap_on", "gap_off", "rank", "position", "action", "identity", "displacement",
+           "geometry", "diagonal_attention")
+
+
+def diagnose(run_dir: Path, cfg, cond: Condition, data, scale, device: str, part: str) -> dict:
+    """Gap closure (path on/off), effective rank and spatial-tail probes of one frozen run."""
+    from predroute.data.clips import clip_starts
+    from predroute.diagnostics.decoder import get_decoder_preset, run_decoder
+    from predroute.diagnostics.probes import ProbeConfig, run_probes
+    from predroute.diagnostics.rank import encoder_rank
+    from predroute.train import load_run
+
+    episodes, val_ids, near = data
+    model = load_run(run_dir).to(device)
+    dec_cfg = dataclasses.replace(get_decoder_preset(scale.decoder), horizon=cfg.horizon)
+    dec = run_decoder(model, episodes, val_ids, near, dec_cfg, device=device)
+    rec = {"gap_on": dec["metrics"]["splits"]["all"]["gap_closure"]}
+    probes = run_probes(model, episodes, val_ids, near, ProbeConfig(horizon=cfg.horizon, n_clips=scale.probe_clips))
+    for name in ("position", "action", "identity", "displacement", "geometry"):
+        rec[name] = probes["streams"]["visual"][name]["tail"]
+    starts = clip_starts(episodes, cfg.horizon, val_ids)
+    rec["rank"] = encoder_rank(model, episodes, starts, "visual", n_clips=scale.rank_clips).rank
+    if part == "backward" and cfg.model.interface != "vision" and cfg.model.special_index == "anchored":
+        rec["diagonal_attention"] = diagonal_attention(model, episodes, starts[:64])
+    if cond.path_off:
+        # the trained model and its decoder unchanged, only the forward path removed (Appendix C.2)
+        model.interface_gamma = 0.0
+        off = run_decoder(model, episodes, val_ids, near, dec_cfg, decoder=dec["decoder"], device=device)
+        rec["gap_off"] = off["metrics"]["splits"]["all"]["gap_closure"]
+    return rec
+
+
+def diagonal_attention(model, episodes, starts: np.ndarray) -> float:
+    """Fraction of (clip, block, special token i) whose head-averaged attention over the patch keys
+    peaks at patch i (Appendix C.3: "each special token attends most strongly to its patch")."""
+    import torch
+
+    from predroute.diagnostics.probes import gather_frames
+
+    frames = gather_frames(episodes, starts)
+    n = model.cfg.num_patches
+    hits = []
+    for s in range(0, len(frames), 16):
+        for probs in model.attention_maps(frames[s:s + 16]):  # (B, heads, L, L), patches first
+            special_rows = probs.mean(dim=1)[:, n:2 * n, :n]  # (B, M, N) special queries over patch keys
+            hits.append((special_rows.argmax(dim=-1) == torch.arange(n)).float().mean(dim=1))
+    return torch.cat(hits).mean().item()
+
+
+# ----------------------------------------------------------------------------- aggregation and tables
+
+
+def seed_stats(values) -> dict:
+    """Mean and sample std (ddof=1) of the finite values over seeds; std None for one seed."""
+    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=np.float64)
+    return {"mean": float(x.mean()) if len(x) else None, "std": float(x.std(ddof=1)) if len(x) > 1 else None,
+            "seeds": [None if v is None or not np.isfinite(v) else float(v) for v in values]}
+
+
+def _pm(cell: dict, scale: float = 1.0, digits: int = 3) -> str:
+    if cell is None or cell.get("mean") is None:
+        return "--"
+    text = f"{cell['mean'] * scale:.{digits}f}"
+    return text if cell.get("std") is None else f"{text} ± {cell['std'] * scale:.{digits}f}"
+
+
+# Table C.1 (controlled, initialization; five initializations in the paper): share, rank
+PAPER_C1 = {"Vision-token": ("0.673 ± 0.041", "5.6 ± 0.4"), "Shuffled route": ("0.062 ± 0.002", "5.8 ± 0.4"),
+            "Special-token": ("0.062 ± 0.000", "1.8 ± 0.1"), "gamma=0.05": ("0.071 ± 0.004", "--"),
+            "gamma=0.2": ("0.149 ± 0.023", "--"), "gamma=1": ("0.484 ± 0.056", "--")}
+
+
+def table_credit(results: dict) -> str:
+    """Table C.1 layout (controlled, initialization) with the paper's values beside ours."""
+    n = len(results["study"]["seeds"])
+    lines = [f"**Spatial alignment of forecast credit at initialization** (Table C.1 layout; mean ± std over {n} "
+             f"initialization(s), {results['study']['clips']} tabletop clips; chance 0.0625). Paper: Table C.1 "
+             "(gamma rows: Table C.2 'Init. share').", "",
+             "| Interface | Same-region share | Paper | Centered gradient rank | Paper | Shuffled-patch reference |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for name, row in results["rows"].items():
+        paper = PAPER_C1.get(name, ("--", "--"))
+        lines.append(f"| {name} | {_pm(row['share'])} | {paper[0]} | {_pm(row['rank'], digits=1)} | {paper[1]} "
+                     f"| {_pm(row['shuffled'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def _table(results: dict, title: str, columns: list[tuple[str, str, float, int]]) -> str:
+    n = len(results["study"]["seeds"])
+    lines = [f"**{title}** (mean ± std over {n} seed(s), preset {results['study']['preset']}).", "",
+             "| Condition | " + " | ".join(c[1] for c in columns) + " |", "|---|" + "---:|" * len(columns)]
+    group = None
+    for key, row in results["rows"].items():
+        if row.get("group") and row["group"] != group:
+            group = row["group"]
+            lines.append(f"| *{group}* |" + " |" * len(columns))
+        lines.append(f"| {row.get('name', key)} | " + " | ".join(_pm(row[k], s, d) for k, _, s, d in columns) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table_aligned(results: dict) -> str:
+    """Tables C.2 and C.3 layouts."""
+    c2 = _table(results, "Aligned-path rescue (Table C.2 layout)", [
+        ("init_share", "Init. share", 1, 3), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 2),
+        ("gap_on", "Gap closed, path on (%)", 100, 1), ("gap_off", "Gap closed, path off (%)", 100, 1)])
+    c3 = _table(results, "Spatial-tail probes (Table C.3 layout)", [
+        ("identity", "Identity", 1, 2), ("displacement", "Future disp.", 1, 2), ("action", "Action chunk", 1, 2),
+        ("geometry", "Geometry", 1, 2)])
+    return c2 + "\n" + c3
+
+
+def table_backward(results: dict) -> str:
+    """Table C.4 layout, plus the diagonal-attention check of Appendix C.3."""
+    return _table(results, "Backward-only attention routing (Table C.4 layout)", [
+        ("gap_on", "Gap closed (%)", 100, 1), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 3),
+        ("action", "Action R² (tail)", 1, 3), ("diagonal_attention", "Special i -> patch i", 1, 3)])
+
+
+def table_pool(results: dict) -> str:
+    """Table C.5 layout."""
+    return _table(results, "Spatial coarsening of vision-token credit (Table C.5 layout)", [
+        ("gap_on", "Gap closed (%)", 100, 1), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 2),
+        ("action", "Action R² (tail)", 1, 2), ("init_share", "Init. share", 1, 3)])
+
+
+TABLES = {"credit": table_credit, "aligned": table_aligned, "backward": table_backward, "pool": table_pool}
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def _read_json(path: Path, scale: dict) -> dict | None:
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    return record if record.pop("scale", None) == scale else None
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _json_safe(x):
+    """NaN -> None, tensors/arrays -> lists, for strict JSON."""
+    import math
+
+    import torch
+
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (torch.Tensor, np.ndarray)):
+        return _json_safe(x.tolist())
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x

@@ -1,0 +1,63 @@
+"""The RQ2 study's specs and its initialization part (the trained parts run in `predroute study rq2`)."""
+
+import json
+
+import pytest
+
+from predroute.studies import rq2
+
+
+@pytest.mark.parametrize("part", rq2.PARTS)
+def test_every_condition_builds_a_valid_config(part):
+    from predroute.models.forecast import build_model
+
+    conds = rq2.conditions(part)
+    keys = [f"{c.group}: {c.name}" for c in conds]
+    assert len(set(keys)) == len(keys) and len({rq2.slug(c) for c in conds}) == len(conds)
+    for cond in conds:
+        cfg = rq2.run_config("smoke", cond, seed=3, steps=4)
+        assert cfg.seed == 3 and cfg.steps == 4 and cfg.model.route_seed == 3
+        for k, v in cond.model.items():
+            assert getattr(cfg.model, k) == v
+        build_model(cfg.model, seed=0)  # the model of every row exists
+
+
+def test_backward_part_is_the_appendix_c3_grid():
+    conds = rq2.conditions("backward")
+    routed = [c for c in conds if c.group != "References"]
+    assert {(c.model["untied"], c.model["attn_route"]) for c in routed} == {
+        (u, r) for u in (True, False) for r in ("native", "block", "shuffle")}
+    assert all(c.model["positions"] == "rope" and c.model["special_index"] == "anchored" for c in routed)
+    pool = {c.model.get("readout_route", "native") for c in rq2.conditions("pool")}
+    assert pool == {"native", "pool16", "pool4", "pool1", "shuffle", "block"}
+    assert [c.path_off for c in rq2.conditions("aligned")] == [False, True, True, True, False]
+
+
+def test_credit_part_writes_table_c1_and_credit_maps(tmp_path, capsys):
+    res = rq2.main(part="credit", preset="smoke", seeds=(0,), out=str(tmp_path))
+    rows = res["rows"]
+    assert rows["Special-token"]["share"]["mean"] == pytest.approx(1 / 16, abs=0.005)
+    assert rows["Vision-token"]["share"]["mean"] > 3 * rows["Shuffled route"]["share"]["mean"]
+    # the aligned path raises the special-token share monotonically in gamma at initialization
+    g = [rows[f"gamma={x:g}"]["share"]["mean"] for x in rq2.GAMMAS]
+    assert rows["Special-token"]["share"]["mean"] < g[0] < g[1] < g[2]
+    table = (tmp_path / "table_credit.md").read_text()
+    assert "| Vision-token |" in table and "0.673 ± 0.041" in table
+    assert json.loads((tmp_path / "results_credit.json").read_text())["study"]["part"] == "credit"
+    for name in ("credit_maps.png", "region_routing.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_trained_tables_group_rows_and_show_missing_as_dashes():
+    cell = lambda *v: rq2.seed_stats(list(v))
+    rows = {}
+    for group in ("Untied special-token stream", "Shared block weights"):
+        for name in ("Native credit", "Credit blocked"):
+            rows[f"{group}: {name}"] = {"name": name, "group": group, **{k: cell(0.5, 0.7) for k in rq2.METRICS}}
+    rows["Shared block weights: Credit blocked"]["gap_on"] = cell(None)
+    table = rq2.table_backward({"study": {"seeds": [0, 1], "preset": "smoke"}, "rows": rows})
+    lines = table.splitlines()
+    assert lines.index("| *Untied special-token stream* | | | | | |") < lines.index("| *Shared block weights* | | | | | |")
+    assert sum(line.startswith("| Native credit |") for line in lines) == 2
+    assert "| Native credit | 60.0 ± 14.1 |" in table  # gap closure in percent, std with ddof = 1
+    assert "| Credit blocked | -- |" in table
