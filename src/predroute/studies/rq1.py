@@ -1,0 +1,423 @@
+"""The RQ1 study: does the prediction interface shape what the visual stream learns? (Section 4,
+Appendix B, Tables B.2-B.3, Figure 2; controls of Appendix B.4.)
+
+For every seed it trains the vision-token and the special-token interface with the same target,
+horizon, backbone and optimisation (reusing finished runs), then runs on the frozen encoders the
+decoded-forecast evaluation (`diagnostics.decoder`), the ridge probes (`diagnostics.probes`; the
+special-token model is probed on its visual grid and on its special-token stream) and the effective
+rank (`diagnostics.rank`). Its output folder holds
+
+    runs/<interface>_<positions>_<target>_seed<s>/   training runs (predroute.train)
+    diagnostics/<run name>/diagnostics.json          per-run results, reused when the scale matches
+    results.json                                     per seed and aggregated (mean, std over seeds)
+    table_b2.md, table_b3.md                         Tables B.2 and B.3 layouts
+    decoded_forecasts.png, probe_radar.png, effective_rank.png
+
+Controls (Appendix B.4) are options of the same study: `--target frozen-run:DIR` (a frozen
+forecast-trained teacher) or `frozen-encoder:PATH` (a local pretrained encoder), and
+`--positions rope` (1-D RoPE; special token i then sits at RoPE index N + i, "anchored"). Under a
+frozen target both interfaces share one teacher feature space, so one pixel decoder per seed serves
+both (the paper's "one shared pixel decoder").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from predroute.errors import UserError
+
+INTERFACES = ("vision", "special")
+COLUMNS = (("vision", "visual", "Vision-token visual"), ("special", "visual", "Special-token visual"),
+           ("special", "special", "Special-token stream"))
+PROBE_ROWS = (("position", "Position"), ("identity", "Identity"), ("displacement", "Future displacement"),
+              ("action", "Action chunk"), ("geometry", "Geometry"))
+
+
+@dataclass(frozen=True)
+class DiagnosticScale:
+    """How large the frozen diagnostics are at one training preset."""
+
+    decoder: str  # decoder preset (predroute.diagnostics.decoder.PRESETS)
+    probe_clips: int  # clip bank of the probes (the paper: 2,000)
+    rank_clips: int  # clips of the effective-rank sample (the paper: 128, x 64 tokens)
+    min_episodes: int = 0  # generated episodes at least (the smoke preset's 3 leave no held-out pair)
+
+
+SCALES = {"paper": DiagnosticScale("paper", 2000, 128), "cpu": DiagnosticScale("cpu", 2000, 128),
+          "smoke": DiagnosticScale("smoke", 200, 16, min_episodes=60)}
+
+
+def run_config(preset: str, interface: str, seed: int, data: str | None, target: str, positions: str,
+               steps: int | None = None):
+    """The TrainConfig of one run: the preset with this interface, target, positions and seed."""
+    from predroute.train.presets import get_preset
+
+    base = get_preset(preset)
+    if steps is not None:
+        base = dataclasses.replace(base, steps=steps, warmup=min(base.warmup, steps // 5))
+    if data is None and base.data_episodes < SCALES[preset].min_episodes:
+        base = dataclasses.replace(base, data_episodes=SCALES[preset].min_episodes)
+    special_index = "anchored" if positions == "rope" and interface != "vision" else "learned"
+    model = dataclasses.replace(base.model, interface=interface, target=target, positions=positions,
+                                special_index=special_index)
+    return dataclasses.replace(base, model=model, seed=seed, data=data)
+
+
+def run_name(interface: str, seed: int, target: str, positions: str, steps: int | None = None) -> str:
+    tag = "ema" if target == "ema" else re.sub(r"[^A-Za-z0-9_.-]+", "-", target.replace(":", "-"))[:60]
+    return f"{interface}_{positions}_{tag}" + ("" if steps is None else f"_steps{steps}") + f"_seed{seed}"
+
+
+def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = None, out: str = "runs/rq1",
+         target: str = "ema", positions: str = "learned", device: str = "auto", steps: int | None = None) -> dict:
+    """RQ1: train both interfaces per seed, then decoded forecasts, probes and effective rank.
+
+    Args:
+        preset: training preset: paper (GPU), cpu (minutes per run on a laptop), smoke (seconds).
+        seeds: training seeds; each trains a vision-token and a special-token run.
+        data: LIBERO-layout HDF5 file or folder (with gt/); default: the embedded tabletop suite.
+        out: the study's output folder (runs, diagnostics, results.json, tables, figures).
+        target: ema | frozen-run:DIR | frozen-encoder:PATH (Appendix B.4 controls).
+        positions: learned | rope (1-D RoPE, special tokens anchored at N + i).
+        device: auto | cpu | cuda, for the frozen diagnostics.
+        steps: training steps instead of the preset's (a shorter study; runs are named by it).
+    """
+    from predroute.train import train
+
+    if positions not in ("learned", "rope"):
+        raise UserError(f"--positions {positions!r}: expected learned or rope")
+    if preset not in SCALES:
+        raise UserError(f"--preset {preset!r}: expected one of {', '.join(SCALES)}")
+    if not seeds:
+        raise UserError("--seeds: expected at least one training seed")
+    root = Path(out)
+    runs = {}
+    for seed in seeds:
+        for interface in INTERFACES:
+            cfg = run_config(preset, interface, seed, data, target, positions, steps)
+            run_dir = root / "runs" / run_name(interface, seed, target, positions, steps)
+            runs[(interface, seed)] = (train(cfg, run_dir), cfg)
+    per_run = diagnose_runs(runs, SCALES[preset], root, _device(device))
+    results = summarize_study(per_run, dict(preset=preset, seeds=list(seeds), data=data, target=target,
+                                            positions=positions, steps=steps or runs[(INTERFACES[0], seeds[0])][1].steps))
+    write_outputs(root, results, per_run)
+    print(f"RQ1 study written to {root}: results.json, table_b2.md, table_b3.md, figures")
+    print((root / "table_b2.md").read_text() + "\n" + (root / "table_b3.md").read_text())
+    return results
+
+
+def _device(device: str) -> str:
+    import torch
+
+    if device not in ("auto", "cpu", "cuda"):
+        raise UserError(f"--device {device!r}: expected auto, cpu or cuda")
+    return ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+
+
+# ----------------------------------------------------------------------------- diagnostics per run
+
+
+def load_study_data(cfg):
+    """(episodes, validation ids, near-center per episode) of the data a run trained on."""
+    from predroute.data.clips import episode_split, spatial_split
+    from predroute.train.data import data_path, load_episodes
+
+    episodes = load_episodes(data_path(cfg), cfg.data_size)
+    return episodes, episode_split(len(episodes))[1], spatial_split(episodes)
+
+
+def diagnose_runs(runs: dict, scale: DiagnosticScale, root: Path, device: str) -> dict:
+    """{(interface, seed): {"decoder", "probes", "rank", "samples", "examples"}} for every run,
+    read from diagnostics/<run>/ when a previous call computed it at the same scale."""
+    first_cfg = next(iter(runs.values()))[1]
+    data = None
+    shared: dict[int, object] = {}  # seed -> decoder shared by both interfaces under a frozen target
+    out = {}
+    for (interface, seed), (run_dir, cfg) in runs.items():
+        folder = root / "diagnostics" / Path(run_dir).name
+        key = _cache_key(run_dir, scale)
+        cached = _read_cached(folder, key)
+        if cached is None:
+            data = data or load_study_data(first_cfg)
+            cached = diagnose_run(run_dir, cfg, data, scale, device, shared, seed)
+            _write_cached(folder, key, cached)
+        out[(interface, seed)] = cached
+    return out
+
+
+def diagnose_run(run_dir: Path, cfg, data, scale: DiagnosticScale, device: str, shared: dict, seed: int) -> dict:
+    """Decoder, probes and effective rank of one frozen run (Appendices B.2, B.3)."""
+    from predroute.data.clips import clip_starts
+    from predroute.diagnostics.decoder import get_decoder_preset, run_decoder
+    from predroute.diagnostics.probes import ProbeConfig, run_probes
+    from predroute.diagnostics.rank import encoder_rank
+    from predroute.train import load_run
+
+    episodes, val_ids, near = data
+    model = load_run(run_dir).to(device)
+    dec_cfg = dataclasses.replace(get_decoder_preset(scale.decoder), horizon=cfg.horizon)
+    frozen = cfg.model.target != "ema"
+    dec = run_decoder(model, episodes, val_ids, near, dec_cfg, decoder=shared.get(seed) if frozen else None,
+                      device=device)
+    if frozen:
+        shared[seed] = dec["decoder"]
+    probes = run_probes(model, episodes, val_ids, near, ProbeConfig(horizon=cfg.horizon, n_clips=scale.probe_clips))
+    starts = clip_starts(episodes, cfg.horizon, val_ids)
+    streams = ("visual", "special") if cfg.model.interface != "vision" else ("visual",)
+    rank = {s: dataclasses.asdict(encoder_rank(model, episodes, starts, s, n_clips=scale.rank_clips))
+            for s in streams}
+    return {"decoder": dec["metrics"], "probes": probes, "rank": rank, "samples": dec["samples"],
+            "examples": dec["examples"]}
+
+
+def _cache_key(run_dir: Path, scale: DiagnosticScale) -> dict:
+    """Cached diagnostics are reused only for the same scale and the same final weights."""
+    weights = Path(run_dir) / "final" / "model.safetensors"
+    return {"scale": dataclasses.asdict(scale), "weights_mtime_ns": weights.stat().st_mtime_ns}
+
+
+def _read_cached(folder: Path, key: dict) -> dict | None:
+    path = folder / "diagnostics.json"
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    if record.get("cache_key") != key:
+        return None
+    with np.load(folder / "samples.npz") as f:
+        record["samples"] = {k: f[k] for k in f.files}
+    examples: dict = {}
+    with np.load(folder / "examples.npz") as f:
+        for key in f.files:
+            split, name = key.split("/", 1)
+            examples.setdefault(split, {})[name] = f[key] if f[key].ndim else f[key].item()
+    record["examples"] = examples
+    return record
+
+
+def _write_cached(folder: Path, key: dict, record: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    _atomic_npz(folder / "samples.npz", record["samples"])
+    _atomic_npz(folder / "examples.npz", {f"{s}/{k}": np.asarray(v) for s, ex in record["examples"].items()
+                                          for k, v in ex.items()})
+    body = {k: v for k, v in record.items() if k not in ("samples", "examples")}
+    _atomic_text(folder / "diagnostics.json", json.dumps(_json_safe({"cache_key": key, **body}), indent=1))
+
+
+# ----------------------------------------------------------------------------- aggregation
+
+
+def seed_stats(values) -> dict:
+    """Mean and sample standard deviation (ddof=1) over seeds of the finite values; std is None for
+    a single seed (undefined), mean None when no seed has a value."""
+    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=np.float64)
+    mean = float(x.mean()) if len(x) else None
+    std = float(x.std(ddof=1)) if len(x) > 1 else None
+    return {"mean": mean, "std": std, "seeds": [None if v is None or not np.isfinite(v) else float(v) for v in values]}
+
+
+def summarize_study(per_run: dict, study: dict) -> dict:
+    """results.json: the study, every run's results, and the aggregate over seeds."""
+    from predroute.diagnostics.decoder import aggregate_seeds
+
+    seeds = study["seeds"]
+    agg: dict = {"decoder": {}, "probes": {}, "rank": {}}
+    for interface in INTERFACES:
+        runs = [per_run[(interface, s)] for s in seeds]
+        agg["decoder"][interface] = aggregate_seeds([{"metrics": r["decoder"], "samples": r["samples"]} for r in runs])
+    for interface, stream, _ in COLUMNS:
+        runs = [per_run[(interface, s)] for s in seeds]
+        col = f"{interface}/{stream}"
+        agg["probes"][col] = {name: {split: seed_stats([r["probes"]["streams"][stream][name][split] for r in runs])
+                                     for split in ("near", "tail")} for name, _ in PROBE_ROWS}
+        agg["rank"][col] = {**seed_stats([r["rank"][stream]["rank"] for r in runs]),
+                            "n_tokens": runs[0]["rank"][stream]["n_tokens"]}
+    per_seed = {f"{i}/seed{s}": {"decoder": per_run[(i, s)]["decoder"], "probes": per_run[(i, s)]["probes"],
+                                 "rank": per_run[(i, s)]["rank"]} for i in INTERFACES for s in seeds}
+    return _json_safe({"study": study, "aggregate": agg, "runs": per_seed})
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def _pm(cell: dict, scale: float = 1.0, digits: int = 3) -> str:
+    """'mean ± std' of a seed_stats / aggregate_seeds cell (std omitted for a single seed)."""
+    mean, std = cell.get("mean"), cell.get("std")
+    if mean is None or not np.isfinite(mean):
+        return "n/a"
+    text = f"{mean * scale:.{digits}f}"
+    return text if std is None or not np.isfinite(std) or len(cell.get("seeds", [])) < 2 else f"{text} ± {std * scale:.{digits}f}"
+
+
+def table_b2(results: dict) -> str:
+    """Table B.2's layout: gap closure (percent) by split, then the forecast diagnostics."""
+    dec = results["aggregate"]["decoder"]
+    lines = ["**Decoded-forecast results** (Table B.2 layout). Gap closure in percent; mean ± std over "
+             f"{len(results['study']['seeds'])} seed(s); change-map correlation: pooled median [range of seed medians].",
+             "", "| Split | All pixels: Vision | All pixels: Special | Moving pixels: Vision | Moving pixels: Special |",
+             "|---|---:|---:|---:|---:|"]
+    for split, label in (("all", "All"), ("near", "Near-center"), ("tail", "Spatial tail")):
+        cells = [_pm(dec[i][split][k], 100.0, 1) for k in ("gap_closure", "gap_closure_moving") for i in INTERFACES]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "| Forecast diagnostic | Vision | Special |", "|---|---:|---:|"]
+    for key, label in (("decoded_change_slope", "Decoded-change slope"), ("oracle_change_slope", "Oracle-change slope")):
+        lines.append(f"| {label} | " + " | ".join(_pm(dec[i]["all"][key]) for i in INTERFACES) + " |")
+    corr = [dec[i]["all"]["change_map_correlation"] for i in INTERFACES]
+    lines.append("| Change-map correlation | " + " | ".join(_median_range(c) for c in corr) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _median_range(c: dict) -> str:
+    if c.get("pooled_median") is None:
+        return "n/a"
+    lo, hi = c.get("seed_median_min"), c.get("seed_median_max")
+    return f"{c['pooled_median']:.3f} [{lo:.3f}, {hi:.3f}]" if lo is not None and hi is not None else f"{c['pooled_median']:.3f}"
+
+
+def table_b3(results: dict) -> str:
+    """Table B.3's layout: probes by target and split for the three readouts, then effective rank."""
+    probes, rank = results["aggregate"]["probes"], results["aggregate"]["rank"]
+    cols = [f"{i}/{s}" for i, s, _ in COLUMNS]
+    lines = ["**Frozen-feature probes** (Table B.3 layout). Mean ± std over "
+             f"{len(results['study']['seeds'])} seed(s); identity is accuracy, the rest R^2 (relative to the "
+             "training-set mean).", "", "| Target | Split | " + " | ".join(t for _, _, t in COLUMNS) + " |",
+             "|---|---|---:|---:|---:|"]
+    for name, label in PROBE_ROWS:
+        for split, split_label in (("near", "Near"), ("tail", "Tail")):
+            row = [label if split == "near" else "", split_label] + [_pm(probes[c][name][split]) for c in cols]
+            lines.append("| " + " | ".join(row) + " |")
+    n_tokens = {rank[c]["n_tokens"] for c in cols}
+    lines.append("| Effective rank | | " + " | ".join(_pm(rank[c], digits=1) for c in cols) + " |")
+    lines += ["", f"Effective rank on {', '.join(map(str, sorted(n_tokens)))} tokens per model "
+              "(ranks from different sample sizes are not comparable)."]
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- figures and files
+
+
+def write_outputs(root: Path, results: dict, per_run: dict) -> None:
+    """results.json, the two tables and the three figures, each written atomically."""
+    from predroute.diagnostics.decoder import plot_decoded_forecasts
+
+    root.mkdir(parents=True, exist_ok=True)
+    _atomic_text(root / "results.json", json.dumps(results, indent=1) + "\n")
+    _atomic_text(root / "table_b2.md", table_b2(results))
+    _atomic_text(root / "table_b3.md", table_b3(results))
+    seed = results["study"]["seeds"][0]
+    examples = {f"{i}-token (seed {seed})": per_run[(i, seed)]["examples"] for i in INTERFACES
+                if per_run[(i, seed)]["examples"]}
+    if examples:
+        plot_decoded_forecasts(examples, root / "decoded_forecasts.png")
+    plot_probe_radar(results, root / "probe_radar.png")
+    plot_rank_bars(results, root / "effective_rank.png")
+
+
+def plot_probe_radar(results: dict, path: Path) -> None:
+    """Figure 2(d): one radar per readout, solid near-center and dashed spatial tail, effective rank
+    below. Values are clipped to [0, 1] for drawing (negative R^2 sits at the centre)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    probes, rank = results["aggregate"]["probes"], results["aggregate"]["rank"]
+    angles = np.linspace(0, 2 * np.pi, len(PROBE_ROWS), endpoint=False)
+    closed = np.concatenate([angles, angles[:1]])
+    fig, axes = plt.subplots(1, len(COLUMNS), subplot_kw={"projection": "polar"}, figsize=(4 * len(COLUMNS), 4.2))
+    for ax, (interface, stream, title) in zip(axes, COLUMNS, strict=True):
+        col = f"{interface}/{stream}"
+        for split, style in (("near", "-"), ("tail", "--")):
+            vals = [probes[col][name][split]["mean"] for name, _ in PROBE_ROWS]
+            vals = np.clip([0.0 if v is None else v for v in vals], 0, 1)
+            ax.plot(closed, np.concatenate([vals, vals[:1]]), style, label="near-center" if split == "near" else "spatial tail")
+        ax.set_xticks(angles, [label for _, label in PROBE_ROWS], fontsize=8)
+        ax.set_ylim(0, 1)
+        ax.tick_params(axis="y", labelsize=7)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(f"effective rank {_pm(rank[col], digits=1)}", fontsize=9)
+    axes[0].legend(loc="lower left", fontsize=8, bbox_to_anchor=(-0.1, -0.25))
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_rank_bars(results: dict, path: Path) -> None:
+    """Effective rank per readout: mean over seeds, error bar one standard deviation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rank = results["aggregate"]["rank"]
+    cols = [f"{i}/{s}" for i, s, _ in COLUMNS]
+    means = [rank[c]["mean"] or 0.0 for c in cols]
+    stds = [rank[c]["std"] or 0.0 for c in cols]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.bar(range(len(cols)), means, yerr=stds, capsize=4, color=["tab:blue", "tab:orange", "tab:red"])
+    ax.set_xticks(range(len(cols)), [t for _, _, t in COLUMNS], fontsize=8)
+    ax.set_ylabel(f"effective rank ({rank[cols[0]]['n_tokens']} tokens)")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png", dpi=120)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files
+    os.replace(tmp, path)
+
+
+def _atomic_npz(path: Path, arrays: dict) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
+    with os.fdopen(fd, "wb") as f:
+        np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+    os.chmod(tmp, 0o666 & ~_umask())
+    os.replace(tmp, path)
+
+
+def _json_safe(x):
+    """NaN/inf -> None, numpy scalars and arrays -> Python, tuples -> lists (strict JSON)."""
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.str_):
+        return str(x)
+    return x

@@ -1,0 +1,46 @@
+"""The RQ1 study end to end at smoke scale: train both interfaces, then decoder, probes and rank."""
+
+import json
+
+import pytest
+
+from predroute.cli import main as cli
+from predroute.studies import rq1
+
+
+def test_smoke_study_writes_results_tables_and_figures_and_reuses_runs(tmp_path, capsys):
+    out = tmp_path / "rq1"
+    assert cli(["study", "rq1", "--preset", "smoke", "--seeds", "0", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    agg = results["aggregate"]
+    assert set(agg["decoder"]) == {"vision", "special"}
+    # every table cell of B.2 / B.3 is backed by a finite number
+    for model in ("vision", "special"):
+        g = agg["decoder"][model]["all"]["gap_closure"]["mean"]
+        assert g == g  # not NaN
+    streams = agg["probes"]
+    assert {"vision/visual", "special/visual", "special/special"} <= set(streams)
+    for name in ("table_b2.md", "table_b3.md"):
+        assert "Vision" in (out / name).read_text()
+    for name in ("decoded_forecasts.png", "probe_radar.png", "effective_rank.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    # the output says how many tokens the effective rank used
+    assert "tokens" in json.dumps(agg["rank"])
+    # a second call reuses the finished runs and the cached diagnostics: no weights are rewritten
+    weights = sorted((out / "runs").glob("*/final/model.safetensors"))
+    assert len(weights) == 2
+    before = [w.stat().st_mtime_ns for w in weights]
+    assert cli(["study", "rq1", "--preset", "smoke", "--seeds", "0", "--out", str(out)]) == 0
+    assert [w.stat().st_mtime_ns for w in weights] == before
+
+
+def test_bad_positions_is_a_user_error(capsys):
+    assert cli(["study", "rq1", "--preset", "smoke", "--positions", "sinusoidal"]) == 2
+    assert "--positions" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("interface", rq1.INTERFACES)
+def test_rope_control_anchors_special_tokens(interface):
+    cfg = rq1.run_config("smoke", interface, 0, None, "ema", "rope")
+    assert cfg.model.positions == "rope"
+    assert cfg.model.special_index == ("learned" if interface == "vision" else "anchored")
