@@ -23,7 +23,7 @@ Definitions (Appendix C.1):
   per sample (values preserved, destination randomised).
 
 All `grid`^2 regional gradients come from one forward and one batched backward
-(`torch.func.vmap` over `torch.autograd.grad`); `regional_gradients_loop` is the 16-pass reference
+(`torch.autograd.grad(..., is_grads_batched=True)`); `regional_gradients_loop` is the 16-pass reference
 (one full forward and backward per region) used by tests and `benchmarks/credit.py`. A sample whose
 regional gradient is exactly zero (a blocked route; a static clip, whose motion weights are all zero)
 has no defined share or rank: it is NaN and left out of the averages (`nanmean`).
@@ -34,12 +34,10 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
 
 import torch
 from torch import Tensor
 
-from predroute.models.vit import explicit_attention
 from predroute.routing import draw_permutation
 
 Terms = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]  # (obs_t, obs_th) -> (acts (B,N,D), loss (B,Nt))
@@ -65,41 +63,27 @@ def regional_gradients(terms: Terms, obs_t, obs_th, grid: int = 4, chunk: int | 
     """d(sum of the losses of region r)/d acts for every region r: (R, B, N, D), R = grid^2.
 
     One forward; the R cotangents go through one batched backward (`chunk` regions at a time when
-    memory is short, still from the same forward). The batched backward is `torch.func.vmap` over
-    `torch.autograd.grad`, not `is_grads_batched`: the latter runs on the legacy vmap, which has no
-    batching rule for gelu, layer-norm or softmax backward and loops over the R cotangents there
-    (then concatenates), losing most of the batching. Attention runs as explicit softmax
-    (`explicit_attention`), whose backward batches natively, unlike the fused SDPA kernel's.
+    memory is short, still from the same forward).
     """
-    with explicit_attention():
-        acts, loss = terms(obs_t, obs_th)
+    acts, loss = terms(obs_t, obs_th)
     masks = region_masks(loss.shape[1], grid).to(loss)  # (R, Nt)
     cot = masks.unsqueeze(1).expand(-1, loss.shape[0], -1)  # (R, B, Nt)
     chunk = chunk or cot.shape[0]
     parts = []
     for start in range(0, cot.shape[0], chunk):
-        retain = start + chunk < cot.shape[0]  # free the graph after the last chunk
-        vjp = partial(_vjp, loss, acts, retain)
-        parts.append(torch.func.vmap(vjp)(cot[start : start + chunk]))
+        last = start + chunk >= cot.shape[0]
+        (g,) = torch.autograd.grad(
+            loss, acts, cot[start : start + chunk], retain_graph=not last, is_grads_batched=True
+        )
+        parts.append(g)
     return torch.cat(parts)
 
 
-def _vjp(loss: Tensor, acts: Tensor, retain: bool, cotangent: Tensor) -> Tensor:
-    """cotangent (B, Nt) -> its vector-Jacobian product at acts (B, N, D); vmapped over regions."""
-    (g,) = torch.autograd.grad(loss, acts, cotangent, retain_graph=retain)
-    return g
-
-
 def regional_gradients_loop(terms: Terms, obs_t, obs_th, grid: int = 4) -> Tensor:
-    """Reference for `regional_gradients`: one full forward and backward per region (R passes).
-
-    Same attention path as the batched version (`explicit_attention`), so both compute the same
-    function in the same way.
-    """
+    """Reference for `regional_gradients`: one full forward and backward per region (R passes)."""
     out = []
     for r in range(grid * grid):
-        with explicit_attention():
-            acts, loss = terms(obs_t, obs_th)
+        acts, loss = terms(obs_t, obs_th)
         mask = region_masks(loss.shape[1], grid)[r].to(loss)
         (g,) = torch.autograd.grad((loss * mask).sum(), acts)
         out.append(g)
