@@ -7,17 +7,18 @@ AdamW step, LR-scheduler step, EMA update) of
   embedding, a `copy.deepcopy` EMA target run once per frame, and a plain python EMA loop
   (`p_k.data.mul_(m).add_((1 - m) * p_q.data)`),
 and reports achieved GFLOP/s as a fraction of this machine's fp32 matmul peak (one large torch.mm).
-The machine is shared, so every round times a 2048^3 torch.mm next to one step of each contender
+The machine is shared, so every round times a 2048^3 torch.mm (best of 2) next to one step of each contender
 and the fraction is the median over rounds of (step FLOP/s) / (that round's matmul FLOP/s).
 
 FLOPs are counted analytically (multiply-add = 2 FLOPs), per image with L tokens of width D, N patches
 of p x p x 3 pixels, depth d, MLP ratio 4, target width Dt:
     F_enc(L) = d (24 L D^2 + 4 L^2 D) + 2 N (3 p^2) D        (qkv 6LD^2, proj 2LD^2, MLP 16LD^2,
                                                               QK^T and AV 2L^2D each, patch embed)
-    F_head   = 2 N D Dt
-    step     = B [3 (F_enc(L_online) + F_head) + 2 F_enc(N)]
-online forward + backward ~ 3x forward; the EMA target encodes the two frames (t, t+h), 1x each, on
-the N patch tokens only. L_online = N (vision) or 2N (special: M = N appended tokens). LayerNorm,
+    F_head   = 2 N D Dt,   F_patch = 2 N (3 p^2) D
+    step     = B [3 (F_enc(L_online) + F_head) - F_patch + 2 F_enc(N)]
+online forward + backward ~ 3x forward, except the patch embedding, whose backward needs the weight
+gradient only (no gradient to the pixels): 2x; the EMA target encodes the two frames (t, t+h), 1x
+each, on the N patch tokens only. L_online = N (vision) or 2N (special: M = N appended tokens). LayerNorm,
 softmax, GELU and the optimizer are not counted, so the fraction is a lower bound on useful work.
 
 Run: OMP_NUM_THREADS=1 python benchmarks/train_step.py [--steps 8] [--profile]
@@ -75,7 +76,7 @@ def gemm_ceiling(m, batch: int, rounds: int = 5) -> float:
     flops = sum(2 * r * i * c for r, i, c in shapes)
     ratios = []
     for _ in range(rounds + 1):
-        peak = matmul_peak(repeats=1)
+        peak = matmul_peak(repeats=2)
         t = time.perf_counter()
         for a, b in operands:
             torch.mm(a, b)
@@ -88,7 +89,8 @@ def step_flops(m, batch: int) -> float:
     n, d, p = m.num_patches, m.width, m.patch_size
     enc = lambda L: m.depth * (24 * L * d * d + 4 * L * L * d) + 2 * n * 3 * p * p * d
     online = n if m.interface == "vision" else 2 * n
-    return batch * (3 * (enc(online) + 2 * n * d * d) + 2 * enc(n))
+    patch = 2 * n * 3 * p * p * d  # its backward is dW only: counted 2x, not 3x
+    return batch * (3 * (enc(online) + 2 * n * d * d) - patch + 2 * enc(n))
 
 
 class ReferenceEncoder(nn.Module):
@@ -163,13 +165,13 @@ def batch(cfg, seed: int):
 def time_steps(contenders: dict, cfg, steps: int, warmup: int = 2) -> tuple[dict, list[float]]:
     """Seconds per step of each contender and the matmul peak, measured round by round.
 
-    Each round times one 2048^3 torch.mm and then one step of every contender, so a change of load
+    Each round times a 2048^3 torch.mm (best of 2) and then one step of every contender, so a change of load
     on this shared machine hits the peak and all contenders alike; fractions are taken per round.
     """
     times, peaks = {k: [] for k in contenders}, []
     frames = batch(cfg, 0)
     for i in range(warmup + steps):
-        peak = matmul_peak(repeats=1)
+        peak = matmul_peak(repeats=2)  # best of 2: one disturbed mm would understate the peak
         for name, (model, opt, sched) in contenders.items():
             t = time.perf_counter()
             train_step(model, model, opt, sched, *frames)
