@@ -78,7 +78,8 @@ def run_name(interface: str, seed: int, target: str, positions: str, steps: int 
 
 
 def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = None, out: str = "runs/rq1",
-         target: str = "ema", positions: str = "learned", device: str = "auto", steps: int | None = None) -> dict:
+         target: str = "ema", positions: str = "learned", device: str = "auto", steps: int | None = None,
+         jobs: int = 2) -> dict:
     """RQ1: train both interfaces per seed, then decoded forecasts, probes and effective rank.
 
     Args:
@@ -90,6 +91,8 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
         positions: learned | rope (1-D RoPE, special tokens anchored at N + i).
         device: auto | cpu | cuda, for the frozen diagnostics.
         steps: training steps instead of the preset's (a shorter study; runs are named by it).
+        jobs: training runs at a time, each a one-thread local process (2 = both interfaces at once
+            on a 2-core laptop); 1 trains in this process.
     """
     from predroute.train import train
 
@@ -100,12 +103,12 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
     if not seeds:
         raise UserError("--seeds: expected at least one training seed")
     root = Path(out)
-    runs = {}
-    for seed in seeds:
-        for interface in INTERFACES:
-            cfg = run_config(preset, interface, seed, data, target, positions, steps)
-            run_dir = root / "runs" / run_name(interface, seed, target, positions, steps)
-            runs[(interface, seed)] = (train(cfg, run_dir), cfg)
+    planned = {(interface, seed): (root / "runs" / run_name(interface, seed, target, positions, steps),
+                                   run_config(preset, interface, seed, data, target, positions, steps))
+               for seed in seeds for interface in INTERFACES}
+    if jobs > 1:
+        train_in_parallel(list(planned.values()), jobs)
+    runs = {key: (train(cfg, run_dir), cfg) for key, (run_dir, cfg) in planned.items()}
     per_run = diagnose_runs(runs, SCALES[preset], root, _device(device))
     results = summarize_study(per_run, dict(preset=preset, seeds=list(seeds), data=data, target=target,
                                             positions=positions, steps=steps or runs[(INTERFACES[0], seeds[0])][1].steps))
@@ -113,6 +116,25 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
     print(f"RQ1 study written to {root}: results.json, table_b2.md, table_b3.md, figures")
     print((root / "table_b2.md").read_text() + "\n" + (root / "table_b3.md").read_text())
     return results
+
+
+def train_in_parallel(planned: list, jobs: int) -> None:
+    """Train the unfinished runs as `jobs` local processes (predroute.train.launch; the presets use one
+    torch thread per process).
+
+    The data cache is filled first, in this process, so the workers never generate it concurrently.
+    """
+    from predroute.train.data import data_path
+    from predroute.train.launch import launch_local, prepare_runs
+
+    todo = [(run_dir, cfg) for run_dir, cfg in planned if not (run_dir / "final" / "model.safetensors").is_file()]
+    if not todo:
+        return
+    for path in {str(data_path(cfg)) for _, cfg in todo}:
+        print(f"data: {path}")
+    names = ", ".join(run_dir.name for run_dir, _ in todo)
+    print(f"training {len(todo)} runs, {jobs} at a time ({names}); logs: RUN/train.log", flush=True)
+    launch_local(prepare_runs([cfg for _, cfg in todo], [run_dir for run_dir, _ in todo]), jobs=jobs)
 
 
 def _device(device: str) -> str:
