@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import re
 import tempfile
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
+from predroute.studies.common import atomic_npz, atomic_text, json_safe, umask_bits
 
 INTERFACES = ("vision", "special")
 COLUMNS = (("vision", "visual", "Vision-token visual"), ("special", "visual", "Special-token visual"),
@@ -227,11 +227,11 @@ def _read_cached(folder: Path, key: dict) -> dict | None:
 
 def _write_cached(folder: Path, key: dict, record: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    _atomic_npz(folder / "samples.npz", record["samples"])
-    _atomic_npz(folder / "examples.npz", {f"{s}/{k}": np.asarray(v) for s, ex in record["examples"].items()
+    atomic_npz(folder / "samples.npz", record["samples"])
+    atomic_npz(folder / "examples.npz", {f"{s}/{k}": np.asarray(v) for s, ex in record["examples"].items()
                                           for k, v in ex.items()})
     body = {k: v for k, v in record.items() if k not in ("samples", "examples")}
-    _atomic_text(folder / "diagnostics.json", json.dumps(_json_safe({"cache_key": key, **body}), indent=1))
+    atomic_text(folder / "diagnostics.json", json.dumps(json_safe({"cache_key": key, **body}), indent=1))
 
 
 # ----------------------------------------------------------------------------- aggregation
@@ -264,7 +264,7 @@ def summarize_study(per_run: dict, study: dict) -> dict:
                             "n_tokens": runs[0]["rank"][stream]["n_tokens"]}
     per_seed = {f"{i}/seed{s}": {"decoder": per_run[(i, s)]["decoder"], "probes": per_run[(i, s)]["probes"],
                                  "rank": per_run[(i, s)]["rank"]} for i in INTERFACES for s in seeds}
-    return _json_safe({"study": study, "aggregate": agg, "runs": per_seed})
+    return json_safe({"study": study, "aggregate": agg, "runs": per_seed})
 
 
 # ----------------------------------------------------------------------------- tables
@@ -331,9 +331,9 @@ def write_outputs(root: Path, results: dict, per_run: dict) -> None:
     from predroute.diagnostics.decoder import plot_decoded_forecasts
 
     root.mkdir(parents=True, exist_ok=True)
-    _atomic_text(root / "results.json", json.dumps(results, indent=1) + "\n")
-    _atomic_text(root / "table_b2.md", table_b2(results))
-    _atomic_text(root / "table_b3.md", table_b3(results))
+    atomic_text(root / "results.json", json.dumps(results, indent=1) + "\n")
+    atomic_text(root / "table_b2.md", table_b2(results))
+    atomic_text(root / "table_b3.md", table_b3(results))
     seed = results["study"]["seeds"][0]
     examples = {f"{i}-token (seed {seed})": per_run[(i, seed)]["examples"] for i in INTERFACES
                 if per_run[(i, seed)]["examples"]}
@@ -397,49 +397,9 @@ def _save(fig, path: Path) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, format="png", dpi=120)
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~umask_bits())
         os.replace(tmp, path)
     finally:
         plt.close(fig)
         if os.path.exists(tmp):
             os.remove(tmp)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files
-    os.replace(tmp, path)
-
-
-def _atomic_npz(path: Path, arrays: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    with os.fdopen(fd, "wb") as f:
-        np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
-    os.chmod(tmp, 0o666 & ~_umask())
-    os.replace(tmp, path)
-
-
-def _json_safe(x):
-    """NaN/inf -> None, numpy scalars and arrays -> Python, tuples -> lists (strict JSON)."""
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.str_):
-        return str(x)
-    return x

@@ -26,15 +26,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from predroute.errors import UserError
+from predroute.studies.common import atomic_text, json_safe
 
 PARTS = ("credit", "aligned", "backward", "pool")
 GAMMAS = (0.05, 0.2, 1.0)
@@ -123,8 +122,8 @@ def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,
     else:
         results = trained_part(part, conds, preset, seeds, root, steps, _device(device))
     table = TABLES[part](results)
-    _atomic_text(root / f"results_{part}.json", json.dumps(_json_safe(results), indent=1) + "\n")
-    _atomic_text(root / f"table_{part}.md", table)
+    atomic_text(root / f"results_{part}.json", json.dumps(json_safe(results), indent=1) + "\n")
+    atomic_text(root / f"table_{part}.md", table)
     print(f"RQ2 {part} written to {root}\n\n{table}")
     return results
 
@@ -200,7 +199,7 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
                                             max(2, CREDIT_CLIPS[preset] // 4), 12345)
                 record = diagnose(run_dir, cfg, cond, data, scale, device, part)
                 record["init_share"] = init_audit(cfg, seed, clips)["share"]
-                _atomic_text(cache, json.dumps(_json_safe({"scale": dataclasses.asdict(scale), **record})))
+                atomic_text(cache, json.dumps(json_safe({"scale": dataclasses.asdict(scale), **record})))
             per.append(record)
         key = f"{cond.group}: {cond.name}" if cond.group else cond.name  # row names repeat across groups
         rows[key] = {"name": cond.name, "group": cond.group,
@@ -344,30 +343,3 @@ def _read_json(path: Path, scale: dict) -> dict | None:
         return None
     record = json.loads(path.read_text())
     return record if record.pop("scale", None) == scale else None
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def _json_safe(x):
-    """NaN -> None, tensors/arrays -> lists, for strict JSON."""
-    import math
-
-    import torch
-
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (torch.Tensor, np.ndarray)):
-        return _json_safe(x.tolist())
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
