@@ -44,3 +44,10 @@ def test_rope_control_anchors_special_tokens(interface):
     cfg = rq1.run_config("smoke", interface, 0, None, "ema", "rope")
     assert cfg.model.positions == "rope"
     assert cfg.model.special_index == ("learned" if interface == "vision" else "anchored")
+
+
+def test_parallel_training_and_diagnostics_equal_one_process(tmp_path):
+    """--jobs 2 trains and diagnoses in worker processes; the results must not depend on it."""
+    one = rq1.main(preset="smoke", seeds=(0,), out=str(tmp_path / "one"), jobs=1)
+    two = rq1.main(preset="smoke", seeds=(0,), out=str(tmp_path / "two"), jobs=2)
+    assert json.dumps(one["aggregate"], sort_keys=True) == json.dumps(two["aggregate"], sort_keys=True)

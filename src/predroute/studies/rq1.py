@@ -109,7 +109,7 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
     if jobs > 1:
         train_in_parallel(list(planned.values()), jobs)
     runs = {key: (train(cfg, run_dir), cfg) for key, (run_dir, cfg) in planned.items()}
-    per_run = diagnose_runs(runs, SCALES[preset], root, _device(device))
+    per_run = diagnose_runs(runs, SCALES[preset], root, _device(device), jobs)
     results = summarize_study(per_run, dict(preset=preset, seeds=list(seeds), data=data, target=target,
                                             positions=positions, steps=steps or runs[(INTERFACES[0], seeds[0])][1].steps))
     write_outputs(root, results, per_run)
@@ -157,10 +157,23 @@ def load_study_data(cfg):
     return episodes, episode_split(len(episodes))[1], spatial_split(episodes)
 
 
-def diagnose_runs(runs: dict, scale: DiagnosticScale, root: Path, device: str) -> dict:
+def diagnose_runs(runs: dict, scale: DiagnosticScale, root: Path, device: str, jobs: int = 1) -> dict:
     """{(interface, seed): {"decoder", "probes", "rank", "samples", "examples"}} for every run,
-    read from diagnostics/<run>/ when a previous call computed it at the same scale."""
+    read from diagnostics/<run>/ when a previous call computed it at the same scale.
+
+    With jobs > 1 on the CPU and EMA targets (each run has its own decoder), the missing runs are
+    diagnosed first in `jobs` worker processes, which fill the same cache.
+    """
     first_cfg = next(iter(runs.values()))[1]
+    todo = [(run_dir, cfg) for run_dir, cfg in runs.values()
+            if _read_cached(root / "diagnostics" / Path(run_dir).name, _cache_key(run_dir, scale)) is None]
+    if jobs > 1 and device == "cpu" and len(todo) > 1 and all(cfg.model.target == "ema" for _, cfg in todo):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        print(f"diagnosing {len(todo)} runs, {jobs} at a time", flush=True)
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            list(pool.map(_diagnose_worker, [(run_dir, cfg, scale, root, device) for run_dir, cfg in todo]))
     data = None
     shared: dict[int, object] = {}  # seed -> decoder shared by both interfaces under a frozen target
     out = {}
@@ -174,6 +187,16 @@ def diagnose_runs(runs: dict, scale: DiagnosticScale, root: Path, device: str) -
             _write_cached(folder, key, cached)
         out[(interface, seed)] = cached
     return out
+
+
+def _diagnose_worker(args) -> None:
+    """One run's diagnostics in a worker process (one torch thread), written to the cache."""
+    import torch
+
+    run_dir, cfg, scale, root, device = args
+    torch.set_num_threads(1)
+    record = diagnose_run(run_dir, cfg, load_study_data(cfg), scale, device, {}, cfg.seed)
+    _write_cached(root / "diagnostics" / Path(run_dir).name, _cache_key(run_dir, scale), record)
 
 
 def diagnose_run(run_dir: Path, cfg, data, scale: DiagnosticScale, device: str, shared: dict, seed: int) -> dict:
