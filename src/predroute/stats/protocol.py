@@ -78,25 +78,36 @@ def _parse_ood(value: str, condition: str, where: str) -> bool:
     raise UserError(f"{where}, column 'ood': expected 0 or 1 (or blank), got {value!r}")
 
 
+def checked_csv(f, path: Path, required) -> csv.DictReader:
+    """A DictReader over an open CSV whose (stripped) header must hold the `required` columns."""
+    reader = csv.DictReader(f)
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise UserError(f"{path}: row 1 (header): missing column(s) {missing}; expected {list(required)}")
+    reader.fieldnames = header
+    return reader
+
+
+def row_cells(reader: csv.DictReader, row: dict, path: Path) -> tuple[str, dict]:
+    """("FILE: row N", stripped cells) of one data row; a row longer than the header is an error."""
+    where = f"{path}: row {reader.line_num}"
+    if None in row:
+        raise UserError(f"{where}: more fields than the {len(reader.fieldnames)} header columns")
+    return where, {k: (v or "").strip() for k, v in row.items()}
+
+
 def read_blocks(path: Path) -> list[Block]:
     """Parse blocks.csv (columns in the module docstring); errors name the row and column."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: blocks file not found (expected a CSV with columns {', '.join(BLOCK_COLUMNS)})")
     with path.open(newline="", encoding="utf-8") as f:
-        reader = csv.DictReader(f)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in BLOCK_COLUMNS if c not in header]
-        if missing:
-            raise UserError(f"{path}: row 1 (header): missing column(s) {missing}; expected {list(BLOCK_COLUMNS)}")
-        reader.fieldnames = header
+        reader = checked_csv(f, path, BLOCK_COLUMNS)
         blocks, seen = [], {}
         for row in reader:
             line = reader.line_num
-            where = f"{path}: row {line}"
-            if None in row:
-                raise UserError(f"{where}: more fields than the {len(header)} header columns")
-            cells = {k: (v or "").strip() for k, v in row.items()}
+            where, cells = row_cells(reader, row, path)
             for col in BLOCK_COLUMNS:
                 if not cells[col]:
                     raise UserError(f"{where}, column '{col}': empty; every block needs a {col}")

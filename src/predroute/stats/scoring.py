@@ -15,7 +15,6 @@ TRIALS.csv columns (header row required, one row per run):
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import dataclass, field
 from itertools import combinations
@@ -25,7 +24,7 @@ import numpy as np
 
 from predroute.errors import UserError
 from predroute.stats.bootstrap import block_bootstrap_ci
-from predroute.stats.protocol import KEY_FORMAT
+from predroute.stats.protocol import KEY_FORMAT, checked_csv, row_cells
 from predroute.stats.significance import sign_test
 
 TRIAL_COLUMNS = ("block", "slot", "trial", "success")
@@ -99,19 +98,11 @@ def read_trials(path: Path, key: dict, allow_missing: bool = False) -> ScoredTri
     seen: dict[tuple[int, int, int], int] = {}
     index = {blk["block"]: i for i, blk in enumerate(key["blocks"])}
     with path.open(newline="", encoding="utf-8") as f:
-        reader = csv.DictReader(f)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in TRIAL_COLUMNS if c not in header]
-        if missing:
-            raise UserError(f"{path}: row 1 (header): missing column(s) {missing}; expected {list(TRIAL_COLUMNS)}")
-        reader.fieldnames = header
-        stage_cols = [h for h in header if h.startswith("stage_")]
+        reader = checked_csv(f, path, TRIAL_COLUMNS)
+        stage_cols = [h for h in reader.fieldnames if h.startswith("stage_")]
         stages = {c[len("stage_"):]: np.full(shape, np.nan) for c in stage_cols}
         for row in reader:
-            where = f"{path}: row {reader.line_num}"
-            if None in row:
-                raise UserError(f"{where}: more fields than the {len(header)} header columns")
-            cells = {k: (v or "").strip() for k, v in row.items()}
+            where, cells = row_cells(reader, row, path)
             if all(cells.get(c, "") == "" for c in TRIAL_COLUMNS):
                 continue  # a blank line
             if allow_missing and cells["success"] == "":
