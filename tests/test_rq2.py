@@ -61,3 +61,14 @@ def test_trained_tables_group_rows_and_show_missing_as_dashes():
     assert sum(line.startswith("| Native credit |") for line in lines) == 2
     assert "| Native credit | 60.0 ± 14.1 |" in table  # gap closure in percent, std with ddof = 1
     assert "| Credit blocked | -- |" in table
+
+
+def test_pool_part_trains_in_parallel_and_writes_table_c5(tmp_path):
+    res = rq2.main(part="pool", preset="smoke", seeds=(0,), out=str(tmp_path), steps=2, jobs=2)
+    conds = rq2.conditions("pool")
+    assert [r["name"] for r in res["rows"].values()] == [c.name for c in conds]
+    for cond in conds:
+        assert (rq2.run_dir_of(tmp_path, "pool", cond, 0) / "final" / "model.safetensors").is_file()
+    # Pool-1 delivers one global mean to every patch: its credit at initialization is at chance
+    assert res["rows"]["Pool-1"]["init_share"]["mean"] == pytest.approx(1 / 16, abs=0.02)
+    assert "| Pool-16 |" in (tmp_path / "table_pool.md").read_text()

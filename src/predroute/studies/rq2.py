@@ -83,6 +83,11 @@ def slug(cond: Condition) -> str:
     return re.sub(r"[^a-z0-9]+", "-", f"{cond.group} {cond.name}".lower()).strip("-")
 
 
+def run_dir_of(root: Path, part: str, cond: Condition, seed: int) -> Path:
+    """Where one condition's run of one seed lives in a study folder."""
+    return root / "runs" / part / f"{slug(cond)}_seed{seed}"
+
+
 def run_config(preset: str, cond: Condition, seed: int, steps: int | None = None):
     """TrainConfig of one condition and seed (the preset, its model overridden by the condition)."""
     from predroute.studies.rq1 import SCALES
@@ -98,7 +103,7 @@ def run_config(preset: str, cond: Condition, seed: int, steps: int | None = None
 
 
 def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,), out: str = "runs/rq2",
-         steps: int | None = None, device: str = "auto") -> dict:
+         steps: int | None = None, device: str = "auto", jobs: int = 2) -> dict:
     """RQ2: credit at initialization, aligned-path sweep, backward-only routing, gradient pooling.
 
     Args:
@@ -108,6 +113,7 @@ def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,
         out: the study's output folder.
         steps: training steps instead of the preset's (a shorter study; runs are named by it).
         device: auto | cpu | cuda, for the frozen diagnostics.
+        jobs: training runs at a time, as local one-thread processes; 1 trains in this process.
     """
     from predroute.studies.rq1 import SCALES
 
@@ -120,7 +126,7 @@ def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,
     if part == "credit":
         results = credit_part(conds, preset, seeds, root)
     else:
-        results = trained_part(part, conds, preset, seeds, root, steps, _device(device))
+        results = trained_part(part, conds, preset, seeds, root, steps, _device(device), jobs)
     table = TABLES[part](results)
     atomic_text(root / f"results_{part}.json", json.dumps(json_safe(results), indent=1) + "\n")
     atomic_text(root / f"table_{part}.md", table)
@@ -177,19 +183,23 @@ def credit_part(conds: list[Condition], preset: str, seeds, root: Path) -> dict:
 # ----------------------------------------------------------------------------- trained parts
 
 
-def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Path, steps, device: str) -> dict:
+def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Path, steps, device: str,
+                 jobs: int = 1) -> dict:
     """Train every condition and seed (reusing finished runs), then the frozen diagnostics."""
     from predroute.diagnostics.credit_cli import clip_batch
-    from predroute.studies.rq1 import SCALES, load_study_data
+    from predroute.studies.rq1 import SCALES, load_study_data, train_in_parallel
     from predroute.train import train
 
     scale = SCALES[preset]
+    if jobs > 1:
+        train_in_parallel([(run_dir_of(root, part, c, s), run_config(preset, c, s, steps))
+                           for c in conds for s in seeds], jobs)
     data, clips, rows = None, None, {}
     for cond in conds:
         per = []
         for seed in seeds:
             cfg = run_config(preset, cond, seed, steps)
-            run_dir = root / "runs" / part / f"{slug(cond)}_seed{seed}"
+            run_dir = run_dir_of(root, part, cond, seed)
             train(cfg, run_dir)
             cache = root / "diagnostics" / part / f"{run_dir.name}.json"
             record = _read_json(cache, dataclasses.asdict(scale))
