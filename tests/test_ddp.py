@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -29,9 +30,12 @@ ATOL = 1e-4
 LOSS_RTOL = 1e-4  # the logged global-batch losses: mean of per-rank means vs one mean, rounding only
 
 
-def test_two_gloo_ranks_match_one_process(tmp_path, monkeypatch):
+@pytest.mark.parametrize("readout_route", ["native", "shuffle"])
+def test_two_gloo_ranks_match_one_process(tmp_path, monkeypatch, readout_route):
+    """With the shuffled route too: each rank must use its own block of the global batch's permutations."""
     monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path / "cache"))
     cfg = dataclasses.replace(get_preset("smoke"), steps=3, batch_size=8, log_every=1, checkpoint_every=2)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, readout_route=readout_route))
     single = train(cfg, tmp_path / "single")  # also generates the cached data the ranks read
     (run,) = prepare_runs([cfg], [tmp_path / "ddp"])
     env = dict(os.environ, OMP_NUM_THREADS="1")

@@ -154,6 +154,9 @@ class ForecastModel(nn.Module):
         n = visual.num_patches
         self.register_buffer("special_pos", special_positions(cfg.special_index, n, n), persistent=False)
         self.route_generator = torch.Generator().manual_seed(cfg.route_seed)
+        # (rank, world size) of a data-parallel run: every rank draws the shuffled routes' permutations
+        # for the whole global batch and keeps its own block, so DDP equals one process (train.loop sets it)
+        self.route_shard = (0, 1)
         self.cpu_chunk_tokens = 2048  # see _chunks; 0 = never split the batch
 
     # ------------------------------------------------------------------ interface gamma
@@ -181,7 +184,9 @@ class ForecastModel(nn.Module):
 
         if generator is None:
             generator = torch.Generator().manual_seed(self.cfg.route_seed)
-        return draw_permutation(batch, self.cfg.num_patches, generator).to(self.special_pos.device)
+        rank, world = self.route_shard
+        perm = draw_permutation(batch * world, self.cfg.num_patches, generator)[rank * batch:(rank + 1) * batch]
+        return perm.to(self.special_pos.device)
 
     def _streams(self, acts: Tensor, perm: Tensor | None, need_weights: bool = False,
                  final_norm: bool = True) -> dict:

@@ -80,6 +80,7 @@ def _train(cfg: TrainConfig, run: Path, env: DistEnv) -> Path:
     train_ids, _ = episode_split(len(episodes))
     seed_everything(cfg.seed)
     model = build_model(cfg.model, seed=cfg.seed).to(env.device)
+    model.route_shard = (env.rank, env.world_size)  # shuffled routes: this rank's block of global draws
     model.prepare(prepare_frames(episodes, train_ids, cfg.prepare_frames, cfg.seed))
     sampler = ClipSampler(episodes, cfg.horizon, train_ids, seed=cfg.seed)
     optimizer = build_optimizer(model, cfg)
