@@ -165,26 +165,26 @@ def diagnose_runs(runs: dict, scale: DiagnosticScale, root: Path, device: str, j
     diagnosed first in `jobs` worker processes, which fill the same cache.
     """
     first_cfg = next(iter(runs.values()))[1]
-    todo = [(run_dir, cfg) for run_dir, cfg in runs.values()
-            if _read_cached(root / "diagnostics" / Path(run_dir).name, _cache_key(run_dir, scale)) is None]
-    if jobs > 1 and device == "cpu" and len(todo) > 1 and all(cfg.model.target == "ema" for _, cfg in todo):
+    folder = lambda run_dir: root / "diagnostics" / Path(run_dir).name
+    out = {k: _read_cached(folder(run_dir), _cache_key(run_dir, scale)) for k, (run_dir, _) in runs.items()}
+    todo = [k for k, record in out.items() if record is None]
+    if jobs > 1 and device == "cpu" and len(todo) > 1 and all(runs[k][1].model.target == "ema" for k in todo):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
         print(f"diagnosing {len(todo)} runs, {jobs} at a time", flush=True)
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            list(pool.map(_diagnose_worker, [(run_dir, cfg, scale, root, device) for run_dir, cfg in todo]))
+            list(pool.map(_diagnose_worker, [(*runs[k], scale, root, device) for k in todo]))
+        out.update({k: _read_cached(folder(runs[k][0]), _cache_key(runs[k][0], scale)) for k in todo})
     data = None
     shared: dict[int, object] = {}  # seed -> decoder shared by both interfaces under a frozen target
-    out = {}
     for (interface, seed), (run_dir, cfg) in runs.items():
-        folder = root / "diagnostics" / Path(run_dir).name
         key = _cache_key(run_dir, scale)
-        cached = _read_cached(folder, key)
+        cached = out[(interface, seed)]
         if cached is None:
             data = data or load_study_data(first_cfg)
             cached = diagnose_run(run_dir, cfg, data, scale, device, shared, seed)
-            _write_cached(folder, key, cached)
+            _write_cached(folder(run_dir), key, cached)
         out[(interface, seed)] = cached
     return out
 
