@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -40,6 +39,7 @@ from tqdm.auto import tqdm
 from predroute.data.schema import Episode
 from predroute.diagnostics.probes import extract, gather_frames, grid_side
 from predroute.errors import UserError
+from predroute.io import save_figure
 
 
 @dataclass(frozen=True)
@@ -455,28 +455,5 @@ def plot_decoded_forecasts(examples: dict[str, dict[str, dict]], path: str | os.
                 ax.set_title(title, fontsize=8)
         axes[r, 0].set_ylabel(f"{model}\n{'near-center' if split == 'near' else 'spatial tail'}", fontsize=8)
     fig.tight_layout()
-    return _save_png(fig, path)
+    return save_figure(fig, path)
 
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _save_png(fig, path: str | os.PathLike) -> str:
-    import matplotlib.pyplot as plt
-
-    path = os.fspath(path)
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=os.path.dirname(path) or ".")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=120)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the figure normal permissions
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path

@@ -24,16 +24,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from predroute.errors import UserError
-from predroute.studies.common import atomic_npz, atomic_text, json_safe, umask_bits
+from predroute.io import atomic_npz, atomic_text, json_safe, save_figure
 
 INTERFACES = ("vision", "special")
 COLUMNS = (("vision", "visual", "Vision-token visual"), ("special", "visual", "Special-token visual"),
@@ -391,7 +389,7 @@ def plot_probe_radar(results: dict, path: Path) -> None:
         ax.set_xlabel(f"effective rank {_pm(rank[col], digits=1)}", fontsize=9)
     axes[0].legend(loc="lower left", fontsize=8, bbox_to_anchor=(-0.1, -0.25))
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_rank_bars(results: dict, path: Path) -> None:
@@ -410,19 +408,4 @@ def plot_rank_bars(results: dict, path: Path) -> None:
     ax.set_xticks(range(len(cols)), [t for _, _, t in COLUMNS], fontsize=8)
     ax.set_ylabel(f"effective rank ({rank[cols[0]]['n_tokens']} tokens)")
     fig.tight_layout()
-    _save(fig, path)
-
-
-def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=120)
-        os.chmod(tmp, 0o666 & ~umask_bits())
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    save_figure(fig, path)

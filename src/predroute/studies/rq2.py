@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
-from predroute.studies.common import atomic_text, json_safe
+from predroute.io import atomic_text, json_safe
 
 PARTS = ("credit", "aligned", "backward", "pool")
 GAMMAS = (0.05, 0.2, 1.0)

@@ -1,4 +1,4 @@
-"""What every study writes the same way: atomic text/npz files and strict JSON."""
+"""Writing outputs safely: atomic text, npz and PNG files (temporary file, then rename) and strict JSON."""
 
 from __future__ import annotations
 
@@ -52,3 +52,22 @@ def json_safe(x):
     if isinstance(x, np.str_):
         return str(x)
     return x
+
+
+def save_figure(fig, path: str | os.PathLike) -> str:
+    """Save a matplotlib figure as PNG through a temporary file and rename; closes the figure."""
+    import matplotlib.pyplot as plt
+
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".png", dir=os.path.dirname(path) or ".")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png", dpi=120)
+        os.chmod(tmp, 0o666 & ~umask_bits())  # mkstemp makes 0600 files; give the figure normal permissions
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
