@@ -16,7 +16,9 @@ def test_every_condition_builds_a_valid_config(part):
     assert len(set(keys)) == len(keys) and len({rq2.slug(c) for c in conds}) == len(conds)
     for cond in conds:
         cfg = rq2.run_config("smoke", cond, seed=3, steps=4)
-        assert cfg.seed == 3 and cfg.steps == 4 and cfg.model.route_seed == 3
+        shuffled = "shuffle" in (cfg.model.readout_route, cfg.model.attn_route)
+        # the permutation stream follows the seed; unshuffled rows keep the preset's, so they equal RQ1 runs
+        assert cfg.seed == 3 and cfg.steps == 4 and cfg.model.route_seed == (3 if shuffled else 0)
         for k, v in cond.model.items():
             assert getattr(cfg.model, k) == v
         build_model(cfg.model, seed=0)  # the model of every row exists
@@ -68,7 +70,33 @@ def test_pool_part_trains_in_parallel_and_writes_table_c5(tmp_path):
     conds = rq2.conditions("pool")
     assert [r["name"] for r in res["rows"].values()] == [c.name for c in conds]
     for cond in conds:
-        assert (rq2.run_dir_of(tmp_path, "pool", cond, 0) / "final" / "model.safetensors").is_file()
+        assert (rq2.run_dir_of(tmp_path, "pool", cond, 0, steps=2) / "final" / "model.safetensors").is_file()
     # Pool-1 delivers one global mean to every patch: its credit at initialization is at chance
     assert res["rows"]["Pool-1"]["init_share"]["mean"] == pytest.approx(1 / 16, abs=0.02)
     assert "| Pool-16 |" in (tmp_path / "table_pool.md").read_text()
+
+
+def test_finished_runs_with_an_equal_config_are_copied_not_retrained(tmp_path):
+    from predroute.train import train
+    from predroute.train.loop import is_finished_run_of
+
+    vision = next(c for c in rq2.conditions("pool") if c.name == "Vision-token")
+    cfg = rq2.run_config("smoke", vision, seed=0, steps=2)
+    source = train(cfg, tmp_path / "rq1" / "runs" / "vision_seed0")
+    same = rq2.run_dir_of(tmp_path / "rq2", "aligned", vision, 0)
+    other_cfg = rq2.run_config("smoke", vision, seed=1, steps=2)
+    other = rq2.run_dir_of(tmp_path / "rq2", "aligned", vision, 1)
+    rq2.copy_equal_runs([(same, cfg), (other, other_cfg)], [tmp_path / "rq2", tmp_path / "rq1"])
+    assert is_finished_run_of(same, cfg) and not other.exists()  # another seed is another run
+    assert (same / "final" / "model.safetensors").read_bytes() == (source / "final" / "model.safetensors").read_bytes()
+    assert not (same / "checkpoints").exists() and (same / "reused_from.txt").read_text().strip() == str(source.resolve())
+    assert not is_finished_run_of(same, other_cfg)
+
+
+def test_cached_records_of_another_version_are_recomputed(tmp_path):
+    key = {"scale": {"decoder": "smoke"}, "version": rq2.RECORD_VERSION}
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"scale": {"decoder": "smoke"}, "gap_on": 0.5}))  # written before versions
+    assert rq2._read_json(path, key) is None
+    path.write_text(json.dumps({**key, "gap_on": 0.5}))
+    assert rq2._read_json(path, key) == {"gap_on": 0.5}

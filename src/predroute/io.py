@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -17,24 +19,40 @@ def umask_bits() -> int:
     return mask
 
 
-def atomic_text(path: Path, text: str) -> None:
-    """Write text to a temporary file beside `path`, then rename (a killed run leaves the old file)."""
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = "", fsync: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside `path` to write to; once the block ends without an error, the
+    file gets the usual permissions (0666 & ~umask) and is renamed onto `path` in one step. On an
+    error it is removed and `path` is left as it was (a killed run leaves the old file or none).
+
+    `suffix` keeps an extension some writers require (np.savez adds ".npz" otherwise); `fsync`
+    flushes the file to disk before the rename (checkpoints)."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.chmod(tmp, 0o666 & ~umask_bits())  # mkstemp makes 0600 files
-    os.replace(tmp, path)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix + ".tmp")
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        if fsync:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~umask_bits())  # mkstemp makes 0600 files
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
-def atomic_npz(path: Path, arrays: dict) -> None:
-    """np.savez to a temporary file beside `path`, then rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    with os.fdopen(fd, "wb") as f:
+def atomic_text(path: str | os.PathLike, text: str, fsync: bool = False) -> None:
+    """Write UTF-8 text to `path` atomically (`atomic_path`)."""
+    with atomic_path(path, fsync=fsync) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def atomic_npz(path: str | os.PathLike, arrays: dict) -> None:
+    """np.savez of `arrays` to `path` atomically."""
+    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as f:
         np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
-    os.chmod(tmp, 0o666 & ~umask_bits())
-    os.replace(tmp, path)
 
 
 def json_safe(x):
@@ -54,20 +72,13 @@ def json_safe(x):
     return x
 
 
-def save_figure(fig, path: str | os.PathLike) -> str:
-    """Save a matplotlib figure as PNG through a temporary file and rename; closes the figure."""
+def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> str:
+    """Save a matplotlib figure as PNG (dpi 120 unless given) atomically; closes the figure."""
     import matplotlib.pyplot as plt
 
-    path = os.fspath(path)
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=os.path.dirname(path) or ".")
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png", dpi=120)
-        os.chmod(tmp, 0o666 & ~umask_bits())  # mkstemp makes 0600 files; give the figure normal permissions
-        os.replace(tmp, path)
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, format="png", **{"dpi": 120, **savefig_kwargs})
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+    return os.fspath(path)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.data.schema import Episode
+from predroute.io import save_figure
 
 _OBJECT_COLOURS = ("#00e5ff", "#76ff03", "#ff9100", "#e040fb", "#ffffff", "#1de9b6", "#ffea00", "#2979ff")
 
@@ -46,14 +47,7 @@ def contact_sheet(episodes: Sequence[Episode], out: str | os.PathLike, frames: i
         axes[r][0].set_title(title[:90] + ("" if ep.gt is not None else "   [no ground truth]"), loc="left",
                              fontsize=7, x=0.0)
     fig.tight_layout(pad=0.4, h_pad=0.8, w_pad=0.2)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    save_figure(fig, out, dpi=fig.dpi)
     return out
 
 

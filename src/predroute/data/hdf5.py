@@ -36,6 +36,7 @@ import numpy as np
 
 from predroute.data.schema import Episode, GroundTruth
 from predroute.errors import UserError
+from predroute.io import atomic_path
 
 IMAGE_CONVENTIONS = ("opencv", "opengl")  # robosuite's macros.IMAGE_CONVENTION values
 COMPRESSIONS = ("lzf", "gzip", "none")
@@ -324,15 +325,8 @@ def write_episodes(path: str | os.PathLike, episodes: Iterable[Episode], *, imag
     if compression not in COMPRESSIONS:
         raise UserError(f"compression {compression!r}: expected one of {COMPRESSIONS}")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as f:
-            _write_file(f, episodes, image_convention, compression, env_name, env_args or {})
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path, suffix=".hdf5") as tmp, h5py.File(tmp, "w") as f:
+        _write_file(f, episodes, image_convention, compression, env_name, env_args or {})
     return path
 
 

@@ -189,18 +189,9 @@ def credit_map(routing: Tensor, source: int) -> Tensor:
 
 
 def _save_figure(fig, path) -> None:
-    """Write a figure atomically (temporary file, then rename)."""
-    import os
-    from pathlib import Path
+    from predroute.io import save_figure
 
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path, bbox_inches="tight")
 
 
 def plot_credit_maps(maps: dict[str, Tensor], source: int, grid: int, path,

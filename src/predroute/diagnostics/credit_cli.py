@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 
 from predroute.diagnostics import credit
 from predroute.errors import UserError
+from predroute.io import atomic_text
 
 INTERFACES = ("vision", "special", "shuffled")
 
@@ -93,9 +94,7 @@ def _write_outputs(out: Path, result: dict, routing, regions, grid: int, source:
     credit.plot_credit_maps({name: credit.credit_map(routing, source)}, source, grid,
                             out / "credit_map.png", share)
     credit.plot_region_matrices({name: regions}, out / "region_routing.png", share)
-    tmp = out / "credit.json.tmp"
-    tmp.write_text(jsonlib.dumps(result, indent=2) + "\n")
-    os.replace(tmp, out / "credit.json")
+    atomic_text(out / "credit.json", jsonlib.dumps(result, indent=2) + "\n")
 
 
 def audit_credit(

@@ -7,9 +7,9 @@ from typing import Annotated
 
 import tyro
 
+from predroute.io import atomic_text
 from predroute.report.collect import collect
 from predroute.report.render import figure_links, markdown_to_html, render_markdown
-from predroute.stats.protocol import write_text_atomic
 
 
 def report(
@@ -28,8 +28,8 @@ def report(
     html_out = out.with_suffix(".html")
     runs = collect(paths, exclude=[out, html_out])
     text = render_markdown(runs, out, title)
-    write_text_atomic(out, text)
-    write_text_atomic(html_out, markdown_to_html(text, figure_links(runs, out)))
+    atomic_text(out, text)
+    atomic_text(html_out, markdown_to_html(text, figure_links(runs, out)))
     n_tab = sum(len(r.tables) for r in runs)
     n_fig = sum(len(r.figures) for r in runs)
     print(f"wrote {out} and {html_out}: {len(runs)} result file(s), {n_tab} table(s), {n_fig} figure(s)")

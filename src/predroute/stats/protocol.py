@@ -23,7 +23,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
+from predroute.io import atomic_text
 
 BLOCK_COLUMNS = ("block", "condition", "instruction", "layout_id")
 OPTIONAL_BLOCK_COLUMNS = ("reference_photo", "ood", "task", "notes")
@@ -57,14 +57,6 @@ class Block:
     reference_photo: str = ""  # path of the reference photograph, "" = to be filled by hand
     task: str = ""  # optional task name
     notes: str = ""  # optional free text for the operator
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write to a temporary file beside `path`, then rename, so a killed run leaves nothing half-written."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def _parse_ood(value: str, condition: str, where: str) -> bool:
@@ -254,9 +246,9 @@ def write_sheets(policies: list[str], blocks_csv: Path, trials: int, seed: int, 
     out = Path(out)
     render = render_sheet_md if fmt == "md" else render_sheet_csv
     for b, p in zip(blocks, plans, strict=True):
-        write_text_atomic(out / "sheets" / f"{b.block}.{fmt}", render(b, p, stages))
-    write_text_atomic(out / "trials_template.csv", trials_template(blocks, plans, stages))
+        atomic_text(out / "sheets" / f"{b.block}.{fmt}", render(b, p, stages))
+    atomic_text(out / "trials_template.csv", trials_template(blocks, plans, stages))
     key = build_key(blocks, plans, list(policies), trials, seed, stages)
-    write_text_atomic(out / "key" / "key.json", json.dumps(key, indent=2) + "\n")
-    write_text_atomic(out / "key" / "DO_NOT_SHARE.txt", KEY_WARNING + "\n")
+    atomic_text(out / "key" / "key.json", json.dumps(key, indent=2) + "\n")
+    atomic_text(out / "key" / "DO_NOT_SHARE.txt", KEY_WARNING + "\n")
     return {"sheets": out / "sheets", "template": out / "trials_template.csv", "key": out / "key" / "key.json"}

@@ -10,7 +10,8 @@ from typing import Annotated, Literal
 
 import tyro
 
-from predroute.stats.protocol import KEY_WARNING, write_sheets, write_text_atomic
+from predroute.io import atomic_text
+from predroute.stats.protocol import KEY_WARNING, write_sheets
 from predroute.stats.scoring import pairwise_sign_tests, read_key, read_trials, stage_counts, success_table
 
 
@@ -103,6 +104,6 @@ def score(
     text = format_results(results)
     print(text, end="")
     if out is not None:
-        write_text_atomic(Path(out) / "results.json", json.dumps(results, indent=2) + "\n")
-        write_text_atomic(Path(out) / "table.md", text)
+        atomic_text(Path(out) / "results.json", json.dumps(results, indent=2) + "\n")
+        atomic_text(Path(out) / "table.md", text)
     return 0

@@ -96,10 +96,7 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
 
     if positions not in ("learned", "rope"):
         raise UserError(f"--positions {positions!r}: expected learned or rope")
-    if preset not in SCALES:
-        raise UserError(f"--preset {preset!r}: expected one of {', '.join(SCALES)}")
-    if not seeds:
-        raise UserError("--seeds: expected at least one training seed")
+    check_study_args(preset, seeds)
     root = Path(out)
     planned = {(interface, seed): (root / "runs" / run_name(interface, seed, target, positions, steps),
                                    run_config(preset, interface, seed, data, target, positions, steps))
@@ -107,13 +104,23 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
     if jobs > 1:
         train_in_parallel(list(planned.values()), jobs)
     runs = {key: (train(cfg, run_dir), cfg) for key, (run_dir, cfg) in planned.items()}
-    per_run = diagnose_runs(runs, SCALES[preset], root, _device(device), jobs)
+    per_run = diagnose_runs(runs, SCALES[preset], root, resolve_device(device), jobs)
     results = summarize_study(per_run, dict(preset=preset, seeds=list(seeds), data=data, target=target,
                                             positions=positions, steps=steps or runs[(INTERFACES[0], seeds[0])][1].steps))
     write_outputs(root, results, per_run)
     print(f"RQ1 study written to {root}: results.json, table_b2.md, table_b3.md, figures")
     print((root / "table_b2.md").read_text() + "\n" + (root / "table_b3.md").read_text())
     return results
+
+
+def check_study_args(preset: str, seeds) -> None:
+    """The checks every study makes of its --preset and --seeds."""
+    if preset not in SCALES:
+        raise UserError(f"--preset {preset!r}: expected one of {', '.join(SCALES)}")
+    if not seeds:
+        raise UserError("--seeds: expected at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds {' '.join(map(str, seeds))}: a seed is repeated")
 
 
 def train_in_parallel(planned: list, jobs: int) -> None:
@@ -135,7 +142,7 @@ def train_in_parallel(planned: list, jobs: int) -> None:
     launch_local(prepare_runs([cfg for _, cfg in todo], [run_dir for run_dir, _ in todo]), jobs=jobs)
 
 
-def _device(device: str) -> str:
+def resolve_device(device: str) -> str:
     import torch
 
     if device not in ("auto", "cpu", "cuda"):

@@ -83,9 +83,9 @@ def slug(cond: Condition) -> str:
     return re.sub(r"[^a-z0-9]+", "-", f"{cond.group} {cond.name}".lower()).strip("-")
 
 
-def run_dir_of(root: Path, part: str, cond: Condition, seed: int) -> Path:
-    """Where one condition's run of one seed lives in a study folder."""
-    return root / "runs" / part / f"{slug(cond)}_seed{seed}"
+def run_dir_of(root: Path, part: str, cond: Condition, seed: int, steps: int | None = None) -> Path:
+    """Where one condition's run of one seed lives in a study folder (a --steps study: its own name)."""
+    return root / "runs" / part / (slug(cond) + ("" if steps is None else f"_steps{steps}") + f"_seed{seed}")
 
 
 def run_config(preset: str, cond: Condition, seed: int, steps: int | None = None):
@@ -98,12 +98,14 @@ def run_config(preset: str, cond: Condition, seed: int, steps: int | None = None
         base = dataclasses.replace(base, steps=steps, warmup=min(base.warmup, steps // 5))
     if base.data is None and base.data_episodes < SCALES[preset].min_episodes:
         base = dataclasses.replace(base, data_episodes=SCALES[preset].min_episodes)
-    model = dataclasses.replace(base.model, route_seed=seed, **cond.model)
+    model = dataclasses.replace(base.model, **cond.model)
+    if "shuffle" in (model.readout_route, model.attn_route):  # the permutations' stream follows the seed;
+        model = dataclasses.replace(model, route_seed=seed)  # elsewhere unused, so equal runs stay equal
     return dataclasses.replace(base, model=model, seed=seed)
 
 
 def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,), out: str = "runs/rq2",
-         steps: int | None = None, device: str = "auto", jobs: int = 2) -> dict:
+         steps: int | None = None, device: str = "auto", jobs: int = 2, reuse: tuple[str, ...] = ()) -> dict:
     """RQ2: credit at initialization, aligned-path sweep, backward-only routing, gradient pooling.
 
     Args:
@@ -113,33 +115,30 @@ def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,
         out: the study's output folder.
         steps: training steps instead of the preset's (a shorter study; runs are named by it).
         device: auto | cpu | cuda, for the frozen diagnostics.
-        jobs: training runs at a time, as local one-thread processes; 1 trains in this process.
+        jobs: runs trained and diagnosed at a time, as local one-thread processes (CPU); 1 does all in
+            this process.
+        reuse: other study folders (e.g. an RQ1 study's --out) whose finished runs are copied in where
+            their config equals a planned run's, instead of training that run again. Finished runs of
+            this study's other parts are always reused.
     """
-    from predroute.studies.rq1 import SCALES
+    from predroute.studies.rq1 import check_study_args, resolve_device
 
-    if preset not in SCALES:
-        raise UserError(f"--preset {preset!r}: expected one of {', '.join(SCALES)}")
-    if not seeds:
-        raise UserError("--seeds: expected at least one seed")
+    check_study_args(preset, seeds)
     conds = conditions(part)
     root = Path(out)
     if part == "credit":
         results = credit_part(conds, preset, seeds, root)
     else:
-        results = trained_part(part, conds, preset, seeds, root, steps, _device(device), jobs)
+        for folder in reuse:
+            if not (Path(folder) / "runs").is_dir():
+                raise UserError(f"--reuse {folder}: no runs/ folder there (expected a study's --out folder)")
+        results = trained_part(part, conds, preset, seeds, root, steps, resolve_device(device), jobs,
+                               [root, *map(Path, reuse)])
     table = TABLES[part](results)
     atomic_text(root / f"results_{part}.json", json.dumps(json_safe(results), indent=1) + "\n")
     atomic_text(root / f"table_{part}.md", table)
     print(f"RQ2 {part} written to {root}\n\n{table}")
     return results
-
-
-def _device(device: str) -> str:
-    import torch
-
-    if device not in ("auto", "cpu", "cuda"):
-        raise UserError(f"--device {device!r}: expected auto, cpu or cuda")
-    return ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
 
 
 # ----------------------------------------------------------------------------- credit at initialization
@@ -183,46 +182,131 @@ def credit_part(conds: list[Condition], preset: str, seeds, root: Path) -> dict:
 # ----------------------------------------------------------------------------- trained parts
 
 
+RECORD_VERSION = 2  # bump when `diagnose` records more or other fields: cached records are recomputed
+
+
 def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Path, steps, device: str,
-                 jobs: int = 1) -> dict:
-    """Train every condition and seed (reusing finished runs), then the frozen diagnostics."""
-    from predroute.diagnostics.credit_cli import clip_batch
-    from predroute.studies.rq1 import SCALES, load_study_data, train_in_parallel
-    from predroute.train import train
+                 jobs: int = 1, reuse_from: list[Path] = ()) -> dict:
+    """Train and diagnose every condition and seed (reusing finished runs and cached records)."""
+    from predroute.studies.rq1 import SCALES
 
     scale = SCALES[preset]
-    if jobs > 1:
-        train_in_parallel([(run_dir_of(root, part, c, s), run_config(preset, c, s, steps))
-                           for c in conds for s in seeds], jobs)
-    data, clips, rows = None, None, {}
+    planned = [(cond, seed, run_dir_of(root, part, cond, seed, steps), run_config(preset, cond, seed, steps))
+               for cond in conds for seed in seeds]
+    cache_of = lambda run_dir: root / "diagnostics" / part / f"{run_dir.name}.json"
+    key = {"scale": dataclasses.asdict(scale), "version": RECORD_VERSION}
+    copy_equal_runs([(run_dir, cfg) for _, _, run_dir, cfg in planned], reuse_from)
+    todo = [item for item in planned if _read_json(cache_of(item[2]), key) is None]
+    if todo and jobs > 1 and device == "cpu":
+        from predroute.train.data import data_path
+
+        for path in {str(data_path(cfg)) for *_, cfg in todo}:  # filled here, so no two workers generate it
+            print(f"data: {path}", flush=True)
+        _in_workers([(part, preset, cond, seed, run_dir, cfg, cache_of(run_dir), key, device)
+                     for cond, seed, run_dir, cfg in todo], jobs, root / "logs" / part)
+    state: dict = {}
+    rows = {}
     for cond in conds:
         per = []
-        for seed in seeds:
-            cfg = run_config(preset, cond, seed, steps)
-            run_dir = run_dir_of(root, part, cond, seed)
-            train(cfg, run_dir)
-            cache = root / "diagnostics" / part / f"{run_dir.name}.json"
-            record = _read_json(cache, dataclasses.asdict(scale))
-            if record is None:
-                data = data or load_study_data(cfg)
-                clips = clips or clip_batch("object", cfg.model.image_size, cfg.horizon, CREDIT_CLIPS[preset],
-                                            max(2, CREDIT_CLIPS[preset] // 4), 12345)
-                record = diagnose(run_dir, cfg, cond, data, scale, device, part)
-                record["init_share"] = init_audit(cfg, seed, clips)["share"]
-                atomic_text(cache, json.dumps(json_safe({"scale": dataclasses.asdict(scale), **record})))
-            per.append(record)
-        key = f"{cond.group}: {cond.name}" if cond.group else cond.name  # row names repeat across groups
-        rows[key] = {"name": cond.name, "group": cond.group,
-                     **{k: seed_stats([p.get(k) for p in per]) for k in METRICS}}
+        for c, seed, run_dir, cfg in planned:
+            if c is cond:
+                record = _read_json(cache_of(run_dir), key)
+                per.append(record if record is not None else
+                           run_condition(part, preset, cond, seed, run_dir, cfg, cache_of(run_dir), key, device,
+                                         state))
+        row_key = f"{cond.group}: {cond.name}" if cond.group else cond.name  # row names repeat across groups
+        rows[row_key] = {"name": cond.name, "group": cond.group,
+                         **{k: seed_stats([p.get(k) for p in per]) for k in METRICS}}
     return {"study": dict(part=part, preset=preset, seeds=list(seeds), steps=steps), "rows": rows}
 
 
-METRICS = ("init_share", "gap_on", "gap_off", "rank", "position", "action", "identity", "displacement",
-           "geometry", "diagonal_attention")
+def run_condition(part: str, preset: str, cond: Condition, seed: int, run_dir: Path, cfg, cache: Path, key: dict,
+                  device: str, state: dict) -> dict:
+    """Train one run (or resume it, or find it finished), diagnose it and cache its record.
+
+    `state` keeps the study data and the credit clips between calls of one process."""
+    from predroute.diagnostics.credit_cli import clip_batch
+    from predroute.studies.rq1 import SCALES, load_study_data
+    from predroute.train import train
+
+    train(cfg, run_dir)
+    if "data" not in state:
+        state["data"] = load_study_data(cfg)
+        n = CREDIT_CLIPS[preset]
+        state["clips"] = clip_batch("object", cfg.model.image_size, cfg.horizon, n, max(2, n // 4), 12345)
+    record = diagnose(run_dir, cfg, cond, state["data"], SCALES[preset], device, part)
+    record["init_share"] = init_audit(cfg, seed, state["clips"])["share"]
+    atomic_text(cache, json.dumps(json_safe({**key, **record})))
+    return record
+
+
+def _in_workers(tasks: list[tuple], jobs: int, logs: Path) -> None:
+    """run_condition for each task in `jobs` one-thread worker processes; each worker's output goes to
+    logs/<run>.log, and one line per finished run to this process's output."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    logs.mkdir(parents=True, exist_ok=True)
+    print(f"training and diagnosing {len(tasks)} runs, {jobs} at a time; logs: {logs}/<run>.log", flush=True)
+    failed = []
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_worker, task, logs / f"{task[4].name}.log"): task for task in tasks}
+        for done, future in enumerate(as_completed(futures), 1):
+            run_dir = futures[future][4]
+            try:
+                seconds = future.result()
+                print(f"[{done}/{len(tasks)}] {run_dir} ({seconds:.0f} s)", flush=True)
+            except Exception as err:  # the others go on; this run is reported at the end
+                failed.append(f"{run_dir} ({type(err).__name__}: {err}; see {logs / run_dir.name}.log)")
+    if failed:
+        raise UserError("RQ2 runs failed: " + "; ".join(failed))
+
+
+def _worker(task: tuple, log: Path) -> float:
+    import contextlib
+    import time
+
+    import torch
+
+    torch.set_num_threads(1)
+    start = time.time()
+    with open(log, "a") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+        run_condition(*task, state={})
+    return time.time() - start
+
+
+def copy_equal_runs(planned: list[tuple[Path, object]], folders: list[Path]) -> None:
+    """For each planned (run_dir, cfg) not yet finished, copy in a finished run found under
+    <folder>/runs/ (any depth) whose config equals cfg up to runtime fields: its config, final
+    weights and metrics, not its checkpoints. The copy is staged beside run_dir and then renamed."""
+    import shutil
+
+    from predroute.train.loop import CONFIG, is_finished_run_of
+
+    todo = [(run_dir, cfg) for run_dir, cfg in planned if not is_finished_run_of(run_dir, cfg)]
+    if not todo:
+        return
+    found = [p.parent for f in folders if (f / "runs").is_dir() for p in sorted((f / "runs").rglob(CONFIG))
+             if (p.parent / "final").is_dir()]
+    for run_dir, cfg in todo:
+        source = next((p for p in found if p.resolve() != run_dir.resolve() and is_finished_run_of(p, cfg)), None)
+        if source is None or run_dir.exists():
+            continue  # a partial run of its own resumes instead
+        stage = run_dir.with_name(run_dir.name + ".copying")
+        shutil.rmtree(stage, ignore_errors=True)
+        shutil.copytree(source, stage, ignore=shutil.ignore_patterns("checkpoints"))
+        (stage / "reused_from.txt").write_text(f"{source.resolve()}\n")
+        stage.rename(run_dir)
+        print(f"reusing {source} as {run_dir} (same config)", flush=True)
+
+
+METRICS = ("init_share", "gap_on", "gap_off", "gap_moving_on", "gap_moving_off", "rank", "position", "action",
+           "identity", "displacement", "geometry", "diagonal_attention")
 
 
 def diagnose(run_dir: Path, cfg, cond: Condition, data, scale, device: str, part: str) -> dict:
-    """Gap closure (path on/off), effective rank and spatial-tail probes of one frozen run."""
+    """Gap closure (all and moving pixels; path on/off), effective rank and spatial-tail probes of one
+    frozen run."""
     from predroute.data.clips import clip_starts
     from predroute.diagnostics.decoder import get_decoder_preset, run_decoder
     from predroute.diagnostics.probes import ProbeConfig, run_probes
@@ -233,7 +317,8 @@ def diagnose(run_dir: Path, cfg, cond: Condition, data, scale, device: str, part
     model = load_run(run_dir).to(device)
     dec_cfg = dataclasses.replace(get_decoder_preset(scale.decoder), horizon=cfg.horizon)
     dec = run_decoder(model, episodes, val_ids, near, dec_cfg, device=device)
-    rec = {"gap_on": dec["metrics"]["splits"]["all"]["gap_closure"]}
+    every = dec["metrics"]["splits"]["all"]
+    rec = {"gap_on": every["gap_closure"], "gap_moving_on": every["gap_closure_moving"]}
     probes = run_probes(model, episodes, val_ids, near, ProbeConfig(horizon=cfg.horizon, n_clips=scale.probe_clips))
     for name in ("position", "action", "identity", "displacement", "geometry"):
         rec[name] = probes["streams"]["visual"][name]["tail"]
@@ -245,7 +330,8 @@ def diagnose(run_dir: Path, cfg, cond: Condition, data, scale, device: str, part
         # the trained model and its decoder unchanged, only the forward path removed (Appendix C.2)
         model.interface_gamma = 0.0
         off = run_decoder(model, episodes, val_ids, near, dec_cfg, decoder=dec["decoder"], device=device)
-        rec["gap_off"] = off["metrics"]["splits"]["all"]["gap_closure"]
+        every = off["metrics"]["splits"]["all"]
+        rec["gap_off"], rec["gap_moving_off"] = every["gap_closure"], every["gap_closure_moving"]
     return rec
 
 
@@ -348,8 +434,9 @@ TABLES = {"credit": table_credit, "aligned": table_aligned, "backward": table_ba
 # ----------------------------------------------------------------------------- files
 
 
-def _read_json(path: Path, scale: dict) -> dict | None:
+def _read_json(path: Path, key: dict) -> dict | None:
+    """The cached record at `path` if it was written under the same cache key, else None."""
     if not path.is_file():
         return None
     record = json.loads(path.read_text())
-    return record if record.pop("scale", None) == scale else None
+    return record if {k: record.pop(k, None) for k in key} == key else None

@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_model, save_model
 
+from predroute.io import atomic_text
+
 CHECKPOINTS = "checkpoints"
 FINAL = "final"
 WEIGHTS = "model.safetensors"
@@ -26,14 +28,8 @@ STATE = "state.pt"
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write `text` to `path` through a temporary file and `os.replace`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Write `text` to `path` atomically, flushed to disk before the rename (`predroute.io`)."""
+    atomic_text(path, text, fsync=True)
 
 
 def rng_state() -> dict:

@@ -106,13 +106,24 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def check_config(run: Path, cfg: TrainConfig) -> None:
-    """A run directory trains one config: refuse to resume it with another."""
+def config_differences(run: Path, cfg: TrainConfig) -> list[str]:
+    """The fields (dotted, runtime fields left out) in which the run directory's saved config differs
+    from `cfg`; [] when it has none saved yet."""
     if not (run / CONFIG).is_file():
-        return
+        return []
     saved = _flat(json.loads((run / CONFIG).read_text()))
     wanted = _flat(json.loads(json.dumps(config_to_dict(cfg))))
-    differ = sorted(k for k in set(saved) | set(wanted) if k not in RUNTIME_FIELDS and saved.get(k) != wanted.get(k))
+    return sorted(k for k in set(saved) | set(wanted) if k not in RUNTIME_FIELDS and saved.get(k) != wanted.get(k))
+
+
+def is_finished_run_of(run: Path, cfg: TrainConfig) -> bool:
+    """Whether `run` holds the final weights of a run trained with `cfg` (up to runtime fields)."""
+    return (run / ckpt.FINAL / ckpt.WEIGHTS).is_file() and (run / CONFIG).is_file() and not config_differences(run, cfg)
+
+
+def check_config(run: Path, cfg: TrainConfig) -> None:
+    """A run directory trains one config: refuse to resume it with another."""
+    differ = config_differences(run, cfg)
     if differ:
         raise UserError(
             f"{run / CONFIG}: this run directory was started with another config (fields {', '.join(differ)} "
