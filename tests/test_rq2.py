@@ -59,7 +59,8 @@ def test_trained_tables_group_rows_and_show_missing_as_dashes():
     rows["Shared block weights: Credit blocked"]["gap_on"] = cell(None)
     table = rq2.table_backward({"study": {"seeds": [0, 1], "preset": "smoke"}, "rows": rows})
     lines = table.splitlines()
-    assert lines.index("| *Untied special-token stream* | | | | | |") < lines.index("| *Shared block weights* | | | | | |")
+    blank = " |" * 6  # one empty cell per column
+    assert lines.index("| *Untied special-token stream* |" + blank) < lines.index("| *Shared block weights* |" + blank)
     assert sum(line.startswith("| Native credit |") for line in lines) == 2
     assert "| Native credit | 60.0 ± 14.1 |" in table  # gap closure in percent, std with ddof = 1
     assert "| Credit blocked | -- |" in table
@@ -74,6 +75,7 @@ def test_pool_part_trains_in_parallel_and_writes_table_c5(tmp_path):
     # Pool-1 delivers one global mean to every patch: its credit at initialization is at chance
     assert res["rows"]["Pool-1"]["init_share"]["mean"] == pytest.approx(1 / 16, abs=0.02)
     assert "| Pool-16 |" in (tmp_path / "table_pool.md").read_text()
+    assert (tmp_path / "summary_pool.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_finished_runs_with_an_equal_config_are_copied_not_retrained(tmp_path):

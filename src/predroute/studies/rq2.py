@@ -137,6 +137,8 @@ def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,
     table = TABLES[part](results)
     atomic_text(root / f"results_{part}.json", json.dumps(json_safe(results), indent=1) + "\n")
     atomic_text(root / f"table_{part}.md", table)
+    if part != "credit":
+        plot_trained_part(results, root / f"summary_{part}.png")
     print(f"RQ2 {part} written to {root}\n\n{table}")
     return results
 
@@ -270,7 +272,7 @@ def _worker(task: tuple, log: Path) -> float:
 
     torch.set_num_threads(1)
     start = time.time()
-    with open(log, "a") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+    with open(log, "a", buffering=1) as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
         run_condition(*task, state={})
     return time.time() - start
 
@@ -392,7 +394,9 @@ def table_credit(results: dict) -> str:
 
 def _table(results: dict, title: str, columns: list[tuple[str, str, float, int]]) -> str:
     n = len(results["study"]["seeds"])
-    lines = [f"**{title}** (mean ± std over {n} seed(s), preset {results['study']['preset']}).", "",
+    lines = [f"**{title}** (mean ± std over {n} seed(s), preset {results['study']['preset']}). Gap closed: "
+             "decoded-forecast gap closure on all pixels, as in the paper's tables; moving px: on the moving "
+             "pixels only (Appendix B.2).", "",
              "| Condition | " + " | ".join(c[1] for c in columns) + " |", "|---|" + "---:|" * len(columns)]
     group = None
     for key, row in results["rows"].items():
@@ -407,7 +411,8 @@ def table_aligned(results: dict) -> str:
     """Tables C.2 and C.3 layouts."""
     c2 = _table(results, "Aligned-path rescue (Table C.2 layout)", [
         ("init_share", "Init. share", 1, 3), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 2),
-        ("gap_on", "Gap closed, path on (%)", 100, 1), ("gap_off", "Gap closed, path off (%)", 100, 1)])
+        ("gap_on", "Gap closed, path on (%)", 100, 1), ("gap_off", "Gap closed, path off (%)", 100, 1),
+        ("gap_moving_on", "Moving px, path on (%)", 100, 1), ("gap_moving_off", "Moving px, path off (%)", 100, 1)])
     c3 = _table(results, "Spatial-tail probes (Table C.3 layout)", [
         ("identity", "Identity", 1, 2), ("displacement", "Future disp.", 1, 2), ("action", "Action chunk", 1, 2),
         ("geometry", "Geometry", 1, 2)])
@@ -418,14 +423,53 @@ def table_backward(results: dict) -> str:
     """Table C.4 layout, plus the diagonal-attention check of Appendix C.3."""
     return _table(results, "Backward-only attention routing (Table C.4 layout)", [
         ("gap_on", "Gap closed (%)", 100, 1), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 3),
-        ("action", "Action R² (tail)", 1, 3), ("diagonal_attention", "Special i -> patch i", 1, 3)])
+        ("action", "Action R² (tail)", 1, 3), ("gap_moving_on", "Gap closed, moving px (%)", 100, 1),
+        ("diagonal_attention", "Special i -> patch i", 1, 3)])
 
 
 def table_pool(results: dict) -> str:
     """Table C.5 layout."""
     return _table(results, "Spatial coarsening of vision-token credit (Table C.5 layout)", [
         ("gap_on", "Gap closed (%)", 100, 1), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 2),
-        ("action", "Action R² (tail)", 1, 2), ("init_share", "Init. share", 1, 3)])
+        ("action", "Action R² (tail)", 1, 2), ("gap_moving_on", "Gap closed, moving px (%)", 100, 1),
+        ("init_share", "Init. share", 1, 3)])
+
+
+SUMMARY_PANELS = (("gap_moving_on", "gap closed, moving px (%)", 100), ("gap_on", "gap closed, all px (%)", 100),
+                  ("rank", "effective rank", 1), ("position", "position R² (spatial tail)", 1),
+                  ("action", "action R² (spatial tail)", 1))
+
+
+def plot_trained_part(results: dict, path: Path) -> None:
+    """One panel per measure, one bar per condition (mean over seeds; each seed a dot)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from predroute.io import save_figure
+
+    rows = list(results["rows"].values())
+    labels = [(f"{r['group'].split()[0]}: " if r.get("group") else "") + r["name"] for r in rows]
+    fig, axes = plt.subplots(1, len(SUMMARY_PANELS), figsize=(3.0 * len(SUMMARY_PANELS), 0.32 * len(rows) + 1.6),
+                             sharey=True)
+    y = np.arange(len(rows))
+    for ax, (key, title, scale) in zip(axes, SUMMARY_PANELS, strict=True):
+        means = [(r[key]["mean"] or 0.0) * scale if r[key]["mean"] is not None else np.nan for r in rows]
+        ax.barh(y, means, color="tab:blue", alpha=0.5)
+        for i, r in enumerate(rows):
+            seeds = [v * scale for v in r[key]["seeds"] if v is not None]
+            ax.plot(seeds, [i] * len(seeds), "k.", ms=4)
+        ax.axvline(0, color="0.3", lw=0.6)
+        ax.set_title(title, fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0].set_yticks(y, labels)
+    axes[0].invert_yaxis()
+    study = results["study"]
+    fig.suptitle(f"RQ2 {study['part']} ({study['preset']} preset, seeds {', '.join(map(str, study['seeds']))}): "
+                 "bars = mean, dots = seeds", fontsize=9)
+    fig.tight_layout()
+    save_figure(fig, path)
 
 
 TABLES = {"credit": table_credit, "aligned": table_aligned, "backward": table_backward, "pool": table_pool}
