@@ -197,7 +197,7 @@ def test_aggregate_seeds_pools_the_correlation_median_and_ranges_seed_medians():
 
     agg = aggregate_seeds([fake([0.1, 0.2, 0.3], 0.4), fake([0.5, 0.6, 0.7, 0.8, 0.9, 0.95], 0.6)])
     assert agg["all"]["gap_closure"]["mean"] == pytest.approx(0.5)
-    assert agg["all"]["gap_closure"]["std"] == pytest.approx(0.1)
+    assert agg["all"]["gap_closure"]["std"] == pytest.approx(0.1 * 2**0.5)  # sample std (ddof=1), as every table
     corr = agg["all"]["change_map_correlation"]
     assert corr["pooled_median"] == pytest.approx(0.6)  # median of all nine samples, not of the seeds
     assert (corr["seed_median_min"], corr["seed_median_max"]) == pytest.approx((0.2, 0.75))

@@ -276,3 +276,14 @@ def test_episode_bootstrap_fast_mean_equals_general_statistic_path():
     fast = bootstrap_ci(values, groups=groups, n_boot=200, seed=3)
     general = bootstrap_ci(values, groups=groups, statistic=lambda v: float(np.mean(v)), n_boot=200, seed=3)
     assert tuple(fast) == pytest.approx(tuple(general), rel=1e-12)
+
+
+def test_every_table_cell_uses_the_sample_std_and_shows_a_missing_seed():
+    from predroute.stats.aggregate import format_cell, seed_cell
+
+    cell = seed_cell([0.4, None, 0.6])
+    assert cell["mean"] == pytest.approx(0.5) and cell["std"] == pytest.approx(0.1 * math.sqrt(2))
+    assert cell["seeds"] == [0.4, None, 0.6]
+    assert format_cell(cell, 100, 1) == "50.0 ± 14.1"
+    assert format_cell(seed_cell([0.25]), 100, 1) == "25.0"  # one seed: no std
+    assert format_cell(seed_cell([float("nan")])) == "--"

@@ -40,6 +40,7 @@ from predroute.data.schema import Episode
 from predroute.diagnostics.probes import extract, gather_frames, grid_side
 from predroute.errors import UserError
 from predroute.io import save_figure
+from predroute.stats.aggregate import seed_cell
 
 
 @dataclass(frozen=True)
@@ -396,8 +397,7 @@ def aggregate_seeds(results: Sequence[dict]) -> dict:
     out = {}
     for split in ("all", "near", "tail"):
         per = [r["metrics"]["splits"][split] for r in results]
-        out[split] = {k: {"mean": _stat(np.mean, [p[k] for p in per]), "std": _stat(np.std, [p[k] for p in per]),
-                          "seeds": [p[k] for p in per]} for k in SEED_METRICS}
+        out[split] = {k: seed_cell([p[k] for p in per]) for k in SEED_METRICS}  # sample std (ddof=1)
         corr = [r["samples"]["change_map_correlation"][_split_rows(r["samples"], split)] for r in results]
         seed_medians = [_median(c) for c in corr]
         out[split]["change_map_correlation"] = {

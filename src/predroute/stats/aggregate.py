@@ -91,3 +91,25 @@ def seed_summary(values: Sequence[float], ddof: int = 1) -> tuple[float, float]:
         raise UserError(f"ddof: expected 0 or 1, got {ddof}")
     std = float(np.std(arr, ddof=ddof)) if arr.size > ddof else float("nan")
     return float(arr.mean()), std
+
+
+def seed_cell(values) -> dict:
+    """One table cell over seeds: {"mean", "std", "seeds"} of the finite values (`seed_summary`,
+    ddof=1); std None for a single seed, mean None when no seed has a value; "seeds" keeps every
+    seed's value (None where missing), so a reader can see which seed is absent."""
+    seeds = [None if v is None or not np.isfinite(v) else float(v) for v in values]
+    finite = [v for v in seeds if v is not None]
+    if not finite:
+        return {"mean": None, "std": None, "seeds": seeds}
+    mean, std = seed_summary(finite)
+    return {"mean": mean, "std": std if len(finite) > 1 else None, "seeds": seeds}
+
+
+def format_cell(cell: dict | None, scale: float = 1.0, digits: int = 3, missing: str = "--") -> str:
+    """'mean ± std' of a `seed_cell` (× scale); the std left out when undefined (one seed)."""
+    mean = None if cell is None else cell.get("mean")
+    if mean is None or not np.isfinite(mean):
+        return missing
+    text = f"{mean * scale:.{digits}f}"
+    std = cell.get("std")
+    return text if std is None or not np.isfinite(std) else f"{text} ± {std * scale:.{digits}f}"

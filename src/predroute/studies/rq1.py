@@ -32,6 +32,8 @@ import numpy as np
 
 from predroute.errors import UserError
 from predroute.io import atomic_npz, atomic_text, json_safe, save_figure
+from predroute.stats.aggregate import format_cell
+from predroute.stats.aggregate import seed_cell as seed_stats
 
 INTERFACES = ("vision", "special")
 COLUMNS = (("vision", "visual", "Vision-token visual"), ("special", "visual", "Special-token visual"),
@@ -265,15 +267,6 @@ def _write_cached(folder: Path, key: dict, record: dict) -> None:
 # ----------------------------------------------------------------------------- aggregation
 
 
-def seed_stats(values) -> dict:
-    """Mean and sample standard deviation (ddof=1) over seeds of the finite values; std is None for
-    a single seed (undefined), mean None when no seed has a value."""
-    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=np.float64)
-    mean = float(x.mean()) if len(x) else None
-    std = float(x.std(ddof=1)) if len(x) > 1 else None
-    return {"mean": mean, "std": std, "seeds": [None if v is None or not np.isfinite(v) else float(v) for v in values]}
-
-
 def summarize_study(per_run: dict, study: dict) -> dict:
     """results.json: the study, every run's results, and the aggregate over seeds."""
     from predroute.diagnostics.decoder import aggregate_seeds
@@ -299,12 +292,7 @@ def summarize_study(per_run: dict, study: dict) -> dict:
 
 
 def _pm(cell: dict, scale: float = 1.0, digits: int = 3) -> str:
-    """'mean ± std' of a seed_stats / aggregate_seeds cell (std omitted for a single seed)."""
-    mean, std = cell.get("mean"), cell.get("std")
-    if mean is None or not np.isfinite(mean):
-        return "n/a"
-    text = f"{mean * scale:.{digits}f}"
-    return text if std is None or not np.isfinite(std) or len(cell.get("seeds", [])) < 2 else f"{text} ± {std * scale:.{digits}f}"
+    return format_cell(cell, scale, digits, missing="n/a")
 
 
 def table_b2(results: dict) -> str:

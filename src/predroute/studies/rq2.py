@@ -34,6 +34,8 @@ import numpy as np
 
 from predroute.errors import UserError
 from predroute.io import atomic_text, json_safe
+from predroute.stats.aggregate import format_cell
+from predroute.stats.aggregate import seed_cell as seed_stats
 
 PARTS = ("credit", "aligned", "backward", "pool")
 GAMMAS = (0.05, 0.2, 1.0)
@@ -357,18 +359,8 @@ def diagonal_attention(model, episodes, starts: np.ndarray) -> float:
 # ----------------------------------------------------------------------------- aggregation and tables
 
 
-def seed_stats(values) -> dict:
-    """Mean and sample std (ddof=1) of the finite values over seeds; std None for one seed."""
-    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=np.float64)
-    return {"mean": float(x.mean()) if len(x) else None, "std": float(x.std(ddof=1)) if len(x) > 1 else None,
-            "seeds": [None if v is None or not np.isfinite(v) else float(v) for v in values]}
-
-
 def _pm(cell: dict, scale: float = 1.0, digits: int = 3) -> str:
-    if cell is None or cell.get("mean") is None:
-        return "--"
-    text = f"{cell['mean'] * scale:.{digits}f}"
-    return text if cell.get("std") is None else f"{text} ± {cell['std'] * scale:.{digits}f}"
+    return format_cell(cell, scale, digits)
 
 
 # Table C.1 (controlled, initialization; five initializations in the paper): share, rank
@@ -394,9 +386,10 @@ def table_credit(results: dict) -> str:
 
 def _table(results: dict, title: str, columns: list[tuple[str, str, float, int]]) -> str:
     n = len(results["study"]["seeds"])
-    lines = [f"**{title}** (mean ± std over {n} seed(s), preset {results['study']['preset']}). Gap closed: "
-             "decoded-forecast gap closure on all pixels, as in the paper's tables; moving px: on the moving "
-             "pixels only (Appendix B.2).", "",
+    gaps = any(key.startswith("gap") for key, *_ in columns)
+    lines = [f"**{title}** (mean ± std over {n} seed(s), preset {results['study']['preset']})."
+             + (" Gap closed: decoded-forecast gap closure on all pixels, as in the paper's tables; moving px: "
+                "on the moving pixels only (Appendix B.2)." if gaps else ""), "",
              "| Condition | " + " | ".join(c[1] for c in columns) + " |", "|---|" + "---:|" * len(columns)]
     group = None
     for key, row in results["rows"].items():
