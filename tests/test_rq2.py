@@ -102,3 +102,22 @@ def test_cached_records_of_another_version_are_recomputed(tmp_path):
     assert rq2._read_json(path, key) is None
     path.write_text(json.dumps({**key, "gap_on": 0.5}))
     assert rq2._read_json(path, key) == {"gap_on": 0.5}
+
+
+def test_a_reused_run_takes_the_record_of_its_twin_in_another_part(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_diagnose(run_dir, cfg, cond, data, scale, device, part):
+        calls.append((part, run_dir.name))
+        return {"gap_on": 0.25, "rank": 3.0, **({"gap_off": 0.1} if cond.path_off else {})}
+
+    monkeypatch.setattr(rq2, "diagnose", fake_diagnose)
+    monkeypatch.setattr(rq2, "init_audit", lambda cfg, seed, clips: {"share": 0.5})
+    vision = next(c for c in rq2.conditions("pool") if c.name == "Vision-token")
+    gamma = next(c for c in rq2.conditions("aligned") if c.path_off)
+    rq2.trained_part("pool", [vision], "smoke", (0,), tmp_path, 2, "cpu", jobs=1, reuse_from=[tmp_path])
+    out = rq2.trained_part("aligned", [vision, gamma], "smoke", (0,), tmp_path, 2, "cpu", jobs=1,
+                           reuse_from=[tmp_path])
+    # the vision run was copied from the pool part with its record; only the aligned gamma row is diagnosed
+    assert calls == [("pool", "vision-token_steps2_seed0"), ("aligned", "gamma-0-05_steps2_seed0")]
+    assert out["rows"]["Vision-token"]["gap_on"]["mean"] == 0.25

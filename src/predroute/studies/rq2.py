@@ -200,6 +200,9 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
     cache_of = lambda run_dir: root / "diagnostics" / part / f"{run_dir.name}.json"
     key = {"scale": dataclasses.asdict(scale), "version": RECORD_VERSION}
     copy_equal_runs([(run_dir, cfg) for _, _, run_dir, cfg in planned], reuse_from)
+    for cond, _, run_dir, cfg in planned:
+        if _read_json(cache_of(run_dir), key) is None and part_independent(part, cond, cfg):
+            copy_equal_record(root, run_dir, cache_of(run_dir), key)
     todo = [item for item in planned if _read_json(cache_of(item[2]), key) is None]
     if todo and jobs > 1 and device == "cpu":
         from predroute.train.data import data_path
@@ -304,6 +307,43 @@ def copy_equal_runs(planned: list[tuple[Path, object]], folders: list[Path]) -> 
         print(f"reusing {source} as {run_dir} (same config)", flush=True)
 
 
+PART_SPECIFIC = ("gap_off", "gap_moving_off", "diagonal_attention")  # what `diagnose` adds for some rows
+
+
+def part_independent(part: str, cond: Condition, cfg) -> bool:
+    """Whether `diagnose` records the same fields for this row as it would in any other part."""
+    return not cond.path_off and not _has_diagonal_check(part, cfg)
+
+
+def _has_diagonal_check(part: str, cfg) -> bool:
+    return part == "backward" and cfg.model.interface != "vision" and cfg.model.special_index == "anchored"
+
+
+def copy_equal_record(root: Path, run_dir: Path, cache: Path, key: dict) -> bool:
+    """Copy the record of the same run from another part of this study: a cached record (same key,
+    no part-specific field) of a run whose final weights are byte-identical to run_dir's. The
+    diagnostics are deterministic given the weights, so recomputing them would give the same record."""
+    weights = run_dir / "final" / "model.safetensors"
+    if not weights.is_file():
+        return False
+    size, mine = weights.stat().st_size, None
+    for record_path in sorted((root / "diagnostics").glob("*/*.json")):
+        if record_path == cache:
+            continue
+        other = root / "runs" / record_path.parent.name / record_path.stem / "final" / "model.safetensors"
+        if not other.is_file() or other.stat().st_size != size:
+            continue
+        record = _read_json(record_path, key)
+        if record is None or any(k in record for k in PART_SPECIFIC):
+            continue
+        mine = weights.read_bytes() if mine is None else mine
+        if other.read_bytes() == mine:
+            atomic_text(cache, json.dumps(json_safe({**key, **record})))
+            print(f"reusing the diagnostics of {record_path.parent.name}/{record_path.stem} for {run_dir}", flush=True)
+            return True
+    return False
+
+
 METRICS = ("init_share", "gap_on", "gap_off", "gap_moving_on", "gap_moving_off", "rank", "position", "action",
            "identity", "displacement", "geometry", "diagonal_attention")
 
@@ -328,7 +368,7 @@ def diagnose(run_dir: Path, cfg, cond: Condition, data, scale, device: str, part
         rec[name] = probes["streams"]["visual"][name]["tail"]
     starts = clip_starts(episodes, cfg.horizon, val_ids)
     rec["rank"] = encoder_rank(model, episodes, starts, "visual", n_clips=scale.rank_clips).rank
-    if part == "backward" and cfg.model.interface != "vision" and cfg.model.special_index == "anchored":
+    if _has_diagonal_check(part, cfg):
         rec["diagonal_attention"] = diagonal_attention(model, episodes, starts[:64])
     if cond.path_off:
         # the trained model and its decoder unchanged, only the forward path removed (Appendix C.2)
