@@ -125,20 +125,27 @@ def check_study_args(preset: str, seeds) -> None:
         raise UserError(f"--seeds {' '.join(map(str, seeds))}: a seed is repeated")
 
 
+def fill_data_caches(cfgs) -> None:
+    """Generate (or find) the cached data of every config here, before worker processes start, so
+    that no two of them generate the same file concurrently."""
+    from predroute.train.data import data_path
+
+    for path in {str(data_path(cfg)) for cfg in cfgs}:
+        print(f"data: {path}", flush=True)
+
+
 def train_in_parallel(planned: list, jobs: int) -> None:
     """Train the unfinished runs as `jobs` local processes (predroute.train.launch; the presets use one
     torch thread per process).
 
     The data cache is filled first, in this process, so the workers never generate it concurrently.
     """
-    from predroute.train.data import data_path
     from predroute.train.launch import launch_local, prepare_runs
 
     todo = [(run_dir, cfg) for run_dir, cfg in planned if not (run_dir / "final" / "model.safetensors").is_file()]
     if not todo:
         return
-    for path in {str(data_path(cfg)) for _, cfg in todo}:
-        print(f"data: {path}")
+    fill_data_caches([cfg for _, cfg in todo])
     names = ", ".join(run_dir.name for run_dir, _ in todo)
     print(f"training {len(todo)} runs, {jobs} at a time ({names}); logs: RUN/train.log", flush=True)
     launch_local(prepare_runs([cfg for _, cfg in todo], [run_dir for run_dir, _ in todo]), jobs=jobs)

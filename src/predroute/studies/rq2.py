@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
-from predroute.io import atomic_text, json_safe
+from predroute.io import atomic_text, json_safe, save_figure
 from predroute.stats.aggregate import format_cell
 from predroute.stats.aggregate import seed_cell as seed_stats
 
@@ -200,27 +200,27 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
     cache_of = lambda run_dir: root / "diagnostics" / part / f"{run_dir.name}.json"
     key = {"scale": dataclasses.asdict(scale), "version": RECORD_VERSION}
     copy_equal_runs([(run_dir, cfg) for _, _, run_dir, cfg in planned], reuse_from)
+    records = {}  # run_dir -> cached record, or None while it has none
     for cond, _, run_dir, cfg in planned:
-        if _read_json(cache_of(run_dir), key) is None and part_independent(part, cond, cfg):
-            copy_equal_record(root, run_dir, cache_of(run_dir), key)
-    todo = [item for item in planned if _read_json(cache_of(item[2]), key) is None]
+        records[run_dir] = _read_json(cache_of(run_dir), key)
+        if records[run_dir] is None and part_independent(part, cond, cfg):
+            records[run_dir] = copy_equal_record(root, run_dir, cache_of(run_dir), key)
+    todo = [item for item in planned if records[item[2]] is None]
     if todo and jobs > 1 and device == "cpu":
-        from predroute.train.data import data_path
+        from predroute.studies.rq1 import fill_data_caches
 
-        for path in {str(data_path(cfg)) for *_, cfg in todo}:  # filled here, so no two workers generate it
-            print(f"data: {path}", flush=True)
+        fill_data_caches([cfg for *_, cfg in todo])
         _in_workers([(part, preset, cond, seed, run_dir, cfg, cache_of(run_dir), key, device)
                      for cond, seed, run_dir, cfg in todo], jobs, root / "logs" / part)
+        records.update({run_dir: _read_json(cache_of(run_dir), key) for _, _, run_dir, _ in todo})
     state: dict = {}
+    for cond, seed, run_dir, cfg in planned:  # whatever no worker did (jobs = 1, or a GPU), in this process
+        if records[run_dir] is None:
+            records[run_dir] = run_condition(part, preset, cond, seed, run_dir, cfg, cache_of(run_dir), key,
+                                             device, state)
     rows = {}
     for cond in conds:
-        per = []
-        for c, seed, run_dir, cfg in planned:
-            if c is cond:
-                record = _read_json(cache_of(run_dir), key)
-                per.append(record if record is not None else
-                           run_condition(part, preset, cond, seed, run_dir, cfg, cache_of(run_dir), key, device,
-                                         state))
+        per = [records[run_dir] for c, _, run_dir, _ in planned if c is cond]
         row_key = f"{cond.group}: {cond.name}" if cond.group else cond.name  # row names repeat across groups
         rows[row_key] = {"name": cond.name, "group": cond.group,
                          **{k: seed_stats([p.get(k) for p in per]) for k in METRICS}}
@@ -319,13 +319,14 @@ def _has_diagonal_check(part: str, cfg) -> bool:
     return part == "backward" and cfg.model.interface != "vision" and cfg.model.special_index == "anchored"
 
 
-def copy_equal_record(root: Path, run_dir: Path, cache: Path, key: dict) -> bool:
+def copy_equal_record(root: Path, run_dir: Path, cache: Path, key: dict) -> dict | None:
     """Copy the record of the same run from another part of this study: a cached record (same key,
     no part-specific field) of a run whose final weights are byte-identical to run_dir's. The
-    diagnostics are deterministic given the weights, so recomputing them would give the same record."""
+    diagnostics are deterministic given the weights, so recomputing them would give the same record.
+    Returns the record, or None when there is no such twin."""
     weights = run_dir / "final" / "model.safetensors"
     if not weights.is_file():
-        return False
+        return None
     size, mine = weights.stat().st_size, None
     for record_path in sorted((root / "diagnostics").glob("*/*.json")):
         if record_path == cache:
@@ -340,8 +341,8 @@ def copy_equal_record(root: Path, run_dir: Path, cache: Path, key: dict) -> bool
         if other.read_bytes() == mine:
             atomic_text(cache, json.dumps(json_safe({**key, **record})))
             print(f"reusing the diagnostics of {record_path.parent.name}/{record_path.stem} for {run_dir}", flush=True)
-            return True
-    return False
+            return record
+    return None
 
 
 METRICS = ("init_share", "gap_on", "gap_off", "gap_moving_on", "gap_moving_off", "rank", "position", "action",
@@ -480,15 +481,13 @@ def plot_trained_part(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from predroute.io import save_figure
-
     rows = list(results["rows"].values())
     labels = [(f"{r['group'].split()[0]}: " if r.get("group") else "") + r["name"] for r in rows]
     fig, axes = plt.subplots(1, len(SUMMARY_PANELS), figsize=(3.0 * len(SUMMARY_PANELS), 0.32 * len(rows) + 1.6),
                              sharey=True)
     y = np.arange(len(rows))
     for ax, (key, title, scale) in zip(axes, SUMMARY_PANELS, strict=True):
-        means = [(r[key]["mean"] or 0.0) * scale if r[key]["mean"] is not None else np.nan for r in rows]
+        means = [np.nan if r[key]["mean"] is None else r[key]["mean"] * scale for r in rows]
         ax.barh(y, means, color="tab:blue", alpha=0.5)
         for i, r in enumerate(rows):
             seeds = [v * scale for v in r[key]["seeds"] if v is not None]
