@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -230,10 +231,25 @@ def test_audit_credit_init_prints_one_json_object(capsys, tmp_path):
     for res in out.values():
         assert res["same_region_share"]["per_seed"] and len(res["same_region_share"]["per_seed"]) == 2
         assert set(res["centered_grad_rank"]) == {"mean", "std", "per_seed"}
+        for cell in (res["same_region_share"], res["centered_grad_rank"]):  # sample std over seeds
+            assert cell["std"] == pytest.approx(float(np.std(cell["per_seed"], ddof=1)))
     assert out["vision"]["same_region_share"]["mean"] > 0.2
     assert out["special"]["same_region_share"]["mean"] == pytest.approx(1 / 16, abs=0.01)
     assert sorted(p.name for p in (tmp_path / "vision").iterdir()) == ["credit.json", "credit_map.png",
                                                                        "region_routing.png"]
+
+
+def test_audit_credit_one_seed_has_no_std(capsys):
+    """One initialization has no spread: std is null in the JSON (as in the study tables), not 0."""
+    import json
+
+    from predroute.cli import main
+
+    assert main(["audit", "credit", "--init", "--preset", "smoke", "--seeds", "3", "--clips", "2",
+                 "--episodes", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("same_region_share", "centered_grad_rank"):
+        assert res[key]["std"] is None and res[key]["mean"] == res[key]["per_seed"][0]
 
 
 def test_audit_credit_needs_exactly_one_of_run_and_init(capsys, tmp_path):

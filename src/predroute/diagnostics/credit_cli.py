@@ -7,7 +7,8 @@ Implements the measurement of Appendix C.1 (Table C.1, controlled model at initi
 same-region gradient share and the centered gradient rank at the input of the first block, on a few
 clips of the embedded tabletop suite at the model's own image size. "shuffled" is the vision-token
 model with `readout_route="shuffle"` (the shuffled-route reference). Means and standard deviations
-(ddof = 1, as "mean +- std over initializations") are over seeds; every seed sees the same clips.
+(ddof = 1, as "mean +- std over initializations"; std null for a single seed, as in the study
+tables: `stats.aggregate.seed_cell`) are over seeds; every seed sees the same clips.
 The shuffled route's permutations come from the model's fixed diagnostic generator (route_seed, set
 to the seed here), so within one seed every batch of `--batch` clips reuses the same permutations.
 Clips whose forecast loss has no gradient (static clips: all motion weights zero) are left out of the
@@ -18,12 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import json as jsonlib
-import math
 import os
 from pathlib import Path
 from typing import Annotated, Literal
 
-import numpy as np
 import torch
 import tyro
 from tqdm.auto import tqdm
@@ -31,6 +30,7 @@ from tqdm.auto import tqdm
 from predroute.diagnostics import credit
 from predroute.errors import UserError
 from predroute.io import atomic_text
+from predroute.stats.aggregate import format_cell, seed_cell
 
 INTERFACES = ("vision", "special", "shuffled")
 
@@ -81,11 +81,10 @@ def audit_model(model, frames_t, frames_th, grid: int, batch: int, seed: int) ->
 
 
 def _summary(values: list[float]) -> dict:
-    arr = np.asarray(values, dtype=np.float64)
-    std = float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
-    # NaN (a blocked route has no share) becomes JSON null
-    return {"mean": _nan_safe(float(arr.mean())), "std": _nan_safe(std),
-            "per_seed": [_nan_safe(float(v)) for v in arr]}
+    """`stats.aggregate.seed_cell` over the seeds' values, as the tables have it: std (ddof=1) null
+    for one seed, and a NaN seed (a blocked route has no share) null and left out of the mean."""
+    cell = seed_cell(values)
+    return {"mean": cell["mean"], "std": cell["std"], "per_seed": cell["seeds"]}
 
 
 def _write_outputs(out: Path, result: dict, routing, regions, grid: int, source: int, name: str) -> None:
@@ -161,7 +160,7 @@ def audit_credit(
         print(jsonlib.dumps(result))
     else:
         s, r = result["same_region_share"], result["centered_grad_rank"]
-        fmt = lambda c, d: "n/a" if c["mean"] is None else f"{c['mean']:.{d}f} +- {c['std'] or 0.0:.{d}f}"
+        fmt = lambda c, d: format_cell(c, digits=d, missing="n/a")
         print(f"{name}: same-region share {fmt(s, 3)} (chance {1 / grid**2:.4f}), "
               f"centered gradient rank {fmt(r, 2)}")
     return result
@@ -193,7 +192,3 @@ def _run_model(run: Path):
     model = load_run(run)
     name = cfg.model.interface if cfg.model.readout_route == "native" else f"{cfg.model.interface}+{cfg.model.readout_route}"
     return iter([(0, model)]), name, cfg
-
-
-def _nan_safe(x: float) -> float | None:
-    return None if math.isnan(x) else x
