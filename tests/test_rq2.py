@@ -76,6 +76,9 @@ def test_pool_part_trains_in_parallel_and_writes_table_c5(tmp_path):
     assert res["rows"]["Pool-1"]["init_share"]["mean"] == pytest.approx(1 / 16, abs=0.02)
     assert "| Pool-16 |" in (tmp_path / "table_pool.md").read_text()
     assert (tmp_path / "summary_pool.png").read_bytes()[:4] == b"\x89PNG"
+    run = rq2.run_dir_of(tmp_path, "pool", conds[0], 0, steps=2).name  # a worker's log says what it did
+    log = (tmp_path / "logs" / "pool" / f"{run}.log").read_text()
+    assert f"train {run}: step 2/2" in log and f"{run}: record written" in log, log
 
 
 def test_finished_runs_with_an_equal_config_are_copied_not_retrained(tmp_path):

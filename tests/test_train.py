@@ -170,7 +170,7 @@ def _start_slow_child(run: Path, log) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", code], env=env, stderr=log)
 
 
-def test_sigkill_and_resume_is_bitwise_exact(tmp_path, cache):
+def test_sigkill_and_resume_is_bitwise_exact(tmp_path, cache, capsys):
     cfg = smoke(steps=10, checkpoint_every=3, keep_checkpoints=2)
     ref = train(cfg, tmp_path / "ref")
     run = tmp_path / "run"
@@ -188,7 +188,10 @@ def test_sigkill_and_resume_is_bitwise_exact(tmp_path, cache):
     assert 3 <= killed_at < cfg.steps
     with open(run / "metrics.jsonl", "a") as f:
         f.write('{"step": 99, "lo')  # as if the kill had cut a log line short
+    capsys.readouterr()
     train(cfg, run)  # resumes from the newest checkpoint
+    out = capsys.readouterr().out  # not a terminal: plain progress lines, not a bar
+    assert f"train run: resuming at step {killed_at} of 10" in out and "train run: step 10/10, loss " in out
     a, b = final_weights(ref), final_weights(run)
     assert a.keys() == b.keys()
     for key in a:
@@ -243,6 +246,8 @@ def test_launchers_train_one_run_per_seed(tmp_path, cache):
     cfgs = [smoke(steps=2, seed=s) for s in (0, 1)]
     runs = prepare_runs(cfgs, [tmp_path / f"seed_{s}" for s in (0, 1)])
     launch_local(runs[:1])  # a local subprocess
+    log = (runs[0] / "train.log").read_text()  # its output is a file: progress lines say where it is
+    assert "train seed_0: starting at step 0 of 2" in log and "train seed_0: step 2/2, loss " in log, log
     (job,) = launch_slurm(runs[1:], options=SlurmOptions(cluster="debug", folder=str(tmp_path / "slurm")))
     assert Path(job.result()) == runs[1].resolve()  # submitit's debug cluster runs the job in-process
     a, b = final_weights(runs[0]), final_weights(runs[1])

@@ -241,9 +241,11 @@ def run_condition(part: str, preset: str, cond: Condition, seed: int, run_dir: P
         state["data"] = load_study_data(cfg)
         n = CREDIT_CLIPS[preset]
         state["clips"] = clip_batch("object", cfg.model.image_size, cfg.horizon, n, max(2, n // 4), 12345)
+    print(f"diagnosing {run_dir.name}: decoder, probes, effective rank, credit at initialization", flush=True)
     record = diagnose(run_dir, cfg, cond, state["data"], SCALES[preset], device, part)
     record["init_share"] = init_audit(cfg, seed, state["clips"])["share"]
     atomic_text(cache, json.dumps(json_safe({**key, **record})))
+    print(f"{run_dir.name}: record written to {cache}", flush=True)
     return record
 
 

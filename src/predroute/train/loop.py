@@ -45,6 +45,7 @@ from predroute.train.schedule import build_optimizer, build_scheduler
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 # fields that change bookkeeping only, so a run may resume with other values of them
+PLAIN_EVERY_S = 30.0  # off a terminal: at most one progress line per this many seconds
 RUNTIME_FIELDS = ("device", "num_threads", "log_every", "checkpoint_every", "keep_checkpoints")
 
 
@@ -211,7 +212,14 @@ def _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start: int, 
     net = _wrap(model, env)
     model.train()
     bar = tqdm(total=cfg.steps, initial=start, desc=f"train {run.name}", disable=None if env.is_main else True)
-    t0 = time.perf_counter() - elapsed
+    # off a terminal (a log file, a worker, Slurm) the bar is off: plain lines instead, one per log record
+    # at most every PLAIN_EVERY_S seconds, so a log shows where a run is
+    lines = env.is_main and bar.disable
+    if lines:
+        print(f"train {run.name}: {'resuming at' if start else 'starting at'} step {start} of {cfg.steps}",
+              flush=True)
+    began = last_line = time.perf_counter()
+    t0 = began - elapsed  # the run's clock, across resumes
     for step in range(start, cfg.steps):
         lr = scheduler.get_last_lr()[0]
         batch = draw_batch(sampler, cfg.batch_size, env)
@@ -220,6 +228,9 @@ def _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start: int, 
         if done % cfg.log_every == 0 or done == cfg.steps:
             record = _record(done, loss, loss_dict, lr, time.perf_counter() - t0, env)
             bar.set_postfix(loss=f"{record['loss']:.4g}", lr=f"{lr:.2e}")
+            if lines and (time.perf_counter() - last_line >= PLAIN_EVERY_S or done == cfg.steps):
+                last_line = time.perf_counter()
+                print(_progress_line(run.name, done - start, done, cfg.steps, record, last_line - began), flush=True)
             if env.is_main:
                 with open(run / METRICS, "a") as f:
                     f.write(json.dumps(record) + "\n")
@@ -228,6 +239,15 @@ def _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start: int, 
             ckpt.save_checkpoint(run, done, model, state, cfg.keep_checkpoints)
         bar.update(1)
     bar.close()
+
+
+def _progress_line(name: str, steps: int, done: int, total: int, record: dict, seconds: float) -> str:
+    """'train NAME: step 700/1000, loss 0.0552, 0.75 s/step, about 4 min left', the rate from the
+    `steps` this process took in `seconds`."""
+    rate = seconds / max(1, steps)
+    left = (total - done) * rate
+    eta = f"about {left / 60:.0f} min left" if left >= 60 else f"{left:.0f} s left"
+    return f"train {name}: step {done}/{total}, loss {record['loss']:.4g}, {rate:.2f} s/step, {eta}"
 
 
 def _record(step: int, loss, loss_dict: dict, lr: float, seconds: float, env: DistEnv) -> dict:
