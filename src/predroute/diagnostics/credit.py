@@ -64,6 +64,12 @@ def regional_gradients(terms: Terms, obs_t, obs_th, grid: int = 4, chunk: int | 
 
     One forward; the R cotangents go through one batched backward (`chunk` regions at a time when
     memory is short, still from the same forward).
+
+    `is_grads_batched` runs the backward under PyTorch's legacy vmap, which has no batching rule for
+    the LayerNorm, GELU and CPU flash-attention backwards: those loop over the R cotangents. Measured
+    on the paper architecture (one thread), neither alternative was faster overall: `torch.func.vmap`
+    over `torch.func.vjp` (batches LayerNorm and GELU, not CPU flash attention), and batch-friendly
+    backward formulas for the three ops (faster at 1 clip per call, slower at 2 and 8).
     """
     acts, loss = terms(obs_t, obs_th)
     masks = region_masks(loss.shape[1], grid).to(loss)  # (R, Nt)
