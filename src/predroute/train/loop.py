@@ -44,8 +44,8 @@ from predroute.train.schedule import build_optimizer, build_scheduler
 
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
-# fields that change bookkeeping only, so a run may resume with other values of them
 PLAIN_EVERY_S = 30.0  # off a terminal: at most one progress line per this many seconds
+# fields that change bookkeeping only, so a run may resume with other values of them
 RUNTIME_FIELDS = ("device", "num_threads", "log_every", "checkpoint_every", "keep_checkpoints")
 
 
