@@ -161,21 +161,29 @@ def init_audit(cfg, seed: int, clips) -> dict:
 
 def credit_part(conds: list[Condition], preset: str, seeds, root: Path) -> dict:
     """Table C.1 (controlled, initialization) and the Figure C.1(a) credit maps."""
+    from tqdm.auto import tqdm
+
     from predroute.diagnostics import credit
     from predroute.diagnostics.credit_cli import clip_batch
 
     rows, maps, mats, shares = {}, {}, {}, {}
     clips = None
+    bar = tqdm(total=len(conds) * len(seeds), desc="credit at initialization", unit="model", disable=None)
     for cond in conds:
         cfg = run_config(preset, cond, seeds[0])
         clips = clips or clip_batch("object", cfg.model.image_size, cfg.horizon, CREDIT_CLIPS[preset],
                                     max(2, CREDIT_CLIPS[preset] // 4), 12345)
-        per = [init_audit(run_config(preset, cond, s), s, clips) for s in seeds]
+        per = []
+        for s in seeds:
+            bar.set_postfix_str(f"{cond.name}, seed {s}")
+            per.append(init_audit(run_config(preset, cond, s), s, clips))
+            bar.update(1)
         rows[cond.name] = {k: seed_stats([p[k] for p in per]) for k in ("share", "rank", "shuffled")}
         routing = sum(p["routing"].nan_to_num() for p in per) / len(per)  # averaged over initializations
         maps[cond.name] = credit.credit_map(routing, source=5)
         mats[cond.name] = sum(p["regions"].nan_to_num() for p in per) / len(per)
         shares[cond.name] = rows[cond.name]["share"]["mean"]
+    bar.close()
     root.mkdir(parents=True, exist_ok=True)
     credit.plot_credit_maps(maps, 5, 4, root / "credit_maps.png", shares)
     credit.plot_region_matrices(mats, root / "region_routing.png", shares)
