@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -209,8 +210,10 @@ def _diagnose_worker(args) -> None:
 
     run_dir, cfg, scale, root, device = args
     torch.set_num_threads(1)
+    start = time.time()
     record = diagnose_run(run_dir, cfg, load_study_data(cfg), scale, device, {}, cfg.seed)
     _write_cached(root / "diagnostics" / Path(run_dir).name, _cache_key(run_dir, scale), record)
+    print(f"diagnosed {Path(run_dir).name} ({time.time() - start:.0f} s)", flush=True)
 
 
 def diagnose_run(run_dir: Path, cfg, data, scale: DiagnosticScale, device: str, shared: dict, seed: int) -> dict:
