@@ -21,7 +21,9 @@ gradient only (no gradient to the pixels): 2x; the EMA target encodes the two fr
 each, on the N patch tokens only. L_online = N (vision) or 2N (special: M = N appended tokens). LayerNorm,
 softmax, GELU and the optimizer are not counted, so the fraction is a lower bound on useful work.
 
-Run: OMP_NUM_THREADS=1 python benchmarks/train_step.py [--steps 8] [--profile]
+Run: OMP_NUM_THREADS=1 python benchmarks/train_step.py [--steps 8] [--profile] [--chunks 2048,4096,0]
+`--chunks` also times predroute's step at each listed `ForecastModel.cpu_chunk_tokens` (0: no split),
+in the same rounds, which is how the default was chosen.
 """
 
 from __future__ import annotations
@@ -215,6 +217,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=8, help="timed steps per contender")
     parser.add_argument("--profile", action="store_true", help="always print the profiler table")
+    parser.add_argument("--chunks", type=lambda v: [int(c) for c in v.split(",")], default=[],
+                        help="comma-separated cpu_chunk_tokens values to time predroute at, besides its default")
     args = parser.parse_args()
     torch.set_num_threads(THREADS)
     cfg = get_preset("cpu")
@@ -226,6 +230,9 @@ def main() -> None:
     for interface in ("vision", "special"):
         m = dataclasses.replace(cfg.model, interface=interface)
         contenders = {k: make(k, m, cfg) for k in ("predroute", "reference")}
+        for tokens in args.chunks:
+            contenders[f"chunk={tokens}"] = make("predroute", m, cfg)
+            contenders[f"chunk={tokens}"][0].cpu_chunk_tokens = tokens
         times, peaks = time_steps(contenders, cfg, args.steps)
         flops = step_flops(m, cfg.batch_size) / 1e9
         med = {k: statistics.median(v) for k, v in times.items()}

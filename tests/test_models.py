@@ -288,3 +288,37 @@ def test_cpu_chunking_matches_the_whole_batch():
     acts, per_target = chunked.credit_terms(o_t, o_th)
     (g,) = torch.autograd.grad(per_target[4].sum(), acts)  # the last chunk's credit reaches acts
     assert g[4].abs().sum() > 0 and g[:4].abs().sum() == 0  # ... and only its own sample
+
+
+def _reference_block(blk, x, rope):
+    """Block.forward written out of place, heads split from a permuted view (the textbook form)."""
+    b, n, d = x.shape
+    q, k, v = blk.attn.qkv(blk.norm1(x)).view(b, n, 3, blk.attn.heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
+    if rope is not None:
+        q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+    o = torch.nn.functional.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, d)
+    x = x + blk.attn.proj(o)
+    return x + blk.mlp(blk.norm2(x))
+
+
+@pytest.mark.parametrize("positions", ["learned", "rope"])
+def test_block_in_place_residuals_change_no_value_or_gradient(positions):
+    # Block writes its residual sums (and, without autograd, the GELU) in place and splits heads so
+    # that the backward copies once: bit for bit the out-of-place computation, forward and backward
+    vit = VisionTransformer(16, 4, depth=1, width=32, heads=2, positions=positions)
+    torch.manual_seed(0)
+    for p in vit.parameters():  # non-trivial biases and norms, so every term carries a gradient
+        p.data.add_(0.1 * torch.randn_like(p))
+    blk, rope = vit.blocks[0], vit.rope(torch.arange(16))
+    x = torch.randn(3, 16, 32)
+    g_out = torch.randn(3, 16, 32)
+    grads = []
+    for fn in (blk, lambda x_, r: _reference_block(blk, x_, r)):
+        xi = x.clone().requires_grad_(True)
+        out = fn(xi, rope)
+        params = list(blk.parameters())
+        grads.append((out.detach(), *torch.autograd.grad(out, [xi, *params], g_out)))
+    for got, want in zip(*grads, strict=True):
+        assert torch.equal(got, want)
+    with torch.no_grad():
+        assert torch.equal(blk(x, rope), grads[1][0])  # the no-grad path gives the same values

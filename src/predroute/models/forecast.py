@@ -157,7 +157,7 @@ class ForecastModel(nn.Module):
         # (rank, world size) of a data-parallel run: every rank draws the shuffled routes' permutations
         # for the whole global batch and keeps its own block, so DDP equals one process (train.loop sets it)
         self.route_shard = (0, 1)
-        self.cpu_chunk_tokens = 2048  # see _chunks; 0 = never split the batch
+        self.cpu_chunk_tokens = 4096  # see _chunks; 0 = never split the batch
 
     # ------------------------------------------------------------------ interface gamma
     @property
@@ -204,21 +204,31 @@ class ForecastModel(nn.Module):
 
     def _chunks(self, batch: int, tokens: int) -> list[slice]:
         """Sample slices processed together. On the CPU, blocks of about `cpu_chunk_tokens` tokens keep
-        each layer's activations in cache (at the cpu preset, 32-frame blocks made a one-thread training
-        step 5-15% faster than the whole batch of 64, and the 128-frame target pass faster still);
-        elsewhere the whole batch. The result does not depend on it beyond fp32 rounding."""
+        a layer's activations near the cache; elsewhere the whole batch. At the cpu preset (one thread),
+        4096 tokens runs the target pass of each frame set (64 frames) and the online pass whole
+        (vision) or in two blocks (special); timed in interleaved rounds it made the step 3-5% faster
+        than 2048 and matched no split, though in one benchmark run the gap is within this machine's
+        noise (`benchmarks/train_step.py --chunks 2048,0`). The result does not depend on it beyond
+        fp32 rounding."""
         if self.special_pos.device.type != "cpu" or not self.cpu_chunk_tokens:
             return [slice(0, batch)]
         step = max(1, self.cpu_chunk_tokens // tokens)
         return [slice(i, min(i + step, batch)) for i in range(0, batch, step)]
 
+    def _map_chunks(self, fn, tokens: int, *tensors: Tensor | None) -> Tensor:
+        """fn over the sample blocks of `_chunks` (None passes through), concatenated; with one block,
+        fn of the tensors themselves (no slicing, no concatenating copy)."""
+        chunks = self._chunks(tensors[0].shape[0], tokens)
+        if len(chunks) == 1:
+            return fn(*tensors)
+        return torch.cat([fn(*(None if t is None else t[c] for t in tensors)) for c in chunks])
+
     def _targets(self, raw_t: Tensor, raw_th: Tensor) -> Tensor:  # (B, 3, H, W) x 2 -> r (B, N, Dt)
         # From the frames as given: a teacher with its own input size (224) resizes from the source.
-        size = self.target.image_size
-        x = torch.cat((resize_images(raw_t, size), resize_images(raw_th, size)))  # both frames, one pass
+        size, n = self.target.image_size, self.cfg.num_patches
         with torch.no_grad():
-            y = torch.cat([self.target(x[c]) for c in self._chunks(x.shape[0], self.cfg.num_patches)])
-        return residual_target(*y.chunk(2))
+            y_t, y_th = (self._map_chunks(self.target, n, resize_images(raw, size)) for raw in (raw_t, raw_th))
+        return residual_target(y_t, y_th)
 
     def _loss_terms(self, obs_t, obs_th, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor]:
         device = self.special_pos.device
@@ -228,8 +238,7 @@ class ForecastModel(nn.Module):
         perm = self._perm(acts.shape[0], generator)
         n_tokens = self.cfg.num_patches * (2 if self.interface.uses_special else 1)
         # Slices of acts keep acts itself in the graph, so credit_terms differentiates at it.
-        r_hat = torch.cat([self.interface.head(self.readout_tokens(acts[c], None if perm is None else perm[c]))
-                           for c in self._chunks(acts.shape[0], n_tokens)])
+        r_hat = self._map_chunks(lambda a, p: self.interface.head(self.readout_tokens(a, p)), n_tokens, acts, perm)
         _, per_target = forecast_loss(r_hat, r, self.cfg.loss_eps)
         return acts, per_target, r
 

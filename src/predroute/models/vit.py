@@ -67,8 +67,12 @@ class Attention(nn.Module):
         self.proj = Linear(width, width)
 
     def _heads(self, t: Tensor, parts: int) -> tuple[Tensor, ...]:  # (B, L, parts*D) -> parts x (B, h, L, dh)
+        """Strided views of t. Unbinding at the parts axis before transposing makes the backward stack
+        the parts' gradients straight into t's layout: one copy, where unbinding a permuted view costs a
+        stack and then a second, reshaping copy (the same values; the copy took ~1% of a cpu-preset
+        training step in the profiler)."""
         b, n, _ = t.shape
-        return t.view(b, n, parts, self.heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
+        return tuple(part.transpose(1, 2) for part in t.view(b, n, parts, self.heads, -1).unbind(2))
 
     def qkv_heads(self, h: Tensor, rope: Rope) -> tuple[Tensor, Tensor, Tensor]:  # h (B, L, D)
         q, k, v = self._heads(self.qkv(h), 3)
@@ -100,19 +104,17 @@ class Block(nn.Module):
     def attn_in(self, x: Tensor, rope: Rope) -> tuple[Tensor, Tensor, Tensor]:  # x (B, L, D)
         return self.attn.qkv_heads(self.norm1(x), rope)
 
-    def attn_out(self, x: Tensor, o: Tensor) -> Tensor:  # residual updates from attention output o
-        if not torch.is_grad_enabled():
-            return self._attn_out_no_grad(x, o)
-        x = x + self.attn.merge(o)
-        return x + self.mlp(self.norm2(x))
+    def attn_out(self, x: Tensor, o: Tensor) -> Tensor:
+        """Residual updates from attention output o: x + proj(o), then x + mlp(norm2(x)).
 
-    def _attn_out_no_grad(self, x: Tensor, o: Tensor) -> Tensor:
-        """`attn_out` without autograd (the target encoder, evaluation): the same values bit for bit
-        (fp32 addition is commutative), written in place into the fresh projection and MLP outputs
-        instead of new tensors, which saves allocations and cache traffic (~1% of a cpu-preset step)."""
+        Each residual sum is written in place into the branch output it adds to (the fresh projection
+        and fc2 outputs, which no backward reads), and without autograd the GELU runs in place too: the
+        same values bit for bit (fp32 addition is commutative) in fewer new tensors, which saves
+        allocations and cache traffic."""
         x = self.attn.merge(o).add_(x)
         fc1, act, fc2 = self.mlp
-        h = torch.ops.aten.gelu_(fc1(self.norm2(x)), approximate=act.approximate)
+        h = fc1(self.norm2(x))
+        h = act(h) if torch.is_grad_enabled() else torch.ops.aten.gelu_(h, approximate=act.approximate)
         return fc2(h).add_(x)
 
     def forward(self, x: Tensor, rope: Rope = None) -> Tensor:  # (B, L, D) -> (B, L, D)
