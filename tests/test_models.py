@@ -322,3 +322,21 @@ def test_block_in_place_residuals_change_no_value_or_gradient(positions):
         assert torch.equal(got, want)
     with torch.no_grad():
         assert torch.equal(blk(x, rope), grads[1][0])  # the no-grad path gives the same values
+
+
+def test_patch_embedding_is_the_stride_p_convolution_for_either_pixel_layout():
+    vit = VisionTransformer(16, 4, depth=1, width=8, heads=2, positions="rope")
+    torch.manual_seed(0)
+    vit.patch_embed.bias.data.normal_()
+    x = torch.rand(2, 3, 16, 16)
+    conv = torch.nn.functional.conv2d(x, vit.patch_embed.weight.view(8, 3, 4, 4), vit.patch_embed.bias, stride=4)
+    want = conv.flatten(2).transpose(1, 2)  # (B, N, D), patches in raster order
+    got = vit.embed(x)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    # channels-last pixels (uint8 frames converted by as_float_images) give the same values bit for bit
+    assert torch.equal(vit.embed(x.contiguous(memory_format=torch.channels_last)), got)
+    (g,) = torch.autograd.grad(vit.embed(x).pow(2).sum(), vit.patch_embed.weight)
+    (g_conv,) = torch.autograd.grad(
+        torch.nn.functional.conv2d(x, vit.patch_embed.weight.view(8, 3, 4, 4), vit.patch_embed.bias, stride=4)
+        .pow(2).sum(), vit.patch_embed.weight)
+    torch.testing.assert_close(g, g_conv, rtol=1e-4, atol=1e-6)

@@ -52,9 +52,14 @@ class Linear(nn.Linear):
     """
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.device.type != "cpu" or self.bias is None or torch.is_autocast_enabled("cpu"):
-            return F.linear(x, self.weight, self.bias)
-        return torch.matmul(x, self.weight.t()).add_(self.bias)
+        return linear(x, self.weight, self.bias)
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    """F.linear, as `Linear` computes it: on the CPU a plain matmul plus an in-place bias add."""
+    if x.device.type != "cpu" or bias is None or torch.is_autocast_enabled("cpu"):
+        return F.linear(x, weight, bias)
+    return torch.matmul(x, weight.t()).add_(bias)
 
 
 class Attention(nn.Module):
@@ -162,10 +167,15 @@ class VisionTransformer(nn.Module):
     def embed(self, x: Tensor) -> Tensor:  # (B, 3, H, W) in [0, 1] -> first-block input (B, N, D)
         x = resize_images(x, self.image_size)
         b, p, g = x.shape[0], self.patch_size, self.grid
-        # Pixels stay in [0, 1]: any affine rescaling is absorbed by patch_embed.
-        patches = x.view(b, 3, g, p, g, p).permute(0, 2, 4, 1, 3, 5).reshape(b, g * g, 3 * p * p)
-        tokens = self.patch_embed(patches)
-        return tokens + self.pos_embed if self.pos_embed is not None else tokens
+        # Pixels stay in [0, 1]: any affine rescaling is absorbed by patch_embed. Patch vectors are
+        # gathered in (row, column, channel) order: from channels-last pixels, which is what uint8
+        # frames become (`as_float_images`), the one copy reads runs of p * 3 floats, not single ones
+        # (0.3 ms instead of 0.8 ms for 64 frames at the cpu preset). patch_embed.weight keeps the
+        # (channel, row, column) columns of a stride-p convolution's kernel; it is reordered to match.
+        patches = x.permute(0, 2, 3, 1).reshape(b, g, p, g, p, 3).permute(0, 1, 3, 2, 4, 5).reshape(b, g * g, -1)
+        weight = self.patch_embed.weight.view(self.width, 3, p, p).permute(0, 2, 3, 1).reshape(self.width, -1)
+        tokens = linear(patches, weight, self.patch_embed.bias)
+        return tokens.add_(self.pos_embed) if self.pos_embed is not None else tokens
 
     def forward(self, x: Tensor) -> Tensor:  # (B, 3, H, W) -> (B, N, D)
         h = self.embed(x)
