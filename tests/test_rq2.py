@@ -50,6 +50,15 @@ def test_credit_part_writes_table_c1_and_credit_maps(tmp_path, capsys):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
 
 
+def test_credit_part_in_worker_processes_equals_one_process(tmp_path):
+    one = rq2.main(part="credit", preset="smoke", seeds=(0, 1), out=str(tmp_path / "one"), jobs=1)["rows"]
+    two = rq2.main(part="credit", preset="smoke", seeds=(0, 1), out=str(tmp_path / "two"), jobs=2)["rows"]
+    assert one.keys() == two.keys()
+    for name in one:
+        for metric in ("share", "rank", "shuffled"):  # each seed's value, in seed order
+            assert two[name][metric]["seeds"] == pytest.approx(one[name][metric]["seeds"], rel=1e-5), (name, metric)
+
+
 def test_trained_tables_group_rows_and_show_missing_as_dashes():
     cell = lambda *v: rq2.seed_stats(list(v))
     rows = {}

@@ -117,8 +117,8 @@ def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,
         out: the study's output folder.
         steps: training steps instead of the preset's (a shorter study; runs are named by it).
         device: auto | cpu | cuda, for the frozen diagnostics.
-        jobs: runs trained and diagnosed at a time, as local one-thread processes (CPU); 1 does all in
-            this process.
+        jobs: runs trained and diagnosed (part credit: initializations audited) at a time, as local
+            one-thread processes (CPU); 1 does all in this process.
         reuse: other study folders (e.g. an RQ1 study's --out) whose finished runs are copied in where
             their config equals a planned run's, instead of training that run again. Finished runs of
             this study's other parts are always reused.
@@ -129,7 +129,7 @@ def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,
     conds = conditions(part)
     root = Path(out)
     if part == "credit":
-        results = credit_part(conds, preset, seeds, root)
+        results = credit_part(conds, preset, seeds, root, jobs)
     else:
         for folder in reuse:
             if not (Path(folder) / "runs").is_dir():
@@ -159,31 +159,58 @@ def init_audit(cfg, seed: int, clips) -> dict:
             "shuffled": a["shuffled"].nanmean().item(), "routing": a["routing"], "regions": a["regions"]}
 
 
-def credit_part(conds: list[Condition], preset: str, seeds, root: Path) -> dict:
-    """Table C.1 (controlled, initialization) and the Figure C.1(a) credit maps."""
+def _audit_worker(cfg, seed: int, clips) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    return init_audit(cfg, seed, clips)
+
+
+def init_audits(cfg_of, tasks: list[tuple[str, int]], clips, jobs: int = 1) -> dict:
+    """init_audit of every (condition name, seed) task, `jobs` at a time as one-thread local processes
+    (1: all in this process), with a progress bar over the audited models."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
     from tqdm.auto import tqdm
 
+    audits = {}
+    bar = tqdm(total=len(tasks), desc="credit at initialization", unit="model", disable=None)
+    if jobs > 1 and len(tasks) > 1:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_audit_worker, cfg_of(*task), task[1], clips): task for task in tasks}
+            for future in as_completed(futures):
+                audits[futures[future]] = future.result()
+                bar.set_postfix_str(f"{futures[future][0]}, seed {futures[future][1]}")
+                bar.update(1)
+    else:
+        for task in tasks:
+            bar.set_postfix_str(f"{task[0]}, seed {task[1]}")
+            audits[task] = init_audit(cfg_of(*task), task[1], clips)
+            bar.update(1)
+    bar.close()
+    return audits
+
+
+def credit_part(conds: list[Condition], preset: str, seeds, root: Path, jobs: int = 1) -> dict:
+    """Table C.1 (controlled, initialization) and the Figure C.1(a) credit maps."""
     from predroute.diagnostics import credit
     from predroute.diagnostics.credit_cli import clip_batch
 
+    by_name = {cond.name: cond for cond in conds}
+    cfg_of = lambda name, seed: run_config(preset, by_name[name], seed)  # noqa: E731
+    cfg = cfg_of(conds[0].name, seeds[0])  # every condition of a preset shares the image size and horizon
+    clips = clip_batch("object", cfg.model.image_size, cfg.horizon, CREDIT_CLIPS[preset],
+                       max(2, CREDIT_CLIPS[preset] // 4), 12345)
+    audits = init_audits(cfg_of, [(cond.name, s) for cond in conds for s in seeds], clips, jobs)
     rows, maps, mats, shares = {}, {}, {}, {}
-    clips = None
-    bar = tqdm(total=len(conds) * len(seeds), desc="credit at initialization", unit="model", disable=None)
     for cond in conds:
-        cfg = run_config(preset, cond, seeds[0])
-        clips = clips or clip_batch("object", cfg.model.image_size, cfg.horizon, CREDIT_CLIPS[preset],
-                                    max(2, CREDIT_CLIPS[preset] // 4), 12345)
-        per = []
-        for s in seeds:
-            bar.set_postfix_str(f"{cond.name}, seed {s}")
-            per.append(init_audit(run_config(preset, cond, s), s, clips))
-            bar.update(1)
+        per = [audits[(cond.name, s)] for s in seeds]
         rows[cond.name] = {k: seed_stats([p[k] for p in per]) for k in ("share", "rank", "shuffled")}
         routing = sum(p["routing"].nan_to_num() for p in per) / len(per)  # averaged over initializations
         maps[cond.name] = credit.credit_map(routing, source=5)
         mats[cond.name] = sum(p["regions"].nan_to_num() for p in per) / len(per)
         shares[cond.name] = rows[cond.name]["share"]["mean"]
-    bar.close()
     root.mkdir(parents=True, exist_ok=True)
     credit.plot_credit_maps(maps, 5, 4, root / "credit_maps.png", shares)
     credit.plot_region_matrices(mats, root / "region_routing.png", shares)
