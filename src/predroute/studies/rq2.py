@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -176,18 +177,24 @@ def init_audits(cfg_of, tasks: list[tuple[str, int]], clips, jobs: int = 1) -> d
 
     audits = {}
     bar = tqdm(total=len(tasks), desc="credit at initialization", unit="model", disable=None)
+    start = time.perf_counter()
+
+    def done(task, audit) -> None:
+        audits[task] = audit
+        bar.set_postfix_str(f"{task[0]}, seed {task[1]}")
+        bar.update(1)
+        if bar.disable:  # off a terminal (a log file): one line per audited model instead of the bar
+            print(f"credit at initialization: {task[0]}, seed {task[1]} audited ({len(audits)}/{len(tasks)}, "
+                  f"{time.perf_counter() - start:.0f} s)", flush=True)
+
     if jobs > 1 and len(tasks) > 1:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(_audit_worker, cfg_of(*task), task[1], clips): task for task in tasks}
             for future in as_completed(futures):
-                audits[futures[future]] = future.result()
-                bar.set_postfix_str(f"{futures[future][0]}, seed {futures[future][1]}")
-                bar.update(1)
+                done(futures[future], future.result())
     else:
         for task in tasks:
-            bar.set_postfix_str(f"{task[0]}, seed {task[1]}")
-            audits[task] = init_audit(cfg_of(*task), task[1], clips)
-            bar.update(1)
+            done(task, init_audit(cfg_of(*task), task[1], clips))
     bar.close()
     return audits
 
