@@ -6,7 +6,9 @@ The `paper` model shape (12 blocks, width 192, 128x128 input, 8x8 patch grid) at
 tabletop clips. For each micro-batch size (clips per call), the 16 regional gradients of all clips are
 computed two ways, and the same-region shares and the times are printed side by side:
   batched    one forward + one batched backward (`is_grads_batched`), what credit.py uses;
-  16-pass    16 x (forward + backward), the naive loop (`regional_gradients_loop`).
+  16-pass    16 x (forward + backward), the naive loop (`regional_gradients_loop`);
+  1F+16B     one forward and 16 single backwards on its retained graph, the plain way to share the
+             forward (timed only: it is what the batched backward has to beat to be worth batching).
 Also printed, to explain the ratio: the forward alone (F: credit_terms, teacher included) and one
 backward (Bk: one region's gradient), and the speed-up that sharing the forward can give at most when
 the batched backward costs exactly 16 single backwards: 16 (F + Bk) / (F + 16 Bk).
@@ -42,6 +44,14 @@ def over_clips(fn, terms, obs_t, obs_th, micro: int):
     """Regional gradients of all clips, `micro` clips per call: (R, n, N, D)."""
     parts = [fn(terms, obs_t[s:s + micro], obs_th[s:s + micro]).detach() for s in range(0, len(obs_t), micro)]
     return torch.cat(parts, dim=1)
+
+
+def shared_forward(terms, obs_t, obs_th, grid: int = 4):
+    """The regional gradients from one forward and R single backwards on its retained graph."""
+    acts, loss = terms(obs_t, obs_th)
+    masks = credit.region_masks(loss.shape[1], grid).to(loss)
+    return torch.stack([torch.autograd.grad((loss * m).sum(), acts, retain_graph=r + 1 < len(masks))[0]
+                        for r, m in enumerate(masks)])
 
 
 def one_pass(terms, obs_t, obs_th, micro: int) -> tuple[float, float]:
@@ -80,19 +90,20 @@ def main() -> None:
           f"torch threads {torch.get_num_threads()}; best of {args.repeats}; load average "
           f"{os.getloadavg()[0]:.1f} (shared machine)")
     header = (f"{'micro':>5s} {'batched s':>10s} {'16-pass s':>10s} {'speed-up':>9s} {'share batched':>14s} "
-              f"{'share 16-pass':>14s} {'F s':>7s} {'Bk s':>7s} {'bound':>6s}")
+              f"{'share 16-pass':>14s} {'F s':>7s} {'Bk s':>7s} {'bound':>6s} {'1F+16B s':>9s}")
     print(header)
     for micro in args.micro:
         batched = partial(over_clips, credit.regional_gradients, terms, obs_t, obs_th, micro)
         looped = partial(over_clips, credit.regional_gradients_loop, terms, obs_t, obs_th, micro)
         t_b, g_b = timed(batched, args.repeats)
         t_l, g_l = timed(looped, args.repeats)
+        t_s, _ = timed(partial(over_clips, shared_forward, terms, obs_t, obs_th, micro), args.repeats)
         f, b = min((one_pass(terms, obs_t, obs_th, micro) for _ in range(args.repeats)), key=sum)
         s_b, s_l = (credit.same_region_share_from_routing(credit.routing_matrix(g), 4).mean().item()
                     for g in (g_b, g_l))
         bound = 16 * (f + b) / (f + 16 * b)
         print(f"{micro:5d} {t_b:10.3f} {t_l:10.3f} {t_l / t_b:8.2f}x {s_b:14.6f} {s_l:14.6f} "
-              f"{f:7.3f} {b:7.3f} {bound:5.2f}x")
+              f"{f:7.3f} {b:7.3f} {bound:5.2f}x {t_s:9.3f}")
         rel = ((g_b - g_l).norm() / g_l.norm()).item()
         print(f"      relative difference of the regional gradients, batched vs 16-pass: {rel:.1e}")
     if args.profile:
