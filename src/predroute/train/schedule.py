@@ -40,9 +40,9 @@ FUSED_DEVICES = ("cpu", "cuda")  # where torch.optim.AdamW has its fused (one-ke
 def build_optimizer(model: nn.Module, cfg) -> torch.optim.AdamW:
     """AdamW over the trainable parameters of `model` with the groups of `param_groups`.
 
-    Fused where PyTorch has the kernel (all parameters on the CPU or all on CUDA): the same update as
-    the per-tensor loop, one pass over all tensors; at the cpu preset on one thread the step takes
-    0.7 ms instead of 2.6 ms. A checkpoint keeps the flag with the optimizer state, so a resumed run
+    Fused where PyTorch has the kernel (all parameters on the CPU or all on CUDA): the update rule of
+    the per-tensor loop (equal to it up to fp32 rounding) in one pass over all tensors; at the cpu
+    preset on one thread the step takes 0.7 ms instead of 2.6 ms. A checkpoint keeps the flag with the optimizer state, so a resumed run
     steps exactly as it did before.
     """
     groups = param_groups(model, cfg.weight_decay)
