@@ -97,6 +97,34 @@ def test_weight_decay_on_matrices_only():
     assert decayed | kept == {n for n, p in model.named_parameters() if p.requires_grad}
 
 
+def test_optimizer_is_fused_on_the_cpu_and_its_checkpoint_keeps_how_it_steps():
+    from predroute.models.forecast import build_model
+    from predroute.train.schedule import build_optimizer
+
+    cfg = get_preset("smoke")
+    model = build_model(cfg.model, seed=0)
+    fused = build_optimizer(model, cfg)
+    assert all(g["fused"] for g in fused.param_groups)
+    loop = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas))
+    for opt in (fused, loop):  # one step each from the same gradients: the same update up to rounding
+        model.zero_grad()
+        model(*(torch.randint(0, 256, (2, cfg.data_size, cfg.data_size, 3), dtype=torch.uint8,
+                              generator=torch.Generator().manual_seed(k)) for k in (1, 2)))[0].backward()
+        before = [p.detach().clone() for g in opt.param_groups for p in g["params"]]
+        opt.step()
+        moved = [p.detach() - b for p, b in zip((p for g in opt.param_groups for p in g["params"]), before)]
+        if opt is fused:
+            fused_moves = moved
+            for p, b in zip((p for g in opt.param_groups for p in g["params"]), before):
+                p.data.copy_(b)  # undo, so the loop steps from the same weights
+    for a, b in zip(fused_moves, moved, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-8)
+    # a checkpoint written by an unfused optimizer (before fused became the default) resumes unfused
+    resumed = build_optimizer(model, cfg)
+    resumed.load_state_dict(loop.state_dict())
+    assert not any(g["fused"] for g in resumed.param_groups)
+
+
 def test_presets_and_bad_name(capsys):
     assert set(PRESETS) >= {"paper", "cpu", "smoke"}
     paper, cpu = get_preset("paper"), get_preset("cpu")
