@@ -106,18 +106,19 @@ def test_optimizer_is_fused_on_the_cpu_and_its_checkpoint_keeps_how_it_steps():
     fused = build_optimizer(model, cfg)
     assert all(g["fused"] for g in fused.param_groups)
     loop = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas))
-    for opt in (fused, loop):  # one step each from the same gradients: the same update up to rounding
+    frames = [torch.randint(0, 256, (2, cfg.data_size, cfg.data_size, 3), dtype=torch.uint8,
+                            generator=torch.Generator().manual_seed(k)) for k in (1, 2)]
+    params = [p for g in fused.param_groups for p in g["params"]]  # the loop's groups hold them in this order
+    start = [p.detach().clone() for p in params]
+    moves = []
+    for opt in (fused, loop):  # one step each from the same weights and gradients
+        for p, s in zip(params, start, strict=True):
+            p.data.copy_(s)
         model.zero_grad()
-        model(*(torch.randint(0, 256, (2, cfg.data_size, cfg.data_size, 3), dtype=torch.uint8,
-                              generator=torch.Generator().manual_seed(k)) for k in (1, 2)))[0].backward()
-        before = [p.detach().clone() for g in opt.param_groups for p in g["params"]]
+        model(*frames)[0].backward()
         opt.step()
-        moved = [p.detach() - b for p, b in zip((p for g in opt.param_groups for p in g["params"]), before)]
-        if opt is fused:
-            fused_moves = moved
-            for p, b in zip((p for g in opt.param_groups for p in g["params"]), before):
-                p.data.copy_(b)  # undo, so the loop steps from the same weights
-    for a, b in zip(fused_moves, moved, strict=True):
+        moves.append([p.detach() - s for p, s in zip(params, start, strict=True)])
+    for a, b in zip(*moves, strict=True):  # the same update up to rounding
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-8)
     # a checkpoint written by an unfused optimizer (before fused became the default) resumes unfused
     resumed = build_optimizer(model, cfg)

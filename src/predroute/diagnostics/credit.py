@@ -69,7 +69,9 @@ def regional_gradients(terms: Terms, obs_t, obs_th, grid: int = 4, chunk: int | 
     the LayerNorm, GELU and CPU flash-attention backwards: those loop over the R cotangents. Measured
     on the paper architecture (one thread), neither alternative was faster overall: `torch.func.vmap`
     over `torch.func.vjp` (batches LayerNorm and GELU, not CPU flash attention), and batch-friendly
-    backward formulas for the three ops (faster at 1 clip per call, slower at 2 and 8).
+    backward formulas for the three ops (faster at 1 clip per call, slower at 2 and 8). At 8 clips per
+    call, R single backwards on the retained graph beat this batched one (`benchmarks/credit.py`,
+    column 1F+16B); at 1 and 2 clips the batched backward is faster.
     """
     acts, loss = terms(obs_t, obs_th)
     masks = region_masks(loss.shape[1], grid).to(loss)  # (R, Nt)

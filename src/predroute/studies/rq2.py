@@ -167,9 +167,9 @@ def _audit_worker(cfg, seed: int, clips) -> dict:
     return init_audit(cfg, seed, clips)
 
 
-def init_audits(cfg_of, tasks: list[tuple[str, int]], clips, jobs: int = 1) -> dict:
-    """init_audit of every (condition name, seed) task, `jobs` at a time as one-thread local processes
-    (1: all in this process), with a progress bar over the audited models."""
+def init_audits(tasks: dict[tuple[str, int], object], clips, jobs: int = 1) -> dict:
+    """init_audit of every (condition name, seed) -> config task, `jobs` at a time as one-thread local
+    processes (1: all in this process), with a progress bar over the audited models."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -189,12 +189,12 @@ def init_audits(cfg_of, tasks: list[tuple[str, int]], clips, jobs: int = 1) -> d
 
     if jobs > 1 and len(tasks) > 1:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(_audit_worker, cfg_of(*task), task[1], clips): task for task in tasks}
+            futures = {pool.submit(_audit_worker, cfg, task[1], clips): task for task, cfg in tasks.items()}
             for future in as_completed(futures):
                 done(futures[future], future.result())
     else:
-        for task in tasks:
-            done(task, init_audit(cfg_of(*task), task[1], clips))
+        for task, cfg in tasks.items():
+            done(task, init_audit(cfg, task[1], clips))
     bar.close()
     return audits
 
@@ -204,12 +204,11 @@ def credit_part(conds: list[Condition], preset: str, seeds, root: Path, jobs: in
     from predroute.diagnostics import credit
     from predroute.diagnostics.credit_cli import clip_batch
 
-    by_name = {cond.name: cond for cond in conds}
-    cfg_of = lambda name, seed: run_config(preset, by_name[name], seed)  # noqa: E731
-    cfg = cfg_of(conds[0].name, seeds[0])  # every condition of a preset shares the image size and horizon
+    tasks = {(cond.name, s): run_config(preset, cond, s) for cond in conds for s in seeds}
+    cfg = next(iter(tasks.values()))  # every condition of a preset shares the image size and horizon
     clips = clip_batch("object", cfg.model.image_size, cfg.horizon, CREDIT_CLIPS[preset],
                        max(2, CREDIT_CLIPS[preset] // 4), 12345)
-    audits = init_audits(cfg_of, [(cond.name, s) for cond in conds for s in seeds], clips, jobs)
+    audits = init_audits(tasks, clips, jobs)
     rows, maps, mats, shares = {}, {}, {}, {}
     for cond in conds:
         per = [audits[(cond.name, s)] for s in seeds]
