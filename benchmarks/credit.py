@@ -12,6 +12,12 @@ computed two ways, and the same-region shares and the times are printed side by 
 Also printed, to explain the ratio: the forward alone (F: credit_terms, teacher included) and one
 backward (Bk: one region's gradient), and the speed-up that sharing the forward can give at most when
 the batched backward costs exactly 16 single backwards: 16 (F + Bk) / (F + 16 Bk).
+A second line per micro-batch size splits the speed-up into work and rate. Work: the matrix-product
+FLOPs of each path as `torch.utils.flop_counter` counts them on one forward (F) and one single backward
+(Bk) - batched F + 16 Bk, 16-pass 16 (F + Bk); the CPU flash-attention kernels are not counted, in
+either path. Rate: each path's FLOPs over its time. speed-up = work ratio x rate ratio, so a target
+speed-up above the work ratio needs the batched path to run faster per FLOP than the loop; the line
+prints by how much.
 Runs with ONE torch thread (printed). `--profile` prints the top operators of one batched call.
 """
 
@@ -25,6 +31,7 @@ from functools import partial
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
+from train_step import matmul_peak  # noqa: E402  (benchmarks/, next to this script)
 
 from predroute.diagnostics import credit  # noqa: E402
 from predroute.diagnostics.credit_cli import clip_batch, init_config  # noqa: E402
@@ -66,6 +73,21 @@ def one_pass(terms, obs_t, obs_th, micro: int) -> tuple[float, float]:
     return fwd, bwd
 
 
+def work(terms, obs_t, obs_th, micro: int) -> tuple[float, float]:
+    """(forward FLOPs, single-backward FLOPs) summed over the micro-batches, as `FlopCounterMode` counts."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    fwd = bwd = 0
+    for s in range(0, len(obs_t), micro):
+        with FlopCounterMode(display=False) as count:
+            acts, loss = terms(obs_t[s:s + micro], obs_th[s:s + micro])
+        fwd += count.get_total_flops()
+        with FlopCounterMode(display=False) as count:
+            torch.autograd.grad(loss[:, :4].sum(), acts)
+        bwd += count.get_total_flops()
+    return float(fwd), float(bwd)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--interface", default="vision", choices=["vision", "special", "shuffled"])
@@ -73,6 +95,7 @@ def main() -> None:
     ap.add_argument("--clips", type=int, default=8)
     ap.add_argument("--micro", type=int, nargs="+", default=[1, 2, 8])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--target", type=float, default=5.0, help="speed-up target the work line refers to")
     ap.add_argument("--profile", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -83,6 +106,7 @@ def main() -> None:
     model = build_model(cfg.model, seed=0).eval()
     obs_t, obs_th = clip_batch("object", cfg.model.image_size, cfg.horizon, args.clips, 2, 12345)
     terms = model.credit_terms
+    peak = matmul_peak()
     m = cfg.model
     side = m.image_size // m.patch_size
     print(f"preset {args.preset}: depth {m.depth}, width {m.width}, {m.image_size}x{m.image_size} input, "
@@ -106,6 +130,13 @@ def main() -> None:
               f"{f:7.3f} {b:7.3f} {bound:5.2f}x {t_s:9.3f}")
         rel = ((g_b - g_l).norm() / g_l.norm()).item()
         print(f"      relative difference of the regional gradients, batched vs 16-pass: {rel:.1e}")
+        wf, wb = work(terms, obs_t, obs_th, micro)
+        w_b, w_l = wf + 16 * wb, 16 * (wf + wb)
+        r_b, r_l = w_b / t_b / 1e9, w_l / t_l / 1e9
+        print(f"      work: batched {w_b / 1e9:.1f} GFLOP, 16-pass {w_l / 1e9:.1f} GFLOP, ratio {w_l / w_b:.2f}x; "
+              f"rate: batched {r_b:.1f} GFLOP/s, 16-pass {r_l:.1f} GFLOP/s; {args.target:g}x needs the batched "
+              f"path at {args.target * w_b / w_l:.2f}x the loop's rate ({args.target * w_b / w_l * r_l:.0f} "
+              f"GFLOP/s; this thread's matmul peak {peak:.0f})")
     if args.profile:
         profile(terms, obs_t[: args.micro[-1]], obs_th[: args.micro[-1]])
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,12 +183,11 @@ def diagnose_runs(runs: dict, scale: DiagnosticScale, root: Path, device: str, j
     out = {k: _read_cached(folder(run_dir), _cache_key(run_dir, scale)) for k, (run_dir, _) in runs.items()}
     todo = [k for k, record in out.items() if record is None]
     if jobs > 1 and device == "cpu" and len(todo) > 1 and all(runs[k][1].model.target == "ema" for k in todo):
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from predroute.studies.workers import run_tasks
 
         print(f"diagnosing {len(todo)} runs, {jobs} at a time", flush=True)
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            list(pool.map(_diagnose_worker, [(*runs[k], scale, root, device) for k in todo]))
+        run_tasks(_diagnose_and_cache, {k: (*runs[k], scale, root, device) for k in todo}, jobs,
+                  label="diagnosed", name=lambda k: Path(runs[k][0]).name)
         out.update({k: _read_cached(folder(runs[k][0]), _cache_key(runs[k][0], scale)) for k in todo})
     data = None
     shared: dict[int, object] = {}  # seed -> decoder shared by both interfaces under a frozen target
@@ -204,16 +202,10 @@ def diagnose_runs(runs: dict, scale: DiagnosticScale, root: Path, device: str, j
     return out
 
 
-def _diagnose_worker(args) -> None:
-    """One run's diagnostics in a worker process (one torch thread), written to the cache."""
-    import torch
-
-    run_dir, cfg, scale, root, device = args
-    torch.set_num_threads(1)
-    start = time.time()
+def _diagnose_and_cache(run_dir, cfg, scale: DiagnosticScale, root: Path, device: str) -> None:
+    """One run's diagnostics, as a worker task: computed from its own data and written to the cache."""
     record = diagnose_run(run_dir, cfg, load_study_data(cfg), scale, device, {}, cfg.seed)
     _write_cached(root / "diagnostics" / Path(run_dir).name, _cache_key(run_dir, scale), record)
-    print(f"diagnosed {Path(run_dir).name} ({time.time() - start:.0f} s)", flush=True)
 
 
 def diagnose_run(run_dir: Path, cfg, data, scale: DiagnosticScale, device: str, shared: dict, seed: int) -> dict:

@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -160,43 +159,13 @@ def init_audit(cfg, seed: int, clips) -> dict:
             "shuffled": a["shuffled"].nanmean().item(), "routing": a["routing"], "regions": a["regions"]}
 
 
-def _audit_worker(cfg, seed: int, clips) -> dict:
-    import torch
-
-    torch.set_num_threads(1)
-    return init_audit(cfg, seed, clips)
-
-
 def init_audits(tasks: dict[tuple[str, int], object], clips, jobs: int = 1) -> dict:
     """init_audit of every (condition name, seed) -> config task, `jobs` at a time as one-thread local
-    processes (1: all in this process), with a progress bar over the audited models."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    processes (1: all in this process), with progress over the audited models (`run_tasks`)."""
+    from predroute.studies.workers import run_tasks
 
-    from tqdm.auto import tqdm
-
-    audits = {}
-    bar = tqdm(total=len(tasks), desc="credit at initialization", unit="model", disable=None)
-    start = time.perf_counter()
-
-    def done(task, audit) -> None:
-        audits[task] = audit
-        bar.set_postfix_str(f"{task[0]}, seed {task[1]}")
-        bar.update(1)
-        if bar.disable:  # off a terminal (a log file): one line per audited model instead of the bar
-            print(f"credit at initialization: {task[0]}, seed {task[1]} audited ({len(audits)}/{len(tasks)}, "
-                  f"{time.perf_counter() - start:.0f} s)", flush=True)
-
-    if jobs > 1 and len(tasks) > 1:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(_audit_worker, cfg, task[1], clips): task for task, cfg in tasks.items()}
-            for future in as_completed(futures):
-                done(futures[future], future.result())
-    else:
-        for task, cfg in tasks.items():
-            done(task, init_audit(cfg, task[1], clips))
-    bar.close()
-    return audits
+    return run_tasks(init_audit, {task: (cfg, task[1], clips) for task, cfg in tasks.items()}, jobs,
+                     label="credit at initialization", name=lambda task: f"{task[0]}, seed {task[1]}")
 
 
 def credit_part(conds: list[Condition], preset: str, seeds, root: Path, jobs: int = 1) -> dict:
@@ -251,8 +220,11 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
         from predroute.studies.rq1 import fill_data_caches
 
         fill_data_caches([cfg for *_, cfg in todo])
-        _in_workers([(part, preset, cond, seed, run_dir, cfg, cache_of(run_dir), key, device)
-                     for cond, seed, run_dir, cfg in todo], jobs, root / "logs" / part)
+        from predroute.studies.workers import run_tasks
+
+        run_tasks(_run_condition, {run_dir: (part, preset, cond, seed, run_dir, cfg, cache_of(run_dir), key, device)
+                                   for cond, seed, run_dir, cfg in todo},
+                  jobs, label="trained and diagnosed", name=lambda run_dir: run_dir.name, logs=root / "logs" / part)
         records.update({run_dir: _read_json(cache_of(run_dir), key) for _, _, run_dir, _ in todo})
     state: dict = {}
     for cond, seed, run_dir, cfg in planned:  # whatever no worker did (jobs = 1, or a GPU), in this process
@@ -290,39 +262,9 @@ def run_condition(part: str, preset: str, cond: Condition, seed: int, run_dir: P
     return record
 
 
-def _in_workers(tasks: list[tuple], jobs: int, logs: Path) -> None:
-    """run_condition for each task in `jobs` one-thread worker processes; each worker's output goes to
-    logs/<run>.log, and one line per finished run to this process's output."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    logs.mkdir(parents=True, exist_ok=True)
-    print(f"training and diagnosing {len(tasks)} runs, {jobs} at a time; logs: {logs}/<run>.log", flush=True)
-    failed = []
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_worker, task, logs / f"{task[4].name}.log"): task for task in tasks}
-        for done, future in enumerate(as_completed(futures), 1):
-            run_dir = futures[future][4]
-            try:
-                seconds = future.result()
-                print(f"[{done}/{len(tasks)}] {run_dir} ({seconds:.0f} s)", flush=True)
-            except Exception as err:  # the others go on; this run is reported at the end
-                failed.append(f"{run_dir} ({type(err).__name__}: {err}; see {logs / run_dir.name}.log)")
-    if failed:
-        raise UserError("RQ2 runs failed: " + "; ".join(failed))
-
-
-def _worker(task: tuple, log: Path) -> float:
-    import contextlib
-    import time
-
-    import torch
-
-    torch.set_num_threads(1)
-    start = time.time()
-    with open(log, "a", buffering=1) as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
-        run_condition(*task, state={})
-    return time.time() - start
+def _run_condition(*task) -> dict:
+    """run_condition as a worker task, with a fresh per-process state."""
+    return run_condition(*task, state={})
 
 
 def copy_equal_runs(planned: list[tuple[Path, object]], folders: list[Path]) -> None:
