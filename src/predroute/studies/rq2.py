@@ -218,10 +218,9 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
     todo = [item for item in planned if records[item[2]] is None]
     if todo and jobs > 1 and device == "cpu":
         from predroute.studies.rq1 import fill_data_caches
-
-        fill_data_caches([cfg for *_, cfg in todo])
         from predroute.studies.workers import run_tasks
 
+        fill_data_caches([cfg for *_, cfg in todo])
         run_tasks(_run_condition, {run_dir: (part, preset, cond, seed, run_dir, cfg, cache_of(run_dir), key, device)
                                    for cond, seed, run_dir, cfg in todo},
                   jobs, label="trained and diagnosed", name=lambda run_dir: run_dir.name, logs=root / "logs" / part)
