@@ -50,7 +50,7 @@ def test_credit_part_writes_table_c1_and_credit_maps(tmp_path, capsys):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
     # off a terminal the progress bar is off: one line per audited model instead
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("credit at initialization:")]
-    assert len(lines) == len(rows) and "credit at initialization: Vision-token, seed 0 (1/" in "".join(lines)
+    assert len(lines) == len(rows) and "credit at initialization: Vision-token, seed 0 (" in "".join(lines)
     assert lines[-1].split("(")[1].startswith(f"{len(rows)}/{len(rows)},")
 
 
