@@ -1,11 +1,11 @@
 """The studies' worker pool: independent tasks in spawned local processes, one torch thread each.
 
 `run_tasks(fn, tasks, jobs, label)` calls `fn(*args)` for every `key -> args` of `tasks` and returns
-`key -> result`. With `jobs` > 1 and more than one task the calls run in `jobs` spawned processes (spawn,
-not fork: a child forked from a process whose OpenMP pool has started can hang), each set to one torch thread before it
-starts, so that N workers use N cores; every task runs even if another fails, and the failures are
-raised together at the end as one UserError naming each task. Otherwise the calls run here, in order,
-under the caller's thread setting, and an exception propagates at once.
+`key -> result`. With `jobs` > 1 and more than one task the calls run in `jobs` spawned processes
+(spawn, not fork: a child forked from a process whose OpenMP pool has started can hang), each set to
+one torch thread before it starts, so that N workers use N cores; every task runs even if another
+fails, and the failures are raised together at the end as one UserError naming each task. Otherwise
+the calls run here, in order, under the caller's thread setting, and an exception propagates at once.
 
 Progress: a bar over the tasks on a terminal; off one (a log file), one line per finished task:
 `LABEL: NAME (k/N, T s)`. `logs` sends each worker task's own output to `logs/NAME.log` instead of
