@@ -73,19 +73,17 @@ def one_pass(terms, obs_t, obs_th, micro: int) -> tuple[float, float]:
     return fwd, bwd
 
 
-def work(terms, obs_t, obs_th, micro: int) -> tuple[float, float]:
-    """(forward FLOPs, single-backward FLOPs) summed over the micro-batches, as `FlopCounterMode` counts."""
+def work(terms, obs_t, obs_th) -> tuple[float, float]:
+    """(forward FLOPs, single-backward FLOPs) of all the clips, as `FlopCounterMode` counts them; both
+    are linear in the clips, so every micro-batch size sums to these same totals."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    fwd = bwd = 0
-    for s in range(0, len(obs_t), micro):
-        with FlopCounterMode(display=False) as count:
-            acts, loss = terms(obs_t[s:s + micro], obs_th[s:s + micro])
-        fwd += count.get_total_flops()
-        with FlopCounterMode(display=False) as count:
-            torch.autograd.grad(loss[:, :4].sum(), acts)
-        bwd += count.get_total_flops()
-    return float(fwd), float(bwd)
+    with FlopCounterMode(display=False) as count:
+        acts, loss = terms(obs_t, obs_th)
+    fwd = count.get_total_flops()
+    with FlopCounterMode(display=False) as count:
+        torch.autograd.grad(loss[:, :4].sum(), acts)
+    return float(fwd), float(count.get_total_flops())
 
 
 def main() -> None:
@@ -107,6 +105,8 @@ def main() -> None:
     obs_t, obs_th = clip_batch("object", cfg.model.image_size, cfg.horizon, args.clips, 2, 12345)
     terms = model.credit_terms
     peak = matmul_peak()
+    wf, wb = work(terms, obs_t, obs_th)
+    w_b, w_l = wf + 16 * wb, 16 * (wf + wb)  # batched, 16-pass
     m = cfg.model
     side = m.image_size // m.patch_size
     print(f"preset {args.preset}: depth {m.depth}, width {m.width}, {m.image_size}x{m.image_size} input, "
@@ -130,8 +130,6 @@ def main() -> None:
               f"{f:7.3f} {b:7.3f} {bound:5.2f}x {t_s:9.3f}")
         rel = ((g_b - g_l).norm() / g_l.norm()).item()
         print(f"      relative difference of the regional gradients, batched vs 16-pass: {rel:.1e}")
-        wf, wb = work(terms, obs_t, obs_th, micro)
-        w_b, w_l = wf + 16 * wb, 16 * (wf + wb)
         r_b, r_l = w_b / t_b / 1e9, w_l / t_l / 1e9
         print(f"      work: batched {w_b / 1e9:.1f} GFLOP, 16-pass {w_l / 1e9:.1f} GFLOP, ratio {w_l / w_b:.2f}x; "
               f"rate: batched {r_b:.1f} GFLOP/s, 16-pass {r_l:.1f} GFLOP/s; {args.target:g}x needs the batched "
