@@ -43,6 +43,14 @@ ROPE_SPECIAL = dict(interface="special", positions="rope", special_index="anchor
 CREDIT_CLIPS = {"paper": 256, "cpu": 64, "smoke": 4}  # clips of the initialization credit audit
 
 
+def credit_clips(preset: str, cfg):
+    """The initialization audit's fixed tabletop clips for `preset` (`cfg` gives image size and horizon)."""
+    from predroute.diagnostics.credit_cli import clip_batch
+
+    n = CREDIT_CLIPS[preset]
+    return clip_batch("object", cfg.model.image_size, cfg.horizon, n, max(2, n // 4), 12345)
+
+
 @dataclass(frozen=True)
 class Condition:
     """One row of a table: a model variant trained (or audited) once per seed."""
@@ -171,12 +179,10 @@ def init_audits(tasks: dict[tuple[str, int], object], clips, jobs: int = 1) -> d
 def credit_part(conds: list[Condition], preset: str, seeds, root: Path, jobs: int = 1) -> dict:
     """Table C.1 (controlled, initialization) and the Figure C.1(a) credit maps."""
     from predroute.diagnostics import credit
-    from predroute.diagnostics.credit_cli import clip_batch
 
     tasks = {(cond.name, s): run_config(preset, cond, s) for cond in conds for s in seeds}
     cfg = next(iter(tasks.values()))  # every condition of a preset shares the image size and horizon
-    clips = clip_batch("object", cfg.model.image_size, cfg.horizon, CREDIT_CLIPS[preset],
-                       max(2, CREDIT_CLIPS[preset] // 4), 12345)
+    clips = credit_clips(preset, cfg)
     audits = init_audits(tasks, clips, jobs)
     rows, maps, mats, shares = {}, {}, {}, {}
     for cond in conds:
@@ -244,15 +250,13 @@ def run_condition(part: str, preset: str, cond: Condition, seed: int, run_dir: P
     """Train one run (or resume it, or find it finished), diagnose it and cache its record.
 
     `state` keeps the study data and the credit clips between calls of one process."""
-    from predroute.diagnostics.credit_cli import clip_batch
     from predroute.studies.rq1 import SCALES, load_study_data
     from predroute.train import train
 
     train(cfg, run_dir)
     if "data" not in state:
         state["data"] = load_study_data(cfg)
-        n = CREDIT_CLIPS[preset]
-        state["clips"] = clip_batch("object", cfg.model.image_size, cfg.horizon, n, max(2, n // 4), 12345)
+        state["clips"] = credit_clips(preset, cfg)
     print(f"diagnosing {run_dir.name}: decoder, probes, effective rank, credit at initialization", flush=True)
     record = diagnose(run_dir, cfg, cond, state["data"], SCALES[preset], device, part)
     record["init_share"] = init_audit(cfg, seed, state["clips"])["share"]
