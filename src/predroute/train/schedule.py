@@ -42,8 +42,8 @@ def build_optimizer(model: nn.Module, cfg) -> torch.optim.AdamW:
 
     Fused where PyTorch has the kernel (all parameters on the CPU or all on CUDA): the update rule of
     the per-tensor loop (equal to it up to fp32 rounding) in one pass over all tensors; at the cpu
-    preset on one thread the step takes 0.7 ms instead of 2.6 ms. A checkpoint keeps the flag with the optimizer state, so a resumed run
-    steps exactly as it did before.
+    preset on one thread the step takes 0.7 ms instead of 2.6 ms. A checkpoint keeps the flag with
+    the optimizer state, so a resumed run steps exactly as it did before.
     """
     groups = param_groups(model, cfg.weight_decay)
     devices = {p.device.type for g in groups for p in g["params"]}
