@@ -176,7 +176,7 @@ def time_steps(contenders: dict, cfg, steps: int, warmup: int = 2) -> tuple[dict
         peak = matmul_peak(repeats=2)  # best of 2: one disturbed mm would understate the peak
         for name, (model, opt, sched) in contenders.items():
             t = time.perf_counter()
-            train_step(model, model, opt, sched, *frames)
+            train_step(model, model, opt, sched, dict(zip(("obs_t", "obs_th"), frames, strict=True)))
             if i >= warmup:
                 times[name].append(time.perf_counter() - t)
         if i >= warmup:
@@ -200,10 +200,10 @@ def profile(model, opt, sched, cfg, rows: int = 15) -> None:
     from torch.profiler import profile as torch_profile
 
     frames = batch(cfg, 1)
-    train_step(model, model, opt, sched, *frames)
+    train_step(model, model, opt, sched, dict(zip(("obs_t", "obs_th"), frames, strict=True)))
     with torch_profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
         for _ in range(2):
-            train_step(model, model, opt, sched, *frames)
+            train_step(model, model, opt, sched, dict(zip(("obs_t", "obs_th"), frames, strict=True)))
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
     shares = {k: sum(e.self_cpu_time_total for e in events if e.key.startswith(v)) / total

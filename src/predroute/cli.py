@@ -19,6 +19,7 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("data", "generate"): "predroute.data.cli:generate",
     ("data", "inspect"): "predroute.data.cli:inspect",
     ("train", "forecast"): "predroute.train.cli:forecast",
+    ("train", "policy"): "predroute.train.cli:policy",
     ("study", "rq1"): "predroute.studies.rq1:main",
     ("study", "rq2"): "predroute.studies.rq2:main",
     ("audit", "credit"): "predroute.diagnostics.credit_cli:audit_credit",

@@ -32,9 +32,12 @@ READOUT_SITES = ("vision", "special", "aligned")
 SPECIAL_INDEX = ("learned", "native", "anchored")
 
 
-def special_positions(scheme: str, n_special: int, n_visual: int, native_start: int | None = None,
+def special_positions(scheme: str, n_special: int, n_visual: int, native_start: int | Tensor | None = None,
                       device: torch.device | None = None) -> Tensor:
     """RoPE indices (M,) of M special tokens placed after n_visual visual positions (Appendix F.3).
+
+    native_start may be a per-sample (B, 1) tensor (the VLA's valid prefix lengths): native indices
+    are then (B, M); anchored ones stay (M,), the same for every prompt.
 
     anchored: n_visual + i; native: native_start + i (default native_start = n_visual, i.e. right
     after the visual tokens; the VLA passes D + n_lang); learned: n_visual for every token.

@@ -122,11 +122,12 @@ class ClipSampler:
     """
 
     def __init__(self, episodes: Sequence[Episode], horizon: int, episode_ids: Sequence[int] | None = None,
-                 seed: int = 0):
+                 seed: int = 0, rows: np.ndarray | None = None):
         self.episodes = episodes
         self.horizon = int(horizon)
         self.seed = int(seed)
-        self.clips = clip_starts(episodes, horizon, episode_ids)  # (n, 2) [episode_index, t]
+        # (n, 2) [episode_index, t]; a subclass may draw over other rows (the policy: every frame)
+        self.clips = clip_starts(episodes, horizon, episode_ids) if rows is None else rows
         if len(self.clips) == 0:
             raise UserError(f"no clip of horizon {horizon} fits in the selected episodes; "
                             f"expected episodes longer than {horizon} frames")
@@ -158,6 +159,11 @@ class ClipSampler:
         now = np.stack([self.episodes[e].agentview[t] for e, t in clips])
         future = np.stack([self.episodes[e].agentview[t + self.horizon] for e, t in clips])
         return now, future
+
+    def batch(self, clips: np.ndarray) -> dict[str, np.ndarray]:
+        """The model's keyword inputs for (B, 2) clip rows: what the training loop feeds `forward(**batch)`."""
+        now, future = self.frames(clips)
+        return {"obs_t": now, "obs_th": future}
 
     def sample(self, batch: int) -> tuple[np.ndarray, np.ndarray]:
         """(frames_t, frames_th): uint8 (B, H, W, 3) each."""

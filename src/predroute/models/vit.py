@@ -132,7 +132,7 @@ def init_weights(module: nn.Module) -> None:
         if isinstance(m, nn.Linear):
             nn.init.trunc_normal_(m.weight, std=0.02)
             nn.init.zeros_(m.bias)
-        elif isinstance(m, nn.LayerNorm):
+        elif isinstance(m, nn.LayerNorm) and m.weight is not None:  # adaptive norms carry no affine
             nn.init.ones_(m.weight)
             nn.init.zeros_(m.bias)
 

@@ -82,6 +82,76 @@ def forecast(
     return 0
 
 
+def policy(
+    interface: Literal["none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled"] = "none",
+    preset: Literal["paper", "cpu", "smoke"] = "cpu",
+    seed: int = 0,
+    seeds: tuple[int, ...] | None = None,
+    data: Path | None = None,
+    out: Path | None = None,
+    demos_per_task: int | None = None,
+    wrist: bool | None = None,
+    forecast_weight: float | None = None,
+    time_conditioning: Literal["adanorm", "concat"] | None = None,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    lr: float | None = None,
+    warmup: int | None = None,
+    checkpoint_every: int | None = None,
+    device: Literal["auto", "cpu", "cuda"] | None = None,
+    num_threads: int | None = None,
+    launcher: Literal["local", "slurm"] = "local",
+    nproc: int = 1,
+    jobs: int = 1,
+    slurm_partition: str | None = None,
+    slurm_timeout_min: int = 240,
+    slurm_gpus: int = 1,
+) -> int:
+    """Train the compact pi0.5-style VLA policy with a prediction interface (Section 6, Appendix D.1).
+
+    Args:
+        interface: none (action only) | special16 | special_full | anchored_full | vision | vision_shuffled.
+        preset: paper (GPU: the paper's 10,000 x 32 schedule) | cpu (one core, under an hour) | smoke (seconds).
+        seed: training seed of a single run (written to --out itself).
+        seeds: several training seeds; each trains into OUT/seed_<s>.
+        data: LIBERO-layout HDF5 file or folder; default: generate (and cache) demonstrations of the four
+            tabletop suites with main and wrist cameras.
+        out: run directory (default runs/policy-<preset>-<interface>).
+        demos_per_task: generated demonstrations per tabletop task.
+        wrist: whether the wrist camera enters the prefix (--no-wrist: main camera only).
+        forecast_weight: lambda, the weight of the forecast loss added to flow matching.
+        time_conditioning: adanorm (pi0.5) | concat (pi0).
+        steps: optimizer steps.
+        batch_size: global batch (split over --nproc ranks).
+        lr: peak learning rate.
+        warmup: warm-up steps.
+        checkpoint_every: steps between checkpoints.
+        device: auto | cpu | cuda.
+        num_threads: torch threads per process (0 = torch's default).
+        launcher: where several seeds (or --nproc > 1) run: local processes or Slurm (submitit).
+        nproc: DDP processes per run (torchrun locally, tasks per job on Slurm).
+        jobs: local runs at the same time.
+        slurm_partition: Slurm partition.
+        slurm_timeout_min: Slurm wall-clock limit per job, minutes.
+        slurm_gpus: GPUs per Slurm job.
+    """
+    from predroute.train.presets import get_policy_preset
+
+    cfg = get_policy_preset(preset)
+    model_over = dict(interface=interface, wrist=wrist, forecast_weight=forecast_weight,
+                      time_conditioning=time_conditioning)
+    train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
+                      checkpoint_every=checkpoint_every, num_threads=num_threads, demos_per_task=demos_per_task,
+                      data=None if data is None else str(data))
+    cfg = override(cfg, model_over, train_over)
+    root = Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}"
+    runs = [(dataclasses.replace(cfg, seed=s), root / f"seed_{s}") for s in seeds] if seeds else [
+        (dataclasses.replace(cfg, seed=seed), root)]
+    for run in launch_runs(runs, launcher, nproc, jobs, slurm_partition, slurm_timeout_min, slurm_gpus):
+        print(run)
+    return 0
+
+
 def override(cfg, model_over: dict, train_over: dict):
     """`cfg` with the given (non-None) model and training fields replaced."""
     model_over = {k: v for k, v in model_over.items() if v is not None}
@@ -90,7 +160,7 @@ def override(cfg, model_over: dict, train_over: dict):
         model = dataclasses.replace(cfg.model, **model_over)
         return dataclasses.replace(cfg, model=model, **train_over)
     except (TypeError, ValueError) as err:  # an unknown field or a value the config rejects
-        raise UserError(f"train forecast: {err}") from None
+        raise UserError(f"train: {err}") from None
 
 
 def default_out(preset: str, cfg) -> Path:

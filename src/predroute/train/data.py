@@ -25,11 +25,11 @@ def cache_root() -> Path:
     return Path(os.environ.get("PREDROUTE_CACHE") or Path.home() / ".cache" / "predroute")
 
 
-def tabletop_cache_path(suite: str, episodes: int, size: int, seed: int) -> Path:
-    return cache_root() / "tabletop" / f"{suite}_n{episodes}_s{size}_seed{seed}.hdf5"
+def tabletop_cache_path(suite: str, episodes: int, size: int, seed: int, wrist: bool = False) -> Path:
+    return cache_root() / "tabletop" / f"{suite}_n{episodes}_s{size}_seed{seed}{'_wrist' if wrist else ''}.hdf5"
 
 
-def generate_tabletop(suite: str, episodes: int, size: int, seed: int) -> Iterator[Episode]:
+def generate_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False) -> Iterator[Episode]:
     """`episodes` scripted-expert episodes, cycling over the suite's tasks (episode i: task i mod K).
 
     Seeds follow `predroute data generate` (`predroute.data.cli.episode_seed`), so the cache holds
@@ -42,17 +42,18 @@ def generate_tabletop(suite: str, episodes: int, size: int, seed: int) -> Iterat
         raise UserError(f"TrainConfig.data_suite: unknown suite {suite!r}, expected one of {sorted(SUITES)}")
     n_tasks = len(SUITES[suite])
     for i in tqdm(range(episodes), desc=f"generate tabletop {suite}", unit="episode", disable=None):
-        yield generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size)
+        yield generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size, wrist=wrist)
 
 
-def cached_tabletop(suite: str, episodes: int, size: int, seed: int) -> Path:
-    """Path of the cached tabletop file, generating and writing it first when missing."""
+def cached_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False) -> Path:
+    """Path of the cached tabletop file, generating and writing it first when missing (with the wrist
+    camera for the policy's data)."""
     from predroute.data.hdf5 import write_episodes
 
-    path = tabletop_cache_path(suite, episodes, size, seed)
+    path = tabletop_cache_path(suite, episodes, size, seed, wrist)
     if not path.is_file():
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_episodes(path, generate_tabletop(suite, episodes, size, seed))
+        write_episodes(path, generate_tabletop(suite, episodes, size, seed, wrist))
     return path
 
 

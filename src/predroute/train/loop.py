@@ -1,8 +1,10 @@
-"""One training loop for every preset (Appendix B.1, Table B.1; issue 3 item 6).
+"""One training loop for every preset and both model families (Appendix B.1, Table B.1; Appendix D.1).
 
-`train(cfg, out_dir)` runs future-feature prediction alone (no action or language objective): each
-step draws a global batch of clips (o_t, o_{t+h}), takes one AdamW step on L_fut (Section 3.1) and
-then one EMA step of the target encoder. The run directory holds
+`train(cfg, out_dir)` trains a forecasting model (`TrainConfig`: future-feature prediction alone, each
+step a global batch of clips (o_t, o_{t+h}) and one AdamW step on L_fut, Section 3.1) or a VLA policy
+(`PolicyTrainConfig`: flow matching plus lambda L_fut, Section 6). Either way a step draws the model's
+keyword inputs from its sampler, takes one AdamW step on `forward(**batch)`'s loss and then one EMA
+step of the target encoder (`update_target`). The run directory holds
 
     config.json            the resolved TrainConfig (checked again on resume)
     metrics.jsonl          one line per `log_every` steps: step, loss, lr, time, scalar loss parts
@@ -68,22 +70,16 @@ def _train(cfg: TrainConfig, run: Path, env: DistEnv) -> Path:
     check_config(run, cfg)
     if (run / ckpt.FINAL / ckpt.WEIGHTS).is_file():
         return run
+    recipe = _recipe(cfg)
     if env.is_main:
         ckpt.clean_partial(run)
         if not (run / CONFIG).is_file():
             save_config(cfg, run / CONFIG)
-        path = data_path(cfg)  # rank 0 generates the cached data first; the others then read it
+        data = recipe.data(cfg)  # rank 0 generates the cached data first; the others then read it
     barrier(env)
-    episodes = load_episodes(path if env.is_main else data_path(cfg), cfg.data_size)
-    from predroute.data.clips import ClipSampler, episode_split
-    from predroute.models.forecast import build_model
-
-    train_ids, _ = episode_split(len(episodes))
     seed_everything(cfg.seed)
-    model = build_model(cfg.model, seed=cfg.seed).to(env.device)
-    model.route_shard = (env.rank, env.world_size)  # shuffled routes: this rank's block of global draws
-    model.prepare(prepare_frames(episodes, train_ids, cfg.prepare_frames, cfg.seed))
-    sampler = ClipSampler(episodes, cfg.horizon, train_ids, seed=cfg.seed)
+    model, sampler = recipe.setup(cfg, data if env.is_main else recipe.data(cfg), run, env)
+    model = model.to(env.device)
     optimizer = build_optimizer(model, cfg)
     scheduler = build_scheduler(optimizer, cfg)
     start, elapsed = _resume(run, env, model, optimizer, scheduler, sampler)
@@ -94,6 +90,49 @@ def _train(cfg: TrainConfig, run: Path, env: DistEnv) -> Path:
         ckpt.save_final(run, model)
     barrier(env)
     return run
+
+
+class _Forecast:
+    """What the loop needs of a forecasting run (Appendix B.1): its data, model and clip sampler."""
+
+    @staticmethod
+    def data(cfg: TrainConfig) -> Path:
+        return data_path(cfg)
+
+    @staticmethod
+    def setup(cfg: TrainConfig, path: Path, run: Path, env: DistEnv):
+        from predroute.data.clips import ClipSampler, episode_split
+        from predroute.models.forecast import build_model
+
+        episodes = load_episodes(path, cfg.data_size)
+        train_ids, _ = episode_split(len(episodes))
+        model = build_model(cfg.model, seed=cfg.seed)
+        model.route_shard = (env.rank, env.world_size)  # shuffled routes: this rank's block of global draws
+        model.prepare(prepare_frames(episodes, train_ids, cfg.prepare_frames, cfg.seed))
+        return model, ClipSampler(episodes, cfg.horizon, train_ids, seed=cfg.seed)
+
+
+class _Policy:
+    """What the loop needs of a policy run (Appendix D.1): demonstrations of every task, the VLA, its
+    sampler; the tokenizer and norm stats are written into the run directory beside config.json."""
+
+    @staticmethod
+    def data(cfg) -> list[Path]:
+        from predroute.policies.data import policy_data_paths
+
+        return policy_data_paths(cfg)
+
+    @staticmethod
+    def setup(cfg, paths: list[Path], run: Path, env: DistEnv):
+        from predroute.policies.data import setup_policy
+
+        return setup_policy(cfg, paths, run, env.is_main)
+
+
+def _recipe(cfg: TrainConfig):
+    """The model family a config trains: one loop, two recipes (a model's `forward(**batch)`,
+    its sampler's `batch(rows)` and its `update_target()` are all the loop calls)."""
+    return _Policy if getattr(cfg, "kind", "forecast") == "policy" else _Forecast
 
 
 def seed_everything(seed: int) -> None:
@@ -182,24 +221,25 @@ def _wrap(model: torch.nn.Module, env: DistEnv) -> torch.nn.Module:
     return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, static_graph=True)
 
 
-def draw_batch(sampler, batch_size: int, env: DistEnv) -> tuple[torch.Tensor, torch.Tensor]:
-    """This rank's share of the next global batch: uint8 (B / world, H, W, 3) frames at t and t + h.
+def draw_batch(sampler, batch_size: int, env: DistEnv) -> dict[str, torch.Tensor]:
+    """This rank's share of the next global batch: the model's keyword inputs as tensors on the device
+    (forecast: uint8 (B / world, H, W, 3) frames obs_t and obs_th at t and t + h).
 
     Every rank draws the same `batch_size` clip rows (same sampler, same seed, same call count) and
-    reads the frames of its own contiguous block of rows only (`predroute.train.dist`).
+    reads the inputs of its own contiguous block of rows only (`predroute.train.dist`).
     """
     clips = shard(sampler.sample_clips(batch_size), env)  # (B / world, 2) [episode, t]
-    return tuple(torch.from_numpy(x).to(env.device) for x in sampler.frames(clips))
+    return {k: torch.from_numpy(x).to(env.device) for k, x in sampler.batch(clips).items()}
 
 
-def train_step(net, model, optimizer, scheduler, obs_t, obs_th):
-    """One optimizer step on a batch obs_t, obs_th uint8 (B, H, W, 3); returns (loss, loss_dict).
+def train_step(net, model, optimizer, scheduler, batch: dict):
+    """One optimizer step on a batch of the model's keyword inputs; returns (loss, loss_dict).
 
-    Order as in I-JEPA: L_fut forward/backward through `net` (the model, or its DDP wrapper, which
+    Order as in I-JEPA: the loss forward/backward through `net` (the model, or its DDP wrapper, which
     averages the gradients over ranks), the AdamW and scheduler steps, then the EMA target step on
     the updated online weights (`model.update_target`).
     """
-    loss, loss_dict = net(obs_t, obs_th)
+    loss, loss_dict = net(**batch)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
@@ -223,7 +263,7 @@ def _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start: int, 
     for step in range(start, cfg.steps):
         lr = scheduler.get_last_lr()[0]
         batch = draw_batch(sampler, cfg.batch_size, env)
-        loss, loss_dict = train_step(net, model, optimizer, scheduler, *batch)
+        loss, loss_dict = train_step(net, model, optimizer, scheduler, batch)
         done = step + 1
         if done % cfg.log_every == 0 or done == cfg.steps:
             record = _record(done, loss, loss_dict, lr, time.perf_counter() - t0, env)

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from predroute.errors import UserError
 from predroute.models.forecast import MODEL_PRESETS, ForecastModelConfig
+from predroute.policies.model import PolicyConfig
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,57 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
+@dataclass(frozen=True, kw_only=True)
+class PolicyTrainConfig(TrainConfig):
+    """One policy run (RQ3, Appendix D.1): the VLA, its data, and the optimisation and bookkeeping
+    fields of TrainConfig (`data_suite`, `data_episodes` and `prepare_frames` are forecast-only)."""
+
+    model: PolicyConfig  # vision tower, prefix transformer, action expert, prediction interface
+    kind: str = "policy"  # marks a policy config.json (forecast configs have no kind)
+    data_suites: tuple[str, ...] = ("object", "spatial", "goal", "long")  # tabletop suites generated without --data
+    demos_per_task: int = 25  # generated demonstrations per task of each suite
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.demos_per_task < 1:
+            raise UserError(f"PolicyTrainConfig.demos_per_task: expected a positive integer, got {self.demos_per_task}")
+        if not self.data_suites:
+            raise UserError("PolicyTrainConfig.data_suites: expected at least one tabletop suite")
+
+
+# The policy presets (Appendix D.1). `paper` holds the paper's schedule (10,000 steps, batch 32, peak lr
+# 1.2e-4, 200 warm-up, H = 16, h = 16, lambda = 0.1) on a policy sized for one GPU (128x128 cameras, 16x16
+# patches, a 12 x 384 vision tower, an 8 x 512 prefix, a 2048-wide head); `cpu` a policy that trains on one
+# core in under an hour; `smoke` seconds, for tests.
+POLICY_PRESETS: dict[str, PolicyTrainConfig] = {
+    "paper": PolicyTrainConfig(
+        model=PolicyConfig(image_size=128, patch_size=16, vision_depth=12, vision_width=384, vision_heads=6,
+                           width=512, depth=8, heads=8, expert_width=384, head_hidden=2048),
+        steps=10_000, batch_size=32, lr=1.2e-4, warmup=200, horizon=16, data_size=128, demos_per_task=50,
+        checkpoint_every=1000, weight_decay=1e-10,
+    ),
+    "cpu": PolicyTrainConfig(
+        model=PolicyConfig(),  # 64x64 cameras, 8x8 patches, 4 x 96 tower, 4 x 128 prefix, 4 x 96 expert
+        steps=6000, batch_size=32, lr=3e-4, warmup=200, horizon=16, data_size=64, demos_per_task=25,
+        checkpoint_every=500,
+    ),
+    "smoke": PolicyTrainConfig(
+        model=PolicyConfig(image_size=32, patch_size=8, vision_depth=1, vision_width=32, vision_heads=2, width=32,
+                           depth=2, heads=2, expert_width=32, head_hidden=32, action_horizon=4, horizon=4,
+                           num_steps=2, max_lang=16),
+        steps=4, batch_size=4, lr=1e-3, warmup=1, horizon=4, data_size=32, demos_per_task=1,
+        data_suites=("object",), checkpoint_every=2, log_every=1,
+    ),
+}
+
+
+def get_policy_preset(name: str) -> PolicyTrainConfig:
+    """The named policy preset; unknown names raise UserError listing the known ones."""
+    if name not in POLICY_PRESETS:
+        raise UserError(f"unknown policy preset {name!r}: expected one of {', '.join(sorted(POLICY_PRESETS))}")
+    return POLICY_PRESETS[name]
+
+
 def get_preset(name: str) -> TrainConfig:
     """The named preset; unknown names raise UserError listing the known ones."""
     if name not in PRESETS:
@@ -141,4 +193,5 @@ def load_config(path: Path) -> TrainConfig:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise UserError(f"{path}: not valid JSON ({err})") from None
-    return config_from_dict(data, where=str(path))
+    cls = PolicyTrainConfig if isinstance(data, dict) and data.get("kind") == "policy" else TrainConfig
+    return config_from_dict(data, cls, where=str(path))

@@ -1,0 +1,102 @@
+"""Policy training data: demonstrations, the tokenizer and norm stats, and the batch sampler (Appendix D.1).
+
+Without `--data` the policy trains on generated tabletop demonstrations of every suite in
+`data_suites` (one multi-task policy over their tasks, as the paper trains one policy over its
+suites), `demos_per_task` per task, main and wrist cameras at `data_size`, cached like the forecast
+data (`predroute.train.data`). With `--data` it reads LIBERO-layout files (official ones included:
+the policy needs no ground truth).
+
+`PolicySampler` draws every frame t of every episode (epoch-wise permutations, exact resume, as the
+`ClipSampler` it extends) and returns the model's keyword inputs: the main and wrist frames at t, the
+main frame at min(t + h, T - 1) for the forecast target, the instruction's tokens, the normalized
+state, and the chunk of the next H normalized actions (the last action repeated past the end: after
+success the expert holds still with the gripper open).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from predroute.data.clips import ClipSampler
+from predroute.errors import UserError
+from predroute.policies.normalize import compute_norm_stats, normalizers, save_norm_stats
+from predroute.policies.tokenizer import WordTokenizer
+
+
+def policy_data_paths(cfg) -> list[Path]:
+    """The files the policy trains on: `cfg.data`, or the cached tabletop demonstrations of each suite."""
+    from predroute.train.data import cached_tabletop
+
+    if cfg.data is not None:
+        path = Path(cfg.data).expanduser()
+        if not path.exists():
+            raise UserError(f"--data {cfg.data}: no such file or folder (expected LIBERO-layout HDF5)")
+        return [path]
+    from predroute.data.tabletop import SUITES
+
+    return [cached_tabletop(s, cfg.demos_per_task * len(SUITES[s]), cfg.data_size, cfg.data_seed, wrist=cfg.model.wrist)
+            for s in cfg.data_suites]
+
+
+def load_policy_episodes(paths: list[Path], cfg) -> list:
+    """Every episode of `paths`, frames area-resized to the policy's input side, wrist frames if used."""
+    from predroute.data.hdf5 import read_episodes
+
+    episodes = []
+    for path in paths:
+        found = read_episodes(path, image_size=cfg.model.image_size, wrist=cfg.model.wrist)
+        if cfg.model.wrist and any(ep.wrist is None for ep in found):
+            raise UserError(f"{path}: has no wrist frames (obs/eye_in_hand_rgb); train with --no-wrist "
+                            "or give data with the wrist camera")
+        episodes += found
+    if not episodes:
+        raise UserError(f"{', '.join(map(str, paths))}: holds no episodes")
+    return episodes
+
+
+class PolicySampler(ClipSampler):
+    """Training batches for `VLAPolicy.forward(**batch)` over every frame of the episodes."""
+
+    def __init__(self, episodes, model_cfg, tokenizer: WordTokenizer, norm_stats: dict, seed: int = 0):
+        rows = np.concatenate([np.stack([np.full(len(ep), i), np.arange(len(ep))], 1)
+                               for i, ep in enumerate(episodes)]).astype(np.int64)
+        super().__init__(episodes, model_cfg.horizon, seed=seed, rows=rows)
+        self.cfg = model_cfg
+        action_norm, state_norm = normalizers(norm_stats)
+        self.tokens = tokenizer.encode([ep.instruction for ep in episodes])  # (E, L)
+        self.actions = [action_norm(ep.actions) for ep in episodes]
+        self.states = [state_norm(ep.state) for ep in episodes]
+
+    def batch(self, clips: np.ndarray) -> dict[str, np.ndarray]:
+        eps, ts = clips[:, 0], clips[:, 1]
+        last = np.array([len(self.episodes[e]) - 1 for e in eps])
+        chunk = np.minimum(ts[:, None] + np.arange(self.cfg.action_horizon), last[:, None])
+        out = {
+            "images": np.stack([self.episodes[e].agentview[t] for e, t in clips]),
+            "tokens": self.tokens[eps],
+            "state": np.stack([self.states[e][t] for e, t in clips]),
+            "actions": np.stack([self.actions[e][c] for e, c in zip(eps, chunk, strict=True)]),
+        }
+        if self.cfg.wrist:
+            out["wrist"] = np.stack([self.episodes[e].wrist[t] for e, t in clips])
+        if self.cfg.forecasts:
+            future = np.minimum(ts + self.horizon, last)
+            out["future"] = np.stack([self.episodes[e].agentview[t] for e, t in zip(eps, future, strict=True)])
+        return out
+
+
+def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
+    """(model, sampler) of a policy run; rank 0 writes the run's tokenizer.json and norm_stats.json."""
+    from predroute.policies.model import build_policy
+
+    episodes = load_policy_episodes(paths, cfg)
+    tokenizer = WordTokenizer.fit([ep.instruction for ep in episodes], cfg.model.max_lang,
+                                  cfg.model.vocab_size)
+    stats = compute_norm_stats(episodes)
+    if is_main:
+        tokenizer.save(run)
+        save_norm_stats(stats, run)
+    model = build_policy(cfg.model, seed=cfg.seed)
+    return model, PolicySampler(episodes, cfg.model, tokenizer, stats, seed=cfg.seed)

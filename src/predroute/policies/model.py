@@ -1,0 +1,402 @@
+"""A compact pi0.5-style VLA with every prediction interface of RQ3 (Section 6, Appendix D.1, F.3).
+
+The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`, `sample_actions`):
+
+    prefix  = [main image tokens (N), wrist image tokens (N), language tokens (L, padded), state token]
+    special = M prediction tokens (the special-token interfaces only)
+    suffix  = H noisy action tokens (the action expert, flow matching)
+
+- Vision tower: the project's ViT (`models.vit.VisionTransformer`, learned absolute positions as in
+  SigLIP), one set of weights for both cameras, each output projected to the prefix width.
+- Prefix transformer (the "VLM"): bidirectional attention over the valid prefix tokens, 1-D RoPE at
+  positions `cumsum(valid) - 1`, so padding and a masked camera do not advance the index (openpi's
+  `embed_prefix` / `make_att_2d_masks` convention).
+- Attention pattern, built by construction rather than by one big mask: in every layer the prefix
+  queries read the prefix keys/values only; the special queries read the prefix and the special
+  keys/values; the action queries read the prefix and the action keys/values. So the special tokens
+  are isolated (no other token reads them) and the prefix never reads the suffix, at training and at
+  inference, and the prefix keys/values of one observation are computed once and reused for every
+  integration step of `sample_actions`.
+- Action expert: its own weights and the prefix's depth, joint attention layer by layer; flow matching
+  on chunks of H actions (pi0: x_t = t eps + (1 - t) a, target u = eps - a, t ~ Beta(1.5, 1)), Euler
+  integration from t = 1 to 0 in `num_steps` steps at inference. Time conditioning is one switch:
+  "adanorm" (pi0.5: the expert's LayerNorms are scaled and shifted by an MLP of the time embedding) or
+  "concat" (pi0: the time embedding is concatenated with each action token's embedding).
+- State: one prefix token, a linear projection of the normalized proprioceptive state. pi0.5 writes the
+  state as discretized text tokens of its pretrained vocabulary; a model trained from scratch on CPU
+  has no such vocabulary to reuse, and a projection keeps sub-millimetre precision that 256 bins over
+  the workspace (about 2 mm) would lose, where grasp success turns on millimetres.
+
+Prediction interfaces (`INTERFACES`), all through `predroute.interfaces`, `targets` and `objective`:
+`none` (no forecast parameters), `special16` (16 tokens, 4x4 region-pooled targets), `special_full`
+(M = N, native cumulative indices after the language and state tokens), `anchored_full` (M = N, token k at
+index D + k with D the valid visual positions, so its offset to main patch k is D for every prompt),
+`vision` (read at the main-camera tokens of the prefix output) and `vision_shuffled` (the vision route,
+future targets permuted across the batch). Target: an EMA copy of the vision tower (m = 0.996), residual
+z(o_{t+h}) - z(o_t) of the main camera, the motion-weighted l2 of `predroute.objective`, weight lambda.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from predroute.errors import UserError
+from predroute.interfaces import PredictionInterface, special_positions
+from predroute.models.images import to_model_input
+from predroute.models.rope import apply_rope, rope_angles
+from predroute.models.vit import Block, Linear, VisionTransformer, init_weights
+from predroute.objective import forecast_loss
+from predroute.targets import EMATarget, region_pool, residual_target
+
+INTERFACES = ("none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled")
+TIME_CONDITIONING = ("adanorm", "concat")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Shape, interface and losses of one policy (Appendix D.1; `paper` / `cpu` / `smoke` presets)."""
+
+    image_size: int = 64  # camera side S fed to the vision tower (frames are area-resized to it)
+    patch_size: int = 8  # vision-tower patch side; N = (S / p)^2 main-camera tokens
+    vision_depth: int = 4  # vision-tower blocks
+    vision_width: int = 96  # vision-tower width; also the forecast target dimension
+    vision_heads: int = 2  # vision-tower heads
+    width: int = 128  # prefix transformer ("VLM") width
+    depth: int = 4  # prefix transformer blocks; the action expert has the same depth
+    heads: int = 4  # attention heads of prefix and expert (they share head size for joint attention)
+    expert_width: int = 96  # action-expert width
+    mlp_ratio: float = 4.0  # MLP hidden width / width, every transformer
+    rope_base: float = 10000.0  # RoPE frequency base of the prefix / suffix positions
+    vocab_size: int = 512  # word vocabulary capacity (PAD, UNK and training words; more words map to UNK)
+    max_lang: int = 24  # language tokens per instruction (padded; longer instructions are cut)
+    wrist: bool = True  # the eye-in-hand camera enters the prefix
+    state_dim: int = 7  # proprioceptive state (eef xyz, axis-angle, gripper opening)
+    action_dim: int = 7  # LIBERO delta end-effector actions
+    action_horizon: int = 16  # H: actions per chunk
+    time_conditioning: str = "adanorm"  # "adanorm" (pi0.5) | "concat" (pi0)
+    num_steps: int = 10  # Euler steps of the flow at inference
+    interface: str = "none"  # prediction interface, one of INTERFACES
+    horizon: int = 16  # h: frames between the current and the forecast main-camera frame
+    forecast_weight: float = 0.1  # lambda: weight of L_fut added to the flow-matching loss
+    head_hidden: int = 256  # hidden width of the token-shared MLP prediction head (2048 at paper scale)
+    regions: int = 16  # region-pooled targets of special16 (4 x 4)
+    ema_momentum: float = 0.996  # m of the EMA target vision tower
+    loss_eps: float = 1e-6  # eps of the motion weights (predroute.objective)
+
+    def __post_init__(self) -> None:
+        if self.interface not in INTERFACES:
+            raise UserError(f"PolicyConfig.interface: got {self.interface!r}, expected one of {', '.join(INTERFACES)}")
+        if self.time_conditioning not in TIME_CONDITIONING:
+            raise UserError(f"PolicyConfig.time_conditioning: got {self.time_conditioning!r}, "
+                            f"expected one of {', '.join(TIME_CONDITIONING)}")
+        if self.image_size % self.patch_size:
+            raise UserError(f"PolicyConfig: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.width % self.heads or (self.width // self.heads) % 2:
+            raise UserError(f"PolicyConfig: width {self.width} must split into {self.heads} heads of even size (RoPE)")
+        if self.vision_width % self.vision_heads:
+            raise UserError(f"PolicyConfig: vision_width {self.vision_width} must split into {self.vision_heads} heads")
+        if not math.isfinite(self.forecast_weight) or self.forecast_weight < 0:
+            raise UserError(f"PolicyConfig.forecast_weight: expected a finite number >= 0, got {self.forecast_weight}")
+        if not 0.0 <= self.ema_momentum <= 1.0:
+            raise UserError(f"PolicyConfig.ema_momentum: expected a value in [0, 1], got {self.ema_momentum}")
+        for name in ("action_horizon", "num_steps", "horizon", "max_lang", "depth", "vision_depth"):
+            if getattr(self, name) < 1:
+                raise UserError(f"PolicyConfig.{name}: expected a positive integer, got {getattr(self, name)}")
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def forecasts(self) -> bool:
+        return self.interface != "none"
+
+    @property
+    def n_special(self) -> int:
+        """M: 16 region tokens, N patch tokens, or none (vision and none interfaces)."""
+        return {"special16": self.regions, "special_full": self.num_patches,
+                "anchored_full": self.num_patches}.get(self.interface, 0)
+
+
+def build_policy(cfg: PolicyConfig, seed: int | None = None) -> VLAPolicy:
+    """VLAPolicy for cfg; with `seed`, the initialization is drawn from it (global RNG untouched)."""
+    if seed is None:
+        return VLAPolicy(cfg)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return VLAPolicy(cfg)
+
+
+def time_embedding(t: Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> Tensor:
+    """Sine-cosine embedding of flow times t (B,) -> (B, dim), pi0's periods."""
+    fraction = torch.linspace(0.0, 1.0, dim // 2, device=t.device, dtype=torch.float64)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = (2 * math.pi / period)[None] * t.to(torch.float64)[:, None]
+    return torch.cat((angle.sin(), angle.cos()), dim=-1).float()
+
+
+def attend_masked(q: Tensor, k: Tensor, v: Tensor, key_valid: Tensor) -> Tensor:
+    """SDPA of q (B, h, Lq, dh) over keys k, v (B, h, Lk, dh) whose valid ones key_valid (B, Lk) marks."""
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=key_valid[:, None, None, :])
+
+
+class ExpertBlock(nn.Module):
+    """Action-expert block: pre-norm attention + MLP of width `width`, attention in the prefix's head space
+    (heads x head_dim, so its keys and values concatenate with the prefix's), norms optionally modulated
+    by the time condition (adaptive LayerNorm, zero-initialized so it starts as a plain block)."""
+
+    def __init__(self, width: int, heads: int, head_dim: int, mlp_ratio: float, adanorm: bool):
+        super().__init__()
+        self.heads, inner = heads, heads * head_dim
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=not adanorm)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=not adanorm)
+        self.qkv = Linear(width, 3 * inner)
+        self.proj = Linear(inner, width)
+        hidden = int(width * mlp_ratio)
+        self.mlp = nn.Sequential(Linear(width, hidden), nn.GELU(), Linear(hidden, width))
+        self.modulation = Linear(width, 4 * width) if adanorm else None
+
+    def _modulate(self, h: Tensor, cond: Tensor | None, part: int) -> Tensor:
+        if self.modulation is None:
+            return h
+        shift, scale = self.modulation(cond).chunk(4, dim=-1)[2 * part:2 * part + 2]
+        return h * (1 + scale[:, None]) + shift[:, None]
+
+    def attn_in(self, x: Tensor, rope, cond: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        b, n, _ = x.shape
+        qkv = self.qkv(self._modulate(self.norm1(x), cond, 0)).view(b, n, 3, self.heads, -1)
+        q, k, v = (part.transpose(1, 2) for part in qkv.unbind(2))
+        return apply_rope(q, *rope), apply_rope(k, *rope), v
+
+    def attn_out(self, x: Tensor, o: Tensor, cond: Tensor | None) -> Tensor:
+        b, _, n, _ = o.shape
+        x = x + self.proj(o.transpose(1, 2).reshape(b, n, -1))
+        return x + self.mlp(self._modulate(self.norm2(x), cond, 1))
+
+
+class VLAPolicy(nn.Module):
+    """Vision tower + prefix transformer + action expert + one prediction interface (module docstring)."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.vision = VisionTransformer(cfg.image_size, cfg.patch_size, cfg.vision_depth, cfg.vision_width,
+                                        cfg.vision_heads, "learned", cfg.mlp_ratio)
+        w, we, head_dim = cfg.width, cfg.expert_width, cfg.width // cfg.heads
+        self.vision_proj = Linear(cfg.vision_width, w)
+        self.lang_embed = nn.Embedding(cfg.vocab_size, w)
+        self.state_proj = Linear(cfg.state_dim, w)
+        self.blocks = nn.ModuleList(Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(w)
+        adanorm = cfg.time_conditioning == "adanorm"
+        self.expert = nn.ModuleList(ExpertBlock(we, cfg.heads, head_dim, cfg.mlp_ratio, adanorm)
+                                    for _ in range(cfg.depth))
+        self.expert_norm = nn.LayerNorm(we, elementwise_affine=not adanorm)
+        self.action_in = Linear(cfg.action_dim, we)
+        self.time_mlp = nn.Sequential(Linear(we if adanorm else 2 * we, we), nn.SiLU(), Linear(we, we))
+        self.final_modulation = Linear(we, 2 * we) if adanorm else None
+        self.action_out = Linear(we, cfg.action_dim)
+        for module in (self.vision_proj, self.state_proj, self.blocks, self.norm, self.expert, self.expert_norm,
+                       self.action_in, self.time_mlp, self.action_out):
+            init_weights(module)
+        nn.init.trunc_normal_(self.lang_embed.weight, std=0.02)
+        for block in self.expert:  # adaptive norms start as plain norms
+            if block.modulation is not None:
+                nn.init.zeros_(block.modulation.weight)
+                nn.init.zeros_(block.modulation.bias)
+        if self.final_modulation is not None:
+            nn.init.zeros_(self.final_modulation.weight)
+            nn.init.zeros_(self.final_modulation.bias)
+        self.target = self.interface = None
+        if cfg.forecasts:
+            self.target = EMATarget(self.vision, cfg.ema_momentum)
+            site = "vision" if cfg.interface.startswith("vision") else "special"
+            n_targets = cfg.n_special or cfg.num_patches
+            self.interface = PredictionInterface(site, n_targets, w, cfg.vision_width, head_hidden=cfg.head_hidden)
+        self.register_buffer("_device", torch.zeros(()), persistent=False)
+
+    # ------------------------------------------------------------------ prefix
+    def embed_prefix(self, images: Tensor, tokens: Tensor, state: Tensor, wrist: Tensor | None = None
+                     ) -> tuple[Tensor, Tensor, Tensor, int]:
+        """-> (tokens x (B, Lp, D), valid (B, Lp) bool, main image tokens (B, N, D), D_visual valid count).
+
+        images / wrist float (B, 3, S, S); tokens (B, L) int64 (0 = padding); state (B, state_dim)
+        normalized. The main image tokens are the policy's vision tokens (the credit site of Table D.3).
+        """
+        b, n = images.shape[0], self.cfg.num_patches
+        cams = images if wrist is None else torch.cat((images, wrist))
+        visual = self.vision_proj(self.vision(cams))  # one tower pass for both cameras
+        main = visual[:b]
+        parts = [visual[:b], visual[b:]] if wrist is not None else [main]
+        lang = self.lang_embed(tokens)
+        x = torch.cat([*parts, lang, self.state_proj(state)[:, None]], dim=1)
+        n_visual = n * len(parts)
+        valid = torch.cat((torch.ones(b, n_visual, dtype=torch.bool, device=x.device), tokens != 0,
+                           torch.ones(b, 1, dtype=torch.bool, device=x.device)), dim=1)
+        return x, valid, main, n_visual
+
+    def positions(self, valid: Tensor, n_visual: int) -> tuple[Tensor, Tensor | None, Tensor]:
+        """RoPE indices (prefix (B, Lp), special (B, M) or None, suffix (B, H)), Appendix F.3.
+
+        Prefix: cumsum(valid) - 1. Special, native: right after the valid prefix tokens (so the offset to
+        main patch k is D + n_lang + 1, changing with the prompt); anchored: D + k (offset D = n_visual
+        for every prompt). Suffix: after the largest prefix or special index, so it follows the prefix
+        under either scheme; training and inference call this one function.
+        """
+        prefix = (valid.cumsum(dim=1) - 1).clamp_min(0)
+        count = valid.sum(dim=1, keepdim=True)  # (B, 1) valid prefix tokens
+        special, last = None, count - 1
+        m = self.cfg.n_special
+        if m:
+            scheme = "anchored" if self.cfg.interface == "anchored_full" else "native"
+            special = special_positions(scheme, m, n_visual, native_start=count, device=valid.device)
+            special = special.expand(valid.shape[0], m) if special.dim() == 1 else special
+            last = torch.maximum(last, special.max(dim=1, keepdim=True).values)
+        suffix = last + 1 + torch.arange(self.cfg.action_horizon, device=valid.device)
+        return prefix, special, suffix
+
+    def _rope(self, positions: Tensor) -> tuple[Tensor, Tensor]:  # (B, L) -> cos, sin (B, 1, L, dh / 2)
+        cos, sin = rope_angles(positions, self.cfg.width // self.cfg.heads, self.cfg.rope_base)
+        return cos[:, None], sin[:, None]
+
+    def run_prefix(self, x: Tensor, valid: Tensor, positions: Tensor) -> tuple[Tensor, list]:
+        """Prefix transformer: -> (final-normed prefix tokens (B, Lp, D), per-layer prefix (k, v))."""
+        rope, kv = self._rope(positions), []
+        for blk in self.blocks:
+            q, k, v = blk.attn_in(x, rope)
+            kv.append((k, v))
+            x = blk.attn_out(x, attend_masked(q, k, v, valid))
+        return self.norm(x), kv
+
+    def run_special(self, xs: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
+        """Special tokens through the prefix blocks, reading prefix + special keys: -> (B, M, D) normed."""
+        rope = self._rope(positions)
+        keys = torch.cat((valid, valid.new_ones(xs.shape[:2])), dim=1)
+        for blk, (kp, vp) in zip(self.blocks, kv, strict=True):
+            q, k, v = blk.attn_in(xs, rope)
+            xs = blk.attn_out(xs, attend_masked(q, torch.cat((kp, k), 2), torch.cat((vp, v), 2), keys))
+        return self.norm(xs)
+
+    # ------------------------------------------------------------------ suffix
+    def embed_suffix(self, noisy_actions: Tensor, time: Tensor) -> tuple[Tensor, Tensor | None]:
+        """-> (action tokens (B, H, We), time condition (B, We) for the adaptive norms, or None)."""
+        x = self.action_in(noisy_actions)
+        emb = time_embedding(time, self.cfg.expert_width)
+        if self.cfg.time_conditioning == "adanorm":
+            return x, self.time_mlp(emb)
+        x = self.time_mlp(torch.cat((x, emb[:, None].expand_as(x)), dim=-1))
+        return x, None
+
+    def run_suffix(self, noisy_actions: Tensor, time: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
+        """Action expert over the cached prefix keys/values: -> predicted velocity v (B, H, action_dim)."""
+        x, cond = self.embed_suffix(noisy_actions, time)
+        rope = self._rope(positions)
+        keys = torch.cat((valid, valid.new_ones(x.shape[:2])), dim=1)
+        for blk, (kp, vp) in zip(self.expert, kv, strict=True):
+            q, k, v = blk.attn_in(x, rope, cond)
+            x = blk.attn_out(x, attend_masked(q, torch.cat((kp, k), 2), torch.cat((vp, v), 2), keys), cond)
+        h = self.expert_norm(x)
+        if self.final_modulation is not None:
+            shift, scale = self.final_modulation(cond).chunk(2, dim=-1)
+            h = h * (1 + scale[:, None]) + shift[:, None]
+        return self.action_out(h)
+
+    # ------------------------------------------------------------------ losses
+    def _inputs(self, images, wrist) -> tuple[Tensor, Tensor | None]:
+        device, size = self._device.device, self.cfg.image_size
+        main = to_model_input(images, size, device)
+        return main, (to_model_input(wrist, size, device) if self.cfg.wrist else None)
+
+    def _encode(self, images, tokens, state, wrist):
+        main, cam = self._inputs(images, wrist)
+        x, valid, acts, n_visual = self.embed_prefix(main, tokens.to(main.device), state.to(main.device), cam)
+        pos = self.positions(valid, n_visual)
+        out, kv = self.run_prefix(x, valid, pos[0])
+        return main, acts, out, kv, valid, pos
+
+    def flow_loss(self, actions: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
+        """Flow matching (pi0): MSE between the expert's velocity and u = eps - a at x_t = t eps + (1 - t) a."""
+        b = actions.shape[0]
+        noise = torch.randn(actions.shape, device=actions.device)
+        time = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(actions.device) * 0.999 + 0.001
+        t = time[:, None, None]
+        v = self.run_suffix(t * noise + (1 - t) * actions, time, kv, valid, positions)
+        return F.mse_loss(v, noise - actions)
+
+    def forecast_terms(self, main: Tensor, future, prefix_out: Tensor, kv: list, valid: Tensor,
+                       special_pos: Tensor | None) -> tuple[Tensor, Tensor]:
+        """-> (per-target motion-weighted losses (B, n_targets), targets r) for the chosen interface."""
+        cfg = self.cfg
+        future = to_model_input(future, cfg.image_size, main.device)
+        with torch.no_grad():
+            r = residual_target(self.target(main), self.target(future))  # (B, N, Dv), eq. (1)
+        if cfg.interface == "vision_shuffled":  # sample j learns sample pi(j)'s residual
+            r = r[torch.randperm(r.shape[0], device=r.device)]
+        if cfg.interface == "special16":
+            r = region_pool(r, cfg.regions)
+        if self.interface.uses_special:
+            special = self.run_special(self.interface.special(main.shape[0]), kv, valid, special_pos)
+            r_hat = self.interface(None, special)
+        else:
+            r_hat = self.interface(prefix_out[:, :cfg.num_patches], None)
+        _, per_target = forecast_loss(r_hat, r, cfg.loss_eps)
+        return per_target, r
+
+    def forward(self, images, tokens: Tensor, state: Tensor, actions: Tensor, wrist=None,
+                future=None) -> tuple[Tensor, dict]:
+        """-> (flow-matching loss + lambda L_fut, loss_dict) for one training batch.
+
+        images / wrist / future: uint8 (B, S, S, 3) main camera at t, wrist camera at t, main camera at
+        t + h; tokens (B, L) int64; state (B, state_dim) and actions (B, H, action_dim) normalized.
+        """
+        main, _, out, kv, valid, pos = self._encode(images, tokens, state, wrist)
+        action_loss = self.flow_loss(actions.to(main.device), kv, valid, pos[2])
+        parts = {"action_loss": action_loss.detach()}
+        loss = action_loss
+        if self.cfg.forecasts:
+            if future is None:
+                raise UserError(f"interface {self.cfg.interface!r} forecasts: the batch needs the future frame")
+            per_target, r = self.forecast_terms(main, future, out, kv, valid, pos[1])
+            fut = per_target.mean()
+            loss = action_loss + self.cfg.forecast_weight * fut
+            parts.update(forecast_loss=fut.detach(), per_target=per_target.detach(),
+                         residual_norm=r.norm(dim=-1).mean())
+        parts["loss"] = loss.detach()
+        return loss, parts
+
+    def credit_terms(self, images, tokens: Tensor, state: Tensor, future, wrist=None) -> tuple[Tensor, Tensor]:
+        """-> (main image tokens at the prefix input (B, N, D), in the graph; per-target forecast losses)."""
+        if not self.cfg.forecasts:
+            raise UserError("credit: the 'none' policy has no forecast loss to attribute")
+        main, acts, out, kv, valid, pos = self._encode(images, tokens, state, wrist)
+        per_target, _ = self.forecast_terms(main, future, out, kv, valid, pos[1])
+        return acts, per_target
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        """One EMA step of the target vision tower after an optimizer step (none: nothing to do)."""
+        if self.target is not None:
+            self.target.update(self.vision)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def sample_actions(self, images, tokens: Tensor, state: Tensor, noise: Tensor, wrist=None,
+                       num_steps: int | None = None) -> Tensor:
+        """Euler integration of the flow from noise (B, H, action_dim) at t = 1 to actions at t = 0.
+
+        The prefix (and its per-layer keys/values) is computed once; special tokens are never run, since
+        nothing reads them. Returns normalized actions (B, H, action_dim).
+        """
+        _, _, _, kv, valid, pos = self._encode(images, tokens, state, wrist)
+        steps = int(num_steps or self.cfg.num_steps)
+        x, dt = noise.to(self._device.device), -1.0 / steps
+        for i in range(steps):
+            time = torch.full((x.shape[0],), 1.0 + i * dt, device=x.device)
+            x = x + dt * self.run_suffix(x, time, kv, valid, pos[2])
+        return x

@@ -1,0 +1,93 @@
+"""A trained policy as the closed-loop evaluator drives it (the batched Policy protocol of `predroute.eval`).
+
+`load_policy(run_dir)` reads `config.json`, `final/model.safetensors`, `tokenizer.json` and
+`norm_stats.json` and returns a `PolicyRunner`: `act(obs)` tokenizes the instructions, normalizes the
+state, samples one action chunk per live episode in one batched forward (the prefix once, then
+`num_steps` Euler steps of the expert) and returns it in LIBERO's delta end-effector units, clipped to
+[-1, 1]. The flow's initial noise of each episode is drawn from a generator seeded by (episode seed,
+step), so a batched rollout and one episode at a time see the same noise (paired evaluation).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from predroute.errors import UserError
+from predroute.policies.normalize import load_norm_stats, normalizers
+from predroute.policies.tokenizer import WordTokenizer
+
+NOISE_STREAM = 0x5EED  # keeps the evaluation noise apart from any other use of the episode seed
+
+
+def episode_noise(seeds: np.ndarray, steps: np.ndarray, shape: tuple[int, int]) -> torch.Tensor:
+    """(B, H, A) standard normal noise, sample b from a generator seeded by (seeds[b], steps[b])."""
+    out = []
+    for seed, t in zip(np.asarray(seeds).tolist(), np.asarray(steps).tolist(), strict=True):
+        g = torch.Generator().manual_seed(int(np.random.SeedSequence([NOISE_STREAM, seed, t]).generate_state(1)[0]))
+        out.append(torch.randn(shape, generator=g))
+    return torch.stack(out)
+
+
+class PolicyRunner:
+    """A VLAPolicy with its tokenizer and norm stats behind the evaluator's `reset` / `act`."""
+
+    def __init__(self, model, tokenizer: WordTokenizer, norm_stats: dict, name: str = "policy",
+                 replan: int = 8, num_steps: int | None = None):
+        cfg = model.cfg
+        if not 1 <= replan <= cfg.action_horizon:
+            raise UserError(f"replan: expected 1..{cfg.action_horizon} (the action horizon), got {replan}")
+        self.model, self.tokenizer = model.eval(), tokenizer
+        self.actions, self.states = normalizers(norm_stats)
+        self.name, self.replan, self.num_steps = name, int(replan), num_steps
+        self.image_size, self.wrist = cfg.image_size, cfg.wrist
+        self.horizon = cfg.action_horizon
+
+    def reset(self, seeds: np.ndarray) -> None:  # stateless between calls: nothing to reset
+        return None
+
+    @torch.no_grad()
+    def act(self, obs: dict) -> np.ndarray:
+        """Batched obs (the evaluator's protocol) -> (B, H, 7) float32 actions in [-1, 1]."""
+        cfg = self.model.cfg
+        b = len(obs["instruction"])
+        tokens = torch.from_numpy(self.tokenizer.encode(list(obs["instruction"])))
+        state = torch.from_numpy(self.states(np.asarray(obs["state"], np.float32)))
+        noise = episode_noise(obs["seed"], obs["t"], (self.horizon, cfg.action_dim))
+        wrist = obs.get("wrist") if self.wrist else None
+        if self.wrist and wrist is None:
+            raise UserError("policy: this policy reads the wrist camera; the environment gave none")
+        out = self.model.sample_actions(obs["agentview"], tokens, state, noise, wrist, self.num_steps)
+        actions = self.actions.inverse(out.cpu().numpy().reshape(b, self.horizon, cfg.action_dim))
+        return np.clip(actions, -1.0, 1.0).astype(np.float32)
+
+
+def load_model(run_dir: str | Path):
+    """(VLAPolicy with final weights, in eval mode; its PolicyTrainConfig) of a finished policy run."""
+    from safetensors.torch import load_model as load_weights
+
+    from predroute.policies.model import build_policy
+    from predroute.train.presets import PolicyTrainConfig, load_config
+
+    run = Path(run_dir)
+    cfg = load_config(run / "config.json")
+    if not isinstance(cfg, PolicyTrainConfig):
+        raise UserError(f"{run / 'config.json'}: a forecasting run, not a policy run (train one with "
+                        "`predroute train policy`)")
+    weights = run / "final" / "model.safetensors"
+    if not weights.is_file():
+        raise UserError(f"{weights}: no final weights (has the run in {run} finished? train it again to resume)")
+    model = build_policy(cfg.model)
+    load_weights(model, str(weights), strict=True)
+    return model.eval(), cfg
+
+
+def load_policy(run_dir: str | Path, replan: int = 8, num_steps: int | None = None,
+                device: str = "cpu") -> PolicyRunner:
+    """The evaluator's policy for a finished run directory (`predroute train policy --out RUN`)."""
+    model, _ = load_model(run_dir)
+    run = Path(run_dir)
+    return PolicyRunner(model.to(device), WordTokenizer.load(run), load_norm_stats(run), name=run.name,
+                        replan=replan, num_steps=num_steps)

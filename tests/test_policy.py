@@ -1,0 +1,278 @@
+"""The VLA policy (issue 13): rotary indices, isolation, targets, flow matching, the one loop, the runner."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from predroute.errors import UserError
+from predroute.policies.model import PolicyConfig, build_policy
+from predroute.policies.normalize import Normalizer, quantile_stats
+from predroute.policies.runner import PolicyRunner, episode_noise, load_policy
+from predroute.policies.tokenizer import UNK, WordTokenizer
+from predroute.train import checkpoint as ckpt
+from predroute.train.loop import train
+from predroute.train.presets import POLICY_PRESETS, PolicyTrainConfig, load_config
+
+SMOKE = POLICY_PRESETS["smoke"].model
+
+
+def model(interface: str = "none", seed: int = 0, **kw):
+    return build_policy(dataclasses.replace(SMOKE, interface=interface, **kw), seed=seed)
+
+
+def batch(cfg: PolicyConfig, b: int = 3, n_words=(5, 9, 12), seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    s = cfg.image_size
+    tokens = np.zeros((b, cfg.max_lang), np.int64)
+    for i in range(b):
+        tokens[i, :n_words[i % len(n_words)]] = rng.integers(2, 30, n_words[i % len(n_words)])
+    out = {"images": torch.from_numpy(rng.integers(0, 256, (b, s, s, 3), dtype=np.uint8)),
+           "wrist": torch.from_numpy(rng.integers(0, 256, (b, s, s, 3), dtype=np.uint8)),
+           "future": torch.from_numpy(rng.integers(0, 256, (b, s, s, 3), dtype=np.uint8)),
+           "tokens": torch.from_numpy(tokens),
+           "state": torch.from_numpy(rng.uniform(-1, 1, (b, cfg.state_dim)).astype(np.float32)),
+           "actions": torch.from_numpy(rng.uniform(-1, 1, (b, cfg.action_horizon, cfg.action_dim)).astype(np.float32))}
+    return out
+
+
+def offsets(m, n_words: int) -> torch.Tensor:
+    """Special token k's RoPE index minus main patch k's (patch k sits at index k)."""
+    cfg = m.cfg
+    tokens = torch.zeros(1, cfg.max_lang, dtype=torch.long)
+    tokens[0, :n_words] = 5
+    x = batch(cfg, 1)
+    main = torch.zeros(1, 3, cfg.image_size, cfg.image_size)
+    _, valid, _, n_visual = m.embed_prefix(main, tokens, x["state"], main)
+    prefix, special, suffix = m.positions(valid, n_visual)
+    assert torch.equal(prefix[0, :cfg.num_patches], torch.arange(cfg.num_patches))
+    return special[0] - torch.arange(special.shape[1]), prefix, suffix
+
+
+def test_anchored_offsets_do_not_move_with_the_prompt_and_native_ones_do():
+    n, d = SMOKE.num_patches, 2 * SMOKE.num_patches  # main + wrist visual positions
+    anchored, native = model("anchored_full"), model("special_full")
+    for words in (3, 7, 12):
+        off, _, suffix = offsets(anchored, words)
+        assert torch.equal(off, torch.full((n,), d))  # D for every k and every prompt
+        assert suffix[0, 0] == d + n  # the action suffix follows the (shifted) prefix
+        off, prefix, suffix = offsets(native, words)
+        assert torch.equal(off, torch.full((n,), d + words + 1))  # after the words and the state token
+        assert suffix[0, 0] == d + words + 1 + n
+
+
+def test_padding_does_not_advance_the_rotary_index():
+    m = model("none")
+    short, suffix_short = offsets_none(m, 4)
+    long, suffix_long = offsets_none(m, 9)
+    assert suffix_long[0, 0] - suffix_short[0, 0] == 5  # five more valid words, five more positions
+    # the state token (last prefix slot) sits right after the last valid word, whatever the padding
+    assert short[0, -1] == 2 * SMOKE.num_patches + 4 and long[0, -1] == 2 * SMOKE.num_patches + 9
+
+
+def offsets_none(m, n_words):
+    cfg = m.cfg
+    tokens = torch.zeros(1, cfg.max_lang, dtype=torch.long)
+    tokens[0, :n_words] = 5
+    main = torch.zeros(1, 3, cfg.image_size, cfg.image_size)
+    _, valid, _, n_visual = m.embed_prefix(main, tokens, torch.zeros(1, cfg.state_dim), main)
+    prefix, special, suffix = m.positions(valid, n_visual)
+    assert special is None
+    return prefix, suffix
+
+
+def test_special_tokens_are_isolated_at_training_and_inference():
+    m = model("special_full")
+    x = batch(m.cfg)
+    noise = torch.randn(3, m.cfg.action_horizon, m.cfg.action_dim, generator=torch.Generator().manual_seed(0))
+    act = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"])
+    torch.manual_seed(1)
+    _, parts = m(**x)
+    with torch.no_grad():
+        m.interface.special.tokens.add_(torch.randn_like(m.interface.special.tokens))
+    assert torch.equal(act, m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]))
+    torch.manual_seed(1)
+    _, perturbed = m(**x)
+    assert torch.equal(parts["action_loss"], perturbed["action_loss"])  # bit-identical flow-matching loss
+    assert not torch.equal(parts["forecast_loss"], perturbed["forecast_loss"])  # the specials do forecast
+    # and no gradient of the action loss reaches them
+    m.zero_grad()
+    torch.manual_seed(1)
+    main, _, out, kv, valid, pos = m._encode(x["images"], x["tokens"], x["state"], x["wrist"])
+    m.flow_loss(x["actions"], kv, valid, pos[2]).backward()
+    assert m.interface.special.tokens.grad is None
+
+
+def test_the_prefix_never_reads_the_suffix():
+    m = model("vision")
+    x = batch(m.cfg)
+    a = m.sample_actions(x["images"], x["tokens"], x["state"], torch.zeros(3, 4, 7), x["wrist"])
+    b = m.sample_actions(x["images"], x["tokens"], x["state"], torch.ones(3, 4, 7), x["wrist"])
+    assert not torch.equal(a, b)
+    # one sample's actions do not depend on the others in the batch (no cross-sample attention)
+    solo = m.sample_actions(x["images"][:1], x["tokens"][:1], x["state"][:1], torch.zeros(1, 4, 7), x["wrist"][:1])
+    torch.testing.assert_close(solo, a[:1], rtol=1e-5, atol=1e-5)
+
+
+def test_shuffled_future_only_reassigns_the_residuals():
+    torch.manual_seed(0)
+    m = model("vision_shuffled")
+    x = batch(m.cfg, b=6, n_words=(4,))
+    main = m._inputs(x["images"], x["wrist"])[0]
+    import predroute.policies.model as pm
+    seen = {}
+    real_loss = pm.forecast_loss
+
+    def loss_spy(r_hat, r, eps):
+        seen["r"] = r
+        return real_loss(r_hat, r, eps)
+    pm.forecast_loss = loss_spy
+    try:
+        torch.manual_seed(3)
+        m(**x)
+    finally:
+        pm.forecast_loss = real_loss
+    with torch.no_grad():
+        from predroute.models.images import to_model_input
+        plain = m.target(to_model_input(x["future"], m.cfg.image_size)) - m.target(main)
+    shuffled = seen["r"]
+    assert not torch.equal(shuffled, plain)
+    # same multiset of per-sample targets, each sample scored against one other sample's residual
+    match = [[torch.equal(shuffled[i], plain[j]) for j in range(6)] for i in range(6)]
+    assert all(sum(row) == 1 for row in match) and all(sum(col) == 1 for col in zip(*match, strict=True))
+
+
+def test_none_has_no_forecast_parameters_and_region_targets_are_pooled():
+    none, vision, special = model("none"), model("vision"), model("special16")
+    names = {n for n, _ in none.named_parameters()}
+    assert not any(n.startswith(("interface", "target")) for n in names)
+    assert names < {n for n, _ in vision.named_parameters()}
+    assert special.interface.n_targets == 16 and special.interface.special.tokens.shape[1] == 16
+    loss, parts = special(**batch(special.cfg))
+    assert parts["per_target"].shape == (3, 16)
+    assert "forecast_loss" not in none(**batch(none.cfg))[1]
+
+
+def test_ema_target_receives_no_gradient_and_moves_by_the_momentum():
+    m = model("vision")
+    loss, _ = m(**batch(m.cfg))
+    loss.backward()
+    assert all(p.grad is None and not p.requires_grad for p in m.target.parameters())
+    assert any(p.grad is not None for p in m.vision.parameters())
+    before = [p.clone() for p in m.target.parameters()]
+    with torch.no_grad():
+        for p in m.vision.parameters():
+            p.add_(1.0)
+    m.update_target()
+    for b, t, o in zip(before, m.target.parameters(), m.vision.parameters(), strict=True):
+        torch.testing.assert_close(t, 0.996 * b + 0.004 * o)
+
+
+def test_flow_matching_overfits_one_tiny_batch():
+    m = model("none", time_conditioning="adanorm")
+    x = batch(m.cfg, b=2)
+    noise = torch.randn(2, 4, 7, generator=torch.Generator().manual_seed(0))
+    before = (m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]) - x["actions"]).pow(2).mean()
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+    torch.manual_seed(0)
+    for _ in range(300):
+        loss, _ = m(**x)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = (m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]) - x["actions"]).pow(2).mean()
+    assert after < 0.05 < before, (float(before), float(after))
+
+
+def test_both_time_conditionings_train():
+    for mode in ("adanorm", "concat"):
+        m = model("none", time_conditioning=mode)
+        loss, _ = m(**batch(m.cfg))
+        loss.backward()
+        assert torch.isfinite(loss)
+
+
+def test_tokenizer_maps_unseen_words_to_unk_and_round_trips(tmp_path):
+    tok = WordTokenizer.fit(["pick up the ketchup and place it in the basket"], max_len=8, capacity=64)
+    ids = tok.encode(["grab the ketchup, please!", "pick up the ketchup and place it in the basket"])
+    assert ids[0, :4].tolist() == [UNK, tok.index["the"], tok.index["ketchup"], UNK] and ids[0, 4] == 0
+    assert (ids[1] != 0).sum() == 8  # cut at max_len
+    tok.save(tmp_path)
+    assert np.array_equal(WordTokenizer.load(tmp_path).encode(["grab the ketchup"]), tok.encode(["grab the ketchup"]))
+    small = WordTokenizer.fit(["a b c d e"], max_len=8, capacity=4)
+    assert small.encode(["a b c"])[0, :3].tolist() == [2, 3, UNK]
+    with pytest.raises(UserError, match="tokenizer.json"):
+        WordTokenizer.load(tmp_path / "nowhere")
+
+
+def test_normalizer_round_trips_and_keeps_constant_dims():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(0, 0.3, (500, 3)), np.zeros((500, 3)), np.sign(rng.normal(size=(500, 1)))], 1)
+    stats = quantile_stats(x)
+    norm = Normalizer(stats["q01"], stats["q99"])
+    y = norm(x)
+    assert np.abs(np.quantile(y[:, :3], [0.01, 0.99], axis=0) - [[-1], [1]]).max() < 1e-3
+    np.testing.assert_allclose(norm.inverse(y), x, atol=1e-5)
+    assert np.all(norm.inverse(y)[:, 3:6] == 0.0)
+
+
+def test_noise_is_seeded_per_episode_and_step():
+    a = episode_noise(np.array([3, 4]), np.array([0, 8]), (4, 7))
+    b = episode_noise(np.array([4]), np.array([8]), (4, 7))
+    assert torch.equal(a[1], b[0]) and not torch.equal(a[0], a[1])
+
+
+@pytest.fixture
+def cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path_factory.getbasetemp() / "policy_cache"))
+
+
+def smoke_cfg(**kw) -> PolicyTrainConfig:
+    cfg = POLICY_PRESETS["smoke"]
+    model_kw = {k: kw.pop(k) for k in list(kw) if k in {f.name for f in dataclasses.fields(PolicyConfig)}}
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **model_kw), **kw)
+
+
+def test_killed_and_resumed_policy_run_equals_an_uninterrupted_one(tmp_path, cache, monkeypatch):
+    cfg = smoke_cfg(interface="vision", steps=4, checkpoint_every=2)
+    ref = train(cfg, tmp_path / "ref")
+    run = tmp_path / "run"
+    real = ckpt.save_checkpoint
+
+    def save_then_die(*a, **k):
+        real(*a, **k)
+        raise KeyboardInterrupt  # killed right after the step-2 checkpoint
+    monkeypatch.setattr(ckpt, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, run)
+    monkeypatch.setattr(ckpt, "save_checkpoint", real)
+    assert not (run / "final").exists() and ckpt.list_checkpoints(run)
+    train(cfg, run)
+    a, b = load_file(str(ref / "final" / "model.safetensors")), load_file(str(run / "final" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert isinstance(load_config(run / "config.json"), PolicyTrainConfig)
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4] and "forecast_loss" in lines[0]
+
+
+def test_runner_acts_in_env_units_and_batching_does_not_change_an_episode(tmp_path, cache):
+    run = train(smoke_cfg(interface="special16", steps=2), tmp_path / "run")
+    policy = load_policy(run, replan=2)
+    assert isinstance(policy, PolicyRunner) and policy.wrist and policy.image_size == 32
+    x = batch(policy.model.cfg)
+    obs = {"agentview": x["images"].numpy(), "wrist": x["wrist"].numpy(), "state": np.zeros((3, 7), np.float32),
+           "instruction": ["pick up the ketchup", "put the bowl on the plate now", "zzz unseen words"],
+           "seed": np.array([0, 1, 2]), "t": np.array([0, 5, 9])}
+    chunk = policy.act(obs)
+    assert chunk.shape == (3, 4, 7) and chunk.dtype == np.float32 and np.abs(chunk).max() <= 1.0
+    one = policy.act({k: v[1:2] for k, v in obs.items()})
+    np.testing.assert_allclose(one[0], chunk[1], atol=1e-5)
+    with pytest.raises(UserError, match="replan"):
+        load_policy(run, replan=99)
+    with pytest.raises(UserError, match="config"):
+        load_policy(tmp_path / "nowhere")
