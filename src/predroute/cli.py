@@ -24,6 +24,7 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("audit", "credit"): "predroute.diagnostics.credit_cli:audit_credit",
     ("protocol", "sheets"): "predroute.stats.protocol_cli:sheets",
     ("protocol", "score"): "predroute.stats.protocol_cli:score",
+    ("eval", "policy"): "predroute.eval.evaluate:evaluate_policy",
     ("report",): "predroute.report.cli:report",
 }
 

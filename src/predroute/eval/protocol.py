@@ -65,6 +65,9 @@ class BatchEnv(Protocol):
     size: int  # camera side S
     wrist: bool
     max_steps: int  # episode limit of this suite (steps)
+    tasks: np.ndarray  # int64 (B,): task ids given to `reset`
+    trials: np.ndarray  # int64 (B,): trial indices given to `reset`
+    seeds: np.ndarray  # int64 (B,): episode seeds given to `reset`
     live: np.ndarray  # bool (B,): not yet succeeded and under the limit
     success: np.ndarray  # bool (B,): succeeded (an episode ends at its first success)
     steps: np.ndarray  # int64 (B,): steps taken

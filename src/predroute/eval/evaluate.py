@@ -1,0 +1,294 @@
+"""`predroute eval policy`: the closed-loop evaluation of Section 6 / Appendix D.2 (issue 14).
+
+An evaluation is a grid of cells, suite x condition, with `trials` episodes per task in every cell;
+trial k of task t has the same episode seed under every condition (`episode_seed`), so conditions
+are paired episode by episode. Each cell runs as batched rollouts (`runner.rollout`) and appends its
+records as episodes finish (`records`), so a killed evaluation resumes where it stopped. `--jobs N`
+spreads the cells over N one-thread worker processes (`studies.workers.run_tasks`); across machines,
+give each machine its own suites or conditions and the same --out on a shared disk (the records are
+per cell), e.g. through the Slurm launcher.
+
+Outputs in --out: records/*.jsonl, config.json, results.json (git commit, full config, episode
+limits, per-cell success, Table 1 columns with intervals), table_1.md, table_d1.md, summary.png and
+rollouts/*.gif (the first `videos` tasks' trial 0 in every cell).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import tyro
+
+from predroute.errors import UserError
+from predroute.eval import records as rec
+from predroute.eval.protocol import DEFAULT_IMAGE_SIZE, episode_seed, load_backend
+from predroute.io import atomic_text, json_safe
+
+IDENTITY = ("policy", "backend", "seed", "replan", "image_size", "wrist", "limits")  # must match to resume
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation (module docstring)."""
+
+    policy: str  # "expert", "random", or a trained policy's run directory
+    backend: str  # environment backend (`protocol.BACKENDS`)
+    suites: tuple[str, ...]  # suites evaluated
+    conditions: tuple[str, ...]  # canonical condition names, "none" first if present
+    trials: int  # episodes per task and condition
+    seed: int  # evaluation seed: fixes every episode seed
+    replan: int | None  # actions executed per chunk; None: the policy's own
+    image_size: int  # camera side the environment renders
+    wrist: bool  # whether the wrist camera is rendered
+    batch: int  # episodes stepped together (0: a whole cell)
+    videos: int  # rollout GIFs per cell
+    limits: dict  # suite -> episode limit (steps)
+
+
+def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, policy: str | None = None,
+                    suites: tuple[str, ...] = ("object", "spatial", "goal", "long"),
+                    conditions: tuple[str, ...] = ("none", "language", "position", "object", "task", "environment"),
+                    trials: int = 10, seed: int = 0, out: str = "runs/eval", jobs: int = 1,
+                    replan: int | None = None, backend: str = "tabletop", batch: int = 0,
+                    videos: int = 2) -> dict:
+    """Closed-loop evaluation of a policy under perturbations: Table 1 and Table D.1 (Section 6).
+
+    Args:
+        run: a trained policy's run directory (or give --policy).
+        policy: expert (the scripted expert, the ceiling) or random (uniform actions, the floor).
+        suites: suites to evaluate (comma or space separated).
+        conditions: none and perturbation specs the tabletop parses (language, position:0.5, blur:2, ...).
+        trials: episodes per task in every cell (the paper: 10).
+        seed: evaluation seed; trial k of task t gets the same episode under every condition.
+        out: output folder; an evaluation there is resumed (finished episodes are never rerun).
+        jobs: cells run at a time, in one-thread worker processes (1: all in this process).
+        replan: actions of each chunk executed before the policy is asked again (default: the policy's).
+        backend: environment backend (tabletop; LIBERO when installed).
+        batch: episodes stepped together (0: all of a cell's).
+        videos: rollout GIFs per cell (trial 0 of the first tasks).
+    """
+    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos)
+    return evaluate(cfg, Path(out), jobs)
+
+
+def _split(values: tuple[str, ...]) -> list[str]:
+    return [v.strip() for text in values for v in text.split(",") if v.strip()]
+
+
+def make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos) -> EvalConfig:
+    """Check the command's arguments (one-line UserErrors) and resolve them into an EvalConfig."""
+    from predroute.eval.baselines import policy_needs
+
+    if (run is None) == (policy is None):
+        raise UserError("RUN / --policy: give either a trained policy's run directory or --policy expert|random")
+    if policy is not None and policy not in ("expert", "random"):
+        raise UserError(f"--policy: expected expert or random, got {policy!r} (a trained policy is the RUN argument)")
+    for flag, value, low in (("--trials", trials, 1), ("--batch", batch, 0), ("--videos", videos, 0)):
+        if int(value) < low:
+            raise UserError(f"{flag}: expected an integer >= {low}, got {value}")
+    if replan is not None and replan < 1:
+        raise UserError(f"--replan: expected a positive number of actions per chunk, got {replan}")
+    env_backend = load_backend(backend)
+    suites_, conds = _split(suites), [env_backend.condition(c) for c in _split(conditions)]
+    if not suites_ or not conds:
+        raise UserError("--suites / --conditions: expected at least one of each")
+    for s in suites_:
+        env_backend.n_tasks(s)  # UserError for an unknown suite
+    conds = sorted(dict.fromkeys(conds), key=lambda c: c != "none")
+    spec = run if run is not None else policy
+    size, wrist = policy_needs(spec)
+    return EvalConfig(spec, backend, tuple(dict.fromkeys(suites_)), tuple(conds), int(trials), int(seed), replan,
+                      int(size or DEFAULT_IMAGE_SIZE), bool(wrist), int(batch), int(videos),
+                      {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)})
+
+
+def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, int]]]:
+    """{(suite, condition): [(task, trial), ...] still to run} (finished records are skipped)."""
+    backend = load_backend(cfg.backend)
+    todo = {}
+    for suite in cfg.suites:
+        for cond in cfg.conditions:
+            done = {(int(r["task"]), int(r["trial"])) for r in rec.read_records(rec.cell_path(root, suite, cond))}
+            want = [(t, k) for k in range(cfg.trials) for t in range(backend.n_tasks(suite))]
+            left = [e for e in want if e not in done]
+            if left:
+                todo[(suite, cond)] = left
+    return todo
+
+
+def check_resume(cfg: EvalConfig, root: Path) -> None:
+    """An --out folder holds one policy's evaluation under one seed and protocol: refuse to mix."""
+    path = root / "config.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        new = json_safe(asdict(cfg))
+        diff = [k for k in IDENTITY if old.get(k) != new.get(k)]
+        if diff:
+            raise UserError(f"{path}: this folder holds an evaluation with other {', '.join(diff)} "
+                            f"({', '.join(f'{k}={old.get(k)!r}' for k in diff)}); use another --out")
+    atomic_text(path, json.dumps(json_safe(asdict(cfg)), indent=1) + "\n")
+
+
+def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, int]], root: str) -> dict:
+    """Run one cell's remaining episodes in batches, appending each record as its episode finishes."""
+    from predroute.eval.baselines import open_policy
+    from predroute.eval.runner import Timer, rollout
+    from predroute.eval.video import write_gif
+
+    backend = load_backend(cfg.backend)
+    root = Path(root)
+    timer = Timer()
+    film = {(t, 0) for t in range(cfg.videos)}
+    size = cfg.batch or len(todo)
+    with rec.RecordWriter(rec.cell_path(root, suite, condition)) as writer:
+        for start in range(0, len(todo), size):
+            part = todo[start:start + size]
+            env = backend.make(suite, condition, cfg.image_size, cfg.wrist)
+            policy = open_policy(cfg.policy, backend, env)
+            tasks, trials = [t for t, _ in part], [k for _, k in part]
+            seeds = [episode_seed(cfg.seed, suite, t, k) for t, k in part]
+            shots = [i for i, e in enumerate(part) if e in film]
+            records, reels = rollout(env, policy, tasks, trials, seeds, cfg.replan, writer.write, shots, timer)
+            by_index = {(r["task"], r["trial"]): r for r in records}
+            for i, frames in reels.items():
+                r = by_index[part[i]]
+                outcome = f"success at step {r['first_success']}" if r["success"] else f"failure ({r['steps']} steps)"
+                name = f"{suite}__{condition.replace(':', '=')}__task{r['task']}_trial{r['trial']}.gif"
+                write_gif(root / "rollouts" / name, frames, r["instruction"], outcome)
+    return {"episodes": len(todo), "env_s": timer.env, "policy_s": timer.policy, "steps": timer.steps}
+
+
+class Progress:
+    """A bar over episodes (done, success so far, time left) fed by the records files as they grow, so
+    it counts the worker processes' episodes too; off a terminal, a plain line every `every` seconds."""
+
+    def __init__(self, root: Path, cells: list[tuple[str, str]], total: int, every: float = 30.0):
+        from tqdm.auto import tqdm
+
+        self.paths = [rec.cell_path(root, s, c) for s, c in cells]
+        self.offsets = {p: 0 for p in self.paths}
+        self.done = self.wins = 0
+        self._scan()
+        self.base = self.done
+        self.bar = tqdm(total=total, initial=self.done, desc="eval", unit="episode", disable=None, file=sys.stderr)
+        self.total, self.every, self.start = total, every, time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _scan(self) -> None:
+        for p in self.paths:
+            if not p.exists():
+                continue
+            with open(p, "rb") as f:
+                f.seek(self.offsets[p])
+                chunk = f.read()
+            whole = chunk[:chunk.rfind(b"\n") + 1]
+            self.offsets[p] += len(whole)
+            lines = [line for line in whole.split(b"\n") if line.strip()]
+            self.done += len(lines)
+            self.wins += sum(b'"success": true' in line for line in lines)
+
+    def _line(self) -> str:
+        elapsed = time.perf_counter() - self.start
+        new = self.done - self.base
+        left = (self.total - self.done) * elapsed / new if new else float("nan")
+        return (f"eval: {self.done}/{self.total} episodes, success {100 * self.wins / max(self.done, 1):.1f}%, "
+                f"{elapsed:.0f} s elapsed, ~{left:.0f} s left")
+
+    def _loop(self) -> None:
+        last = time.perf_counter()
+        while not self._stop.wait(0.5):
+            self.update()
+            if self.bar.disable and time.perf_counter() - last >= self.every:
+                print(self._line(), flush=True)
+                last = time.perf_counter()
+
+    def update(self) -> None:
+        before = self.done
+        self._scan()
+        self.bar.set_postfix_str(f"success {100 * self.wins / max(self.done, 1):.1f}%", refresh=False)
+        self.bar.update(self.done - before)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.update()
+        self.bar.close()
+        if self.bar.disable:
+            print(self._line(), flush=True)
+
+
+def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1) -> dict:
+    """Run (or resume) the evaluation of `cfg` into `root` and write its tables and figures."""
+    from predroute.studies.workers import run_tasks
+
+    check_resume(cfg, root)
+    todo = plan(cfg, root)
+    cells = [(s, c) for s in cfg.suites for c in cfg.conditions]
+    total = sum(load_backend(cfg.backend).n_tasks(s) for s in cfg.suites) * len(cfg.conditions) * cfg.trials
+    print(f"eval {cfg.policy}: {len(cells)} cells, {total} episodes ({total - sum(map(len, todo.values()))} "
+          f"already done), episode limits {cfg.limits}", flush=True)
+    start = time.perf_counter()
+    progress = Progress(root, cells, total)
+    try:
+        timing = run_tasks(run_cell, {cell: (cfg, *cell, left, str(root)) for cell, left in todo.items()},
+                           jobs, label="eval cells", name=lambda cell: f"{cell[0]}/{cell[1]}")
+    finally:
+        progress.close()
+    return write_outputs(cfg, root, timing, time.perf_counter() - start, jobs)
+
+
+def git_commit() -> str | None:
+    """The source tree's commit (with '+dirty' when it has uncommitted changes), None outside git."""
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("+dirty" if dirty else "")
+
+
+def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: int) -> dict:
+    """results.json, table_1.md, table_d1.md and summary.png from every record of the configured cells."""
+    from predroute.eval import tables
+
+    wanted = {(s, c) for s in cfg.suites for c in cfg.conditions}
+    # in a fixed order, so that intervals do not depend on the order episodes finished in
+    records = sorted((r for r in rec.read_all(root) if (r["suite"], r["condition"]) in wanted), key=rec.episode_key)
+    name = Path(cfg.policy).name if cfg.policy not in ("expert", "random") else cfg.policy
+    columns = tables.table1_columns(records, seed=cfg.seed)
+    cells = tables.cell_intervals(records, seed=cfg.seed)
+    note = (f"Success (%) with 95% episode-bootstrap intervals ({tables.N_BOOT} resamples; Table 1 resamples "
+            f"paired (task, trial) units within each suite); {cfg.trials} trials per task, evaluation seed {cfg.seed}, "
+            f"backend {cfg.backend}, replan {cfg.replan or 'policy default'}; episode limits (steps): "
+            + ", ".join(f"{s} {n}" for s, n in cfg.limits.items()) + ". Retention is a fraction.")
+    atomic_text(root / "table_1.md", tables.table_1(name, columns, note))
+    atomic_text(root / "table_d1.md", tables.table_d1(name, cells, cfg.conditions, note))
+    tables.plot_summary(name, cells, cfg.conditions, root / "summary.png")
+    results = {
+        "policy": name, "commit": git_commit(), "config": asdict(cfg), "episodes": len(records),
+        "success": tables.cell_success(records),
+        "cells": {s: {c: iv._asdict() for c, iv in conds.items()} for s, conds in cells.items()},
+        "table_1": None if columns is None else {k: iv._asdict() for k, iv in columns.items()},
+        "n_boot": tables.N_BOOT,
+        "timing": {"wall_s": wall, "jobs": jobs, "cells_run": len(timing),
+                   "env_s": sum(t["env_s"] for t in timing.values()),
+                   "policy_s": sum(t["policy_s"] for t in timing.values()),
+                   "env_steps": sum(t["steps"] for t in timing.values())},
+    }
+    results = json_safe(results)
+    atomic_text(root / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
+    print(f"eval {name} written to {root}\n\n" + (root / "table_1.md").read_text())
+    return results

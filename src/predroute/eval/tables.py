@@ -1,0 +1,181 @@
+"""Table 1, Table D.1 and the summary figure of a closed-loop evaluation, with 95% episode-bootstrap
+intervals (Section 6 Table 1; Appendix D.2 Table D.1).
+
+Cells are success percentages over a cell's episodes. Table 1's columns are `aggregate_suites` of the
+per-cell successes (suite means per condition, the PRO mean, retention within each suite averaged over
+suites). Its intervals resample paired episode units, a (task, trial) with its records under every
+condition, within each suite: a resample keeps each episode's pairing across conditions (retention is
+a paired ratio) and the design's episodes per suite (resampling units across suites would leave some
+suites with a handful of episodes, where retention is often undefined). Table D.1's cells resample
+that cell's episodes (`bootstrap_ci`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from predroute.errors import UserError
+from predroute.stats import PERTURBATIONS, UNPERTURBED, Interval, aggregate_suites, bootstrap_ci
+from predroute.stats.bootstrap import resample_indices
+from predroute.stats.aggregate import OPTIONAL_PERTURBATIONS
+
+N_BOOT = 2000  # bootstrap resamples per interval
+SUITE_LABELS = {"spatial": "Spatial", "object": "Object", "goal": "Goal", "long": "LIBERO-10"}
+SUITE_ORDER = ("spatial", "object", "goal", "long")  # Table D.1's row order
+T1_LABELS = {"none": "LIBERO mean", "language": "Lang.", "position": "Position", "object": "Object",
+             "task": "Task", "environment": "Env.", "blur": "Blur", "pro_mean": "PRO mean", "retention": "Ret."}
+D1_LABELS = {"none": "none", "language": "lang.", "position": "pos.", "object": "obj.", "task": "task",
+             "environment": "env.", "blur": "blur"}
+
+
+def suite_order(suites: Sequence[str]) -> list[str]:
+    """The paper's row order (Spatial, Object, Goal, LIBERO-10), other suites after."""
+    return sorted(suites, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER else len(SUITE_ORDER), s))
+
+
+def cell_success(records: Sequence[dict]) -> dict[str, dict[str, float]]:
+    """{suite: {condition: success %}} over the records of each cell."""
+    cells: dict[str, dict[str, list]] = {}
+    for r in records:
+        cells.setdefault(r["suite"], {}).setdefault(r["condition"], []).append(bool(r["success"]))
+    return {s: {c: 100.0 * float(np.mean(v)) for c, v in conds.items()} for s, conds in cells.items()}
+
+
+def table1_conditions(records: Sequence[dict]) -> list[str] | None:
+    """Table 1's conditions if every suite has none and the five families (plus blur if any has it)."""
+    have: dict[str, set] = {}
+    for r in records:
+        have.setdefault(r["suite"], set()).add(r["condition"])
+    if not have:
+        return None
+    wanted = [UNPERTURBED, *PERTURBATIONS]
+    wanted += [c for c in OPTIONAL_PERTURBATIONS if all(c in h for h in have.values())]
+    return wanted if all(set(wanted) <= h for h in have.values()) else None
+
+
+def table1_columns(records: Sequence[dict], n_boot: int = N_BOOT, seed: int = 0) -> dict[str, Interval] | None:
+    """{column: Interval(estimate, low, high)} of Table 1 (percent; retention a fraction), or None when
+    the records lack Table 1's conditions. The estimate is `aggregate_suites` of the per-cell
+    successes; the interval is the percentile interval of the same over paired, suite-stratified
+    resamples (module docstring), NaN where some resample leaves it undefined (retention of a suite
+    whose resampled unperturbed success is 0)."""
+    conds = table1_conditions(records)
+    if conds is None:
+        return None
+    suites = sorted({r["suite"] for r in records})
+    draws = []  # per suite: (n_boot, C) success % of the resampled units
+    for i, suite in enumerate(suites):
+        matrix = _unit_matrix([r for r in records if r["suite"] == suite], conds)
+        draws.append(100.0 * _nanmean(matrix[resample_indices(len(matrix), n_boot, seed + i)], axis=1))
+    draws = np.stack(draws, 1)  # (n_boot, S, C)
+    point = _aggregate({s: {c: v for c, v in cells.items() if c in conds}
+                        for s, cells in cell_success(records).items() if s in suites})
+    boots = [_aggregate({s: dict(zip(conds, draw[k], strict=True)) for k, s in enumerate(suites)}) for draw in draws]
+    out = {}
+    for column in [*conds, "pro_mean", "retention"]:
+        values = np.array([b.get(column, np.nan) for b in boots])
+        low, high = np.quantile(values, [0.025, 0.975]) if np.isfinite(values).all() else (np.nan, np.nan)
+        out[column] = Interval(point.get(column, np.nan), float(low), float(high))
+    return out
+
+
+def _unit_matrix(records: Sequence[dict], conds: list[str]) -> np.ndarray:
+    """(units, C) success (0/1; NaN where a unit lacks a condition) of paired (task, trial) units."""
+    units = sorted({(int(r["task"]), int(r["trial"])) for r in records})
+    row = {u: i for i, u in enumerate(units)}
+    matrix = np.full((len(units), len(conds)), np.nan)
+    for r in records:
+        if r["condition"] in conds:
+            matrix[row[int(r["task"]), int(r["trial"])], conds.index(r["condition"])] = float(r["success"])
+    return matrix
+
+
+def _nanmean(x: np.ndarray, axis: int) -> np.ndarray:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.nansum(x, axis) / np.isfinite(x).sum(axis)
+
+
+def _aggregate(per_suite: dict[str, dict[str, float]]) -> dict[str, float]:
+    """aggregate_suites of {suite: {condition: success %}}; {} if a cell is undefined (NaN); retention
+    left out where a suite's unperturbed success is 0 (undefined)."""
+    if not all(np.isfinite(v) for cells in per_suite.values() for v in cells.values()):
+        return {}
+    if min(cells[UNPERTURBED] for cells in per_suite.values()) > 0:
+        return aggregate_suites(per_suite)
+    safe = {s: {**cells, UNPERTURBED: 1.0} for s, cells in per_suite.items()}  # everything but retention
+    out = aggregate_suites(safe)
+    out[UNPERTURBED] = float(np.mean([cells[UNPERTURBED] for cells in per_suite.values()]))
+    del out["retention"]
+    return out
+
+
+def cell_intervals(records: Sequence[dict], n_boot: int = N_BOOT, seed: int = 0) -> dict[str, dict[str, Interval]]:
+    """{suite: {condition: Interval}} of success % per cell, resampling that cell's episodes."""
+    cells: dict[str, dict[str, list]] = {}
+    for r in records:
+        cells.setdefault(r["suite"], {}).setdefault(r["condition"], []).append(100.0 * bool(r["success"]))
+    return {s: {c: bootstrap_ci(np.array(v), n_boot=n_boot, seed=seed) for c, v in conds.items()}
+            for s, conds in cells.items()}
+
+
+def fmt(iv: Interval | None, digits: int = 1) -> str:
+    """'estimate [low, high]'; 'n/a' where undefined."""
+    if iv is None or not np.isfinite(iv.estimate):
+        return "n/a"
+    if not (np.isfinite(iv.low) and np.isfinite(iv.high)):
+        return f"{iv.estimate:.{digits}f} [n/a]"
+    return f"{iv.estimate:.{digits}f} [{iv.low:.{digits}f}, {iv.high:.{digits}f}]"
+
+
+def table_1(name: str, columns: dict[str, Interval] | None, note: str) -> str:
+    """Table 1's layout (Section 6): LIBERO mean, the PRO families, PRO mean, retention; one row."""
+    if columns is None:
+        return (f"# Table 1 ({name})\n\nTable 1 needs the conditions none, {', '.join(PERTURBATIONS)} in every "
+                "suite; this evaluation does not have them all (see table_d1.md).\n")
+    keys = [k for k in columns if k != "retention"] + ["retention"]
+    head = "| Variant | " + " | ".join(T1_LABELS.get(k, k) for k in keys) + " |"
+    rule = "|---|" + "---:|" * len(keys)
+    row = f"| {name} | " + " | ".join(fmt(columns[k], 3 if k == "retention" else 1) for k in keys) + " |"
+    return f"# Table 1 ({name})\n\n{head}\n{rule}\n{row}\n\n{note}\n"
+
+
+def table_d1(name: str, cells: dict[str, dict[str, Interval]], conditions: Sequence[str], note: str) -> str:
+    """Table D.1's layout (Appendix D.2): one row per suite, one column per condition."""
+    head = "| Variant / suite | " + " | ".join(D1_LABELS.get(c, c) for c in conditions) + " |"
+    rule = "|---|" + "---:|" * len(conditions)
+    lines = [head, rule, f"| *{name}* |" + " |" * len(conditions)]
+    for s in suite_order(cells):
+        lines.append(f"| {SUITE_LABELS.get(s, s)} | " + " | ".join(fmt(cells[s].get(c)) for c in conditions) + " |")
+    return f"# Table D.1 ({name})\n\n" + "\n".join(lines) + f"\n\n{note}\n"
+
+
+def plot_summary(name: str, cells: dict[str, dict[str, Interval]], conditions: Sequence[str], path) -> str:
+    """summary.png: success per condition (groups) and suite (bars), 95% intervals as whiskers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from predroute.io import save_figure
+
+    if not cells:
+        raise UserError("records: no finished episodes to plot")
+    suites = suite_order(cells)
+    width = 0.8 / len(suites)
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(conditions), 3.4))
+    for k, s in enumerate(suites):
+        x = np.arange(len(conditions)) + (k - (len(suites) - 1) / 2) * width
+        ivs = [cells[s].get(c) for c in conditions]
+        est = np.array([np.nan if iv is None else iv.estimate for iv in ivs])
+        lo = np.array([np.nan if iv is None else iv.estimate - iv.low for iv in ivs])
+        hi = np.array([np.nan if iv is None else iv.high - iv.estimate for iv in ivs])
+        ax.bar(x, est, width, yerr=[lo, hi], capsize=2, label=SUITE_LABELS.get(s, s))
+    ax.set_xticks(np.arange(len(conditions)), [D1_LABELS.get(c, c) for c in conditions])
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.set_title(f"{name}: closed-loop success per condition and suite (95% bootstrap)")
+    ax.legend(fontsize=7, ncol=len(suites), loc="upper right")
+    fig.tight_layout()
+    return save_figure(fig, path)
