@@ -35,8 +35,9 @@ class PolicyRunner:
     """A VLAPolicy with its tokenizer and norm stats behind the evaluator's `reset` / `act`."""
 
     def __init__(self, model, tokenizer: WordTokenizer, norm_stats: dict, name: str = "policy",
-                 replan: int = 8, num_steps: int | None = None):
+                 replan: int | None = None, num_steps: int | None = None):
         cfg = model.cfg
+        replan = cfg.action_horizon // 2 if replan is None else replan  # 8 of 16 by default
         if not 1 <= replan <= cfg.action_horizon:
             raise UserError(f"replan: expected 1..{cfg.action_horizon} (the action horizon), got {replan}")
         self.model, self.tokenizer = model.eval(), tokenizer
@@ -64,19 +65,28 @@ class PolicyRunner:
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
 
+def run_and_weights(path: str | Path) -> tuple[Path, Path]:
+    """(run directory, weights file) of a run directory (its final weights) or of one of its checkpoints
+    (`RUN/checkpoints/step_N`, for learning curves of a run still training)."""
+    path = Path(path)
+    if path.parent.name == "checkpoints" and path.name.startswith("step_"):
+        return path.parent.parent, path / "model.safetensors"
+    return path, path / "final" / "model.safetensors"
+
+
 def load_model(run_dir: str | Path):
-    """(VLAPolicy with final weights, in eval mode; its PolicyTrainConfig) of a finished policy run."""
+    """(VLAPolicy with final weights, in eval mode; its PolicyTrainConfig) of a finished policy run, or of
+    a checkpoint directory `RUN/checkpoints/step_N`."""
     from safetensors.torch import load_model as load_weights
 
     from predroute.policies.model import build_policy
     from predroute.train.presets import PolicyTrainConfig, load_config
 
-    run = Path(run_dir)
+    run, weights = run_and_weights(run_dir)
     cfg = load_config(run / "config.json")
     if not isinstance(cfg, PolicyTrainConfig):
         raise UserError(f"{run / 'config.json'}: a forecasting run, not a policy run (train one with "
                         "`predroute train policy`)")
-    weights = run / "final" / "model.safetensors"
     if not weights.is_file():
         raise UserError(f"{weights}: no final weights (has the run in {run} finished? train it again to resume)")
     model = build_policy(cfg.model)
@@ -84,10 +94,11 @@ def load_model(run_dir: str | Path):
     return model.eval(), cfg
 
 
-def load_policy(run_dir: str | Path, replan: int = 8, num_steps: int | None = None,
+def load_policy(run_dir: str | Path, replan: int | None = None, num_steps: int | None = None,
                 device: str = "cpu") -> PolicyRunner:
     """The evaluator's policy for a finished run directory (`predroute train policy --out RUN`)."""
     model, _ = load_model(run_dir)
-    run = Path(run_dir)
-    return PolicyRunner(model.to(device), WordTokenizer.load(run), load_norm_stats(run), name=run.name,
+    run, weights = run_and_weights(run_dir)
+    name = run.name if weights.parent.name == "final" else f"{run.name}@{weights.parent.name}"
+    return PolicyRunner(model.to(device), WordTokenizer.load(run), load_norm_stats(run), name=name,
                         replan=replan, num_steps=num_steps)
