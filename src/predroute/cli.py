@@ -26,6 +26,7 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("protocol", "sheets"): "predroute.stats.protocol_cli:sheets",
     ("protocol", "score"): "predroute.stats.protocol_cli:score",
     ("eval", "policy"): "predroute.eval.evaluate:evaluate_policy",
+    ("eval", "curve"): "predroute.eval.curve:learning_curve",
     ("report",): "predroute.report.cli:report",
 }
 

@@ -92,6 +92,10 @@ def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
     from predroute.policies.model import build_policy
 
     episodes = load_policy_episodes(paths, cfg)
+    dims = {ep.state.shape[1] for ep in episodes if ep.state is not None}
+    if dims and dims != {cfg.model.state_dim}:
+        raise UserError(f"policy data: states of {sorted(dims)} dims (robot_states); the model expects "
+                        f"state_dim={cfg.model.state_dim}")
     tokenizer = WordTokenizer.fit([ep.instruction for ep in episodes], cfg.model.max_lang,
                                   cfg.model.vocab_size)
     stats = compute_norm_stats(episodes)

@@ -98,6 +98,7 @@ def policy(
     lr: float | None = None,
     warmup: int | None = None,
     checkpoint_every: int | None = None,
+    keep_checkpoints: int | None = None,
     device: Literal["auto", "cpu", "cuda"] | None = None,
     num_threads: int | None = None,
     launcher: Literal["local", "slurm"] = "local",
@@ -126,6 +127,7 @@ def policy(
         lr: peak learning rate.
         warmup: warm-up steps.
         checkpoint_every: steps between checkpoints.
+        keep_checkpoints: most recent checkpoints kept (more: a learning curve over them, see README).
         device: auto | cpu | cuda.
         num_threads: torch threads per process (0 = torch's default).
         launcher: where several seeds (or --nproc > 1) run: local processes or Slurm (submitit).
@@ -141,7 +143,8 @@ def policy(
     model_over = dict(interface=interface, wrist=wrist, forecast_weight=forecast_weight,
                       time_conditioning=time_conditioning)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
-                      checkpoint_every=checkpoint_every, num_threads=num_threads, demos_per_task=demos_per_task,
+                      checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
+                      demos_per_task=demos_per_task,
                       data=None if data is None else str(data))
     cfg = override(cfg, model_over, train_over)
     root = Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}"
