@@ -121,7 +121,7 @@ POLICY_PRESETS: dict[str, PolicyTrainConfig] = {
     ),
     "cpu": PolicyTrainConfig(
         model=PolicyConfig(),  # 64x64 cameras, 8x8 patches, 4 x 96 tower, 4 x 128 prefix, 4 x 96 expert
-        steps=6000, batch_size=32, lr=3e-4, warmup=200, horizon=16, data_size=64, demos_per_task=25,
+        steps=4000, batch_size=32, lr=3e-4, warmup=200, horizon=16, data_size=64, demos_per_task=25,
         checkpoint_every=500,
     ),
     "smoke": PolicyTrainConfig(
