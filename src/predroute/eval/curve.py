@@ -20,12 +20,14 @@ from predroute.errors import UserError
 from predroute.io import atomic_text, json_safe, save_figure
 
 
-def checkpoints(run: Path) -> list[tuple[int, Path]]:
-    """(step, directory) of every kept checkpoint and of the final weights (at the config's last step)."""
+def checkpoints(run: Path, every: int = 1) -> list[tuple[int, Path]]:
+    """(step, directory) of every kept checkpoint whose step is a multiple of `every`, and of the final
+    weights (at the config's last step)."""
     from predroute.train import checkpoint as ckpt
     from predroute.train.presets import load_config
 
     found = [(int(p.name.split("_")[1]), p) for p in ckpt.list_checkpoints(run)]
+    found = [(step, p) for step, p in found if step % every == 0]
     if (run / ckpt.FINAL / ckpt.WEIGHTS).is_file():
         found.append((load_config(run / "config.json").steps, run))
     if not found:
@@ -48,7 +50,7 @@ def step_minutes(run: Path) -> dict[int, float]:
 
 def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
                    suites: tuple[str, ...] = ("object", "spatial", "goal", "long"), seed: int = 0,
-                   out: Path | None = None, jobs: int = 1, replan: int | None = None) -> dict:
+                   out: Path | None = None, jobs: int = 1, replan: int | None = None, every: int = 1) -> dict:
     """Closed-loop success on the unperturbed suites against training time, for every kept checkpoint.
 
     Args:
@@ -59,14 +61,17 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         out: output folder (default RUN/curve); each checkpoint's evaluation lives in OUT/step_N.
         jobs: cells run at a time, in one-thread worker processes.
         replan: actions of each chunk executed before the policy is asked again (default: the policy's).
+        every: evaluate only the checkpoints whose step is a multiple of this (and the final weights).
     """
     from predroute.eval.evaluate import evaluate, make_config
 
     run = Path(run)
+    if every < 1:
+        raise UserError(f"--every: expected a positive number of steps, got {every}")
     root = Path(out) if out is not None else run / "curve"
     minutes = step_minutes(run)
     points = []
-    for step, where in checkpoints(run):
+    for step, where in checkpoints(run, every):
         cfg = make_config(str(where), None, suites, ("none",), trials, seed, replan, "tabletop", 0, 0)
         result = evaluate(cfg, root / f"step_{step:07d}", jobs)
         per_suite = {s: result["success"][s]["none"] for s in result["success"]}
