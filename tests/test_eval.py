@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -56,11 +56,13 @@ class ChunkedExpert:
         return np.repeat(a, self.horizon, axis=1)
 
 
-@pytest.fixture
-def chunked(monkeypatch):
-    """Evaluations of `config(policy="expert")` run the ChunkedExpert instead."""
-    monkeypatch.setattr(baselines, "open_policy", lambda spec, backend, env: ChunkedExpert(env))
-    monkeypatch.setattr(baselines, "policy_needs", lambda spec: (32, False))
+def chunked(backend, env):
+    """`make_policy` of the evaluations that run the ChunkedExpert."""
+    return ChunkedExpert(env)
+
+
+def chunked_config(**kw):
+    return replace(config("expert", **kw), policy="chunked-expert", image_size=32)
 
 
 def test_protocols_are_implemented():
@@ -89,13 +91,14 @@ def test_records_are_complete_and_limits_stated(tmp_path):
     assert {r["condition"] for r in recs} == {"none", "blur:2"}
     assert all(r["steps"] == res["config"]["limits"]["object"] and r["first_success"] == -1 for r in recs)
     assert {(r["task"], r["trial"]) for r in recs} == {(t, 0) for t in range(10)}
-    assert "object 380" in (tmp_path / "table_d1.md").read_text()  # the limit is written beside the table
+    limit = res["config"]["limits"]["object"]
+    assert limit == BACKEND.max_steps("object") and f"object {limit}" in (tmp_path / "table_d1.md").read_text()
     assert "Table 1 needs" in (tmp_path / "table_1.md").read_text()  # not the paper's six conditions
 
 
-def test_resume_equals_uninterrupted(tmp_path, chunked, monkeypatch):
-    cfg = config("expert", suites=("object", "spatial"), batch=5)
-    full = evaluate(cfg, tmp_path / "full")
+def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
+    cfg = chunked_config(suites=("object", "spatial"), batch=5)
+    full = evaluate(cfg, tmp_path / "full", make_policy=chunked)
     writes = {"n": 0}
     original = records.RecordWriter.write
 
@@ -106,7 +109,7 @@ def test_resume_equals_uninterrupted(tmp_path, chunked, monkeypatch):
             raise KeyboardInterrupt  # killed mid-cell
     monkeypatch.setattr(records.RecordWriter, "write", dying)
     with pytest.raises(KeyboardInterrupt):
-        evaluate(cfg, tmp_path / "part")
+        evaluate(cfg, tmp_path / "part", make_policy=chunked)
     monkeypatch.setattr(records.RecordWriter, "write", original)
     done = records.read_all(tmp_path / "part")
     assert 0 < len(done) < full["episodes"]
@@ -121,7 +124,7 @@ def test_resume_equals_uninterrupted(tmp_path, chunked, monkeypatch):
         return real(env, policy, tasks, *args, **kw)
     import predroute.eval.runner as runner
     monkeypatch.setattr(runner, "rollout", counting)
-    resumed = evaluate(cfg, tmp_path / "part")
+    resumed = evaluate(cfg, tmp_path / "part", make_policy=chunked)
     assert len(ran) == full["episodes"] - len(done)  # nothing finished is rerun
     key = records.episode_key
     a = sorted(records.read_all(tmp_path / "full"), key=key)
@@ -214,8 +217,8 @@ def test_replan_executes_that_many_actions_per_call():
     assert all((c == 4 * i).all() for i, c in enumerate(calls))
 
 
-def test_table_1_equals_aggregate_suites(tmp_path, chunked):
-    res = evaluate(config("expert", suites=("object", "long")), tmp_path)
+def test_table_1_equals_aggregate_suites(tmp_path):
+    res = evaluate(chunked_config(suites=("object", "long")), tmp_path, make_policy=chunked)
     per_cell = {}
     for r in records.read_all(tmp_path):
         per_cell.setdefault(r["suite"], {}).setdefault(r["condition"], []).append(r["success"])

@@ -20,7 +20,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Annotated
 
@@ -51,6 +53,7 @@ class EvalConfig:
     batch: int  # episodes stepped together (0: a whole cell)
     videos: int  # rollout GIFs per cell
     limits: dict  # suite -> episode limit (steps)
+    device: str = "cpu"  # where a trained policy runs (cpu | cuda)
 
 
 def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, policy: str | None = None,
@@ -58,7 +61,7 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
                     conditions: tuple[str, ...] = ("none", "language", "position", "object", "task", "environment"),
                     trials: int = 10, seed: int = 0, out: str = "runs/eval", jobs: int = 1,
                     replan: int | None = None, backend: str = "tabletop", batch: int = 0,
-                    videos: int = 2) -> dict:
+                    videos: int = 2, device: str = "cpu") -> dict:
     """Closed-loop evaluation of a policy under perturbations: Table 1 and Table D.1 (Section 6).
 
     Args:
@@ -74,8 +77,9 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
         backend: environment backend (tabletop; LIBERO when installed).
         batch: episodes stepped together (0: all of a cell's).
         videos: rollout GIFs per cell (trial 0 of the first tasks).
+        device: where a trained policy runs (cpu, cuda); the environment always runs on the CPU.
     """
-    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos)
+    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos, device)
     return evaluate(cfg, Path(out), jobs)
 
 
@@ -83,7 +87,8 @@ def _split(values: tuple[str, ...]) -> list[str]:
     return [v.strip() for text in values for v in text.split(",") if v.strip()]
 
 
-def make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos) -> EvalConfig:
+def make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos,
+                device: str = "cpu") -> EvalConfig:
     """Check the command's arguments (one-line UserErrors) and resolve them into an EvalConfig."""
     from predroute.eval.baselines import policy_needs
 
@@ -104,10 +109,10 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
         env_backend.n_tasks(s)  # UserError for an unknown suite
     conds = sorted(dict.fromkeys(conds), key=lambda c: c != "none")
     spec = run if run is not None else policy
-    size, wrist = policy_needs(spec)
+    size, wrist = policy_needs(spec, device)
     return EvalConfig(spec, backend, tuple(dict.fromkeys(suites_)), tuple(conds), int(trials), int(seed), replan,
                       int(size or DEFAULT_IMAGE_SIZE), bool(wrist), int(batch), int(videos),
-                      {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)})
+                      {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)}, device)
 
 
 def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, int]]]:
@@ -137,8 +142,10 @@ def check_resume(cfg: EvalConfig, root: Path) -> None:
     atomic_text(path, json.dumps(json_safe(asdict(cfg)), indent=1) + "\n")
 
 
-def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, int]], root: str) -> dict:
-    """Run one cell's remaining episodes in batches, appending each record as its episode finishes."""
+def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, int]], root: str,
+             make_policy: Callable | None = None) -> dict:
+    """Run one cell's remaining episodes in batches, appending each record as its episode finishes.
+    `make_policy(backend, env) -> Policy` replaces `cfg.policy`'s (benchmarks, tests); it must pickle."""
     from predroute.eval.baselines import open_policy
     from predroute.eval.runner import Timer, rollout
     from predroute.eval.video import write_gif
@@ -152,7 +159,7 @@ def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, 
         for start in range(0, len(todo), size):
             part = todo[start:start + size]
             env = backend.make(suite, condition, cfg.image_size, cfg.wrist)
-            policy = open_policy(cfg.policy, backend, env)
+            policy = (make_policy or partial(open_policy, cfg.policy, device=cfg.device))(backend, env)
             tasks, trials = [t for t, _ in part], [k for _, k in part]
             seeds = [episode_seed(cfg.seed, suite, t, k) for t, k in part]
             shots = [i for i, e in enumerate(part) if e in film]
@@ -227,8 +234,9 @@ class Progress:
             print(self._line(), flush=True)
 
 
-def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1) -> dict:
-    """Run (or resume) the evaluation of `cfg` into `root` and write its tables and figures."""
+def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1, make_policy: Callable | None = None) -> dict:
+    """Run (or resume) the evaluation of `cfg` into `root` and write its tables and figures
+    (`make_policy`: see `run_cell`)."""
     from predroute.studies.workers import run_tasks
 
     check_resume(cfg, root)
@@ -240,7 +248,7 @@ def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1) -> dict:
     start = time.perf_counter()
     progress = Progress(root, cells, total)
     try:
-        timing = run_tasks(run_cell, {cell: (cfg, *cell, left, str(root)) for cell, left in todo.items()},
+        timing = run_tasks(run_cell, {cell: (cfg, *cell, left, str(root), make_policy) for cell, left in todo.items()},
                            jobs, label="eval cells", name=lambda cell: f"{cell[0]}/{cell[1]}")
     finally:
         progress.close()

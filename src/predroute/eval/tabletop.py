@@ -16,10 +16,10 @@ from predroute.data.tabletop import SUITES, ScriptedExpert, TabletopEnv, parse_p
 from predroute.errors import UserError
 from predroute.eval.protocol import ACTION_DIM, DEFAULT_IMAGE_SIZE
 
-# Expert's longest episode over 1,440 episodes per suite (10 tasks x 24 seeds x the six conditions,
-# seeds 50,000+; `benchmarks/rollout.py --lengths`): object 247, spatial 219, goal 235, long 452
-# steps; the limits are 1.5x that, rounded up to ten (LIBERO: 280 / 220 / 300 / 520).
-EXPERT_LONGEST = {"object": 247, "spatial": 219, "goal": 235, "long": 452}
+# The scripted expert's longest successful episode per suite over 1,440 episodes (10 tasks x 24 seeds x
+# the six conditions, seeds 50,000+; `python benchmarks/rollout.py --lengths 24`, where it succeeds in
+# 99.7-100% of them); the limits are 1.5x that, rounded up to ten steps (LIBERO's: 280/220/300/520).
+EXPERT_LONGEST = {"object": 307, "spatial": 283, "goal": 290, "long": 428}
 EPISODE_LIMITS = {s: int(np.ceil(1.5 * n / 10) * 10) for s, n in EXPERT_LONGEST.items()}
 CONDITIONS = ("none", "language", "position", "object", "task", "environment")  # Table 1's six
 
