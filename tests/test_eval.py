@@ -199,22 +199,26 @@ def test_batched_equals_one_at_a_time():
     assert len({r["steps"] for r in rec_b}) > 3  # episodes finish at different steps: masking is exercised
 
 
-def test_replan_executes_that_many_actions_per_call():
+def test_replan_executes_the_first_replan_actions_of_each_chunk():
     env = TabletopBatchEnv("object", "none", 32)
     calls = []
 
-    class Still:
-        name, image_size, wrist, replan, uses_images = "still", None, False, 4, False
+    class Sway:  # x actions 0.5, -0.25, 0.25, 0.5 | 1, 1: executing the first four moves x by 1.0 * MAX_DELTA
+        name, image_size, wrist, replan, uses_images = "sway", None, False, 4, False
 
         def reset(self, seeds):
             pass
 
         def act(self, obs):
-            calls.append(obs["t"].copy())
-            return np.zeros((len(obs["t"]), 6, 7), np.float32)
-    rollout(env, Still(), [0, 1], [0, 0], [1, 2], replan=4)
+            calls.append((obs["t"].copy(), obs["state"][:, 0].copy()))
+            chunk = np.zeros((len(obs["t"]), 6, 7), np.float32)
+            chunk[:, :, 0] = [0.5, -0.25, 0.25, 0.5, 1.0, 1.0]
+            return chunk
+    rollout(env, Sway(), [0, 1], [0, 0], [1, 2], replan=4)
     assert len(calls) == int(np.ceil(env.max_steps / 4))
-    assert all((c == 4 * i).all() for i, c in enumerate(calls))
+    assert all((t == 4 * i).all() for i, (t, _) in enumerate(calls))
+    for (_, x0), (_, x1) in zip(calls[:3], calls[1:4], strict=True):
+        assert np.allclose(x1 - x0, 0.05, atol=1e-6)  # MAX_DELTA * (0.5 - 0.25 + 0.25 + 0.5)
 
 
 def test_table_1_equals_aggregate_suites(tmp_path):
@@ -241,6 +245,17 @@ def test_jobs_spread_cells_same_records(tmp_path):
     evaluate(cfg, tmp_path / "two", jobs=2)
     key = records.episode_key
     assert sorted(records.read_all(tmp_path / "one"), key=key) == sorted(records.read_all(tmp_path / "two"), key=key)
+
+
+def test_slurm_launcher_runs_the_cells_as_jobs(tmp_path):
+    from predroute.train.launch import SlurmOptions
+
+    cfg = config("expert", suites=("goal",), conditions=("none", "language"))
+    res = evaluate(cfg, tmp_path / "slurm", slurm=SlurmOptions(cluster="debug"))
+    local = evaluate(cfg, tmp_path / "local")
+    assert res["success"] == local["success"] and res["episodes"] == 20
+    key = records.episode_key
+    assert sorted(records.read_all(tmp_path / "slurm"), key=key) == sorted(records.read_all(tmp_path / "local"), key=key)
 
 
 def test_videos_and_outputs(tmp_path):

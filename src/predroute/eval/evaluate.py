@@ -4,9 +4,9 @@ An evaluation is a grid of cells, suite x condition, with `trials` episodes per 
 trial k of task t has the same episode seed under every condition (`episode_seed`), so conditions
 are paired episode by episode. Each cell runs as batched rollouts (`runner.rollout`) and appends its
 records as episodes finish (`records`), so a killed evaluation resumes where it stopped. `--jobs N`
-spreads the cells over N one-thread worker processes (`studies.workers.run_tasks`); across machines,
-give each machine its own suites or conditions and the same --out on a shared disk (the records are
-per cell), e.g. through the Slurm launcher.
+spreads the cells over N one-thread worker processes (`studies.workers.run_tasks`); `--launcher slurm`
+submits one job per cell through submitit with the training launcher's `SlurmOptions` (the records
+are per cell, on the shared --out disk; a job that dies is resumed by rerunning the command).
 
 Outputs in --out: records/*.jsonl, config.json, results.json (git commit, full config, episode
 limits, per-cell success, Table 1 columns with intervals), table_1.md, table_d1.md, summary.png and
@@ -61,7 +61,8 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
                     conditions: tuple[str, ...] = ("none", "language", "position", "object", "task", "environment"),
                     trials: int = 10, seed: int = 0, out: str = "runs/eval", jobs: int = 1,
                     replan: int | None = None, backend: str = "tabletop", batch: int = 0,
-                    videos: int = 2, device: str = "cpu") -> dict:
+                    videos: int = 2, device: str = "cpu", launcher: str = "local",
+                    slurm_partition: str | None = None, slurm_timeout_min: int = 240, slurm_gpus: int = 0) -> dict:
     """Closed-loop evaluation of a policy under perturbations: Table 1 and Table D.1 (Section 6).
 
     Args:
@@ -78,9 +79,20 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
         batch: episodes stepped together (0: all of a cell's).
         videos: rollout GIFs per cell (trial 0 of the first tasks).
         device: where a trained policy runs (cpu, cuda); the environment always runs on the CPU.
+        launcher: local (--jobs worker processes here) or slurm (one submitit job per cell; --out must be
+            on a disk the nodes share; this command waits for the jobs and writes the tables).
+        slurm_partition: Slurm partition.
+        slurm_timeout_min: Slurm wall-clock limit per cell job, minutes (rerun the command to resume).
+        slurm_gpus: GPUs per Slurm job (0 for the scripted policies).
     """
+    from predroute.train.launch import SlurmOptions
+
+    if launcher not in ("local", "slurm"):
+        raise UserError(f"--launcher: expected local or slurm, got {launcher!r}")
     cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos, device)
-    return evaluate(cfg, Path(out), jobs)
+    slurm = None if launcher == "local" else SlurmOptions(partition=slurm_partition, timeout_min=slurm_timeout_min,
+                                                          gpus_per_node=slurm_gpus, cpus_per_task=1)
+    return evaluate(cfg, Path(out), jobs, slurm=slurm)
 
 
 def _split(values: tuple[str, ...]) -> list[str]:
@@ -234,9 +246,10 @@ class Progress:
             print(self._line(), flush=True)
 
 
-def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1, make_policy: Callable | None = None) -> dict:
+def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1, make_policy: Callable | None = None,
+             slurm=None) -> dict:
     """Run (or resume) the evaluation of `cfg` into `root` and write its tables and figures
-    (`make_policy`: see `run_cell`)."""
+    (`make_policy`: see `run_cell`; `slurm`: a `train.launch.SlurmOptions` to run the cells as Slurm jobs)."""
     from predroute.studies.workers import run_tasks
 
     check_resume(cfg, root)
@@ -248,11 +261,27 @@ def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1, make_policy: Callable |
     start = time.perf_counter()
     progress = Progress(root, cells, total)
     try:
-        timing = run_tasks(run_cell, {cell: (cfg, *cell, left, str(root), make_policy) for cell, left in todo.items()},
-                           jobs, label="eval cells", name=lambda cell: f"{cell[0]}/{cell[1]}")
+        tasks = {cell: (cfg, *cell, left, str(root), make_policy) for cell, left in todo.items()}
+        timing = run_tasks(run_cell, tasks, jobs, label="eval cells", name=lambda cell: f"{cell[0]}/{cell[1]}") \
+            if slurm is None else run_slurm(tasks, root, slurm)
     finally:
         progress.close()
     return write_outputs(cfg, root, timing, time.perf_counter() - start, jobs)
+
+
+def run_slurm(tasks: dict, root: Path, options) -> dict:
+    """run_cell of every cell as one submitit job array (the training launcher's SlurmOptions); waits."""
+    import submitit
+
+    executor = submitit.AutoExecutor(folder=str(Path(root).resolve() / "slurm" / "%j"), cluster=options.cluster)
+    params = dict(name="predroute-eval", timeout_min=options.timeout_min, nodes=1, tasks_per_node=1,
+                  gpus_per_node=options.gpus_per_node, cpus_per_task=options.cpus_per_task,
+                  slurm_partition=options.partition, slurm_account=options.account, mem_gb=options.mem_gb)
+    executor.update_parameters(**{k: v for k, v in params.items() if v is not None})
+    keys = list(tasks)
+    jobs = executor.map_array(run_cell, *zip(*(tasks[k] for k in keys), strict=True))
+    print(f"eval: {len(jobs)} Slurm jobs ({jobs[0].job_id if jobs else '-'} ...); logs in {root}/slurm", flush=True)
+    return {k: job.result() for k, job in zip(keys, jobs, strict=True)}
 
 
 def git_commit() -> str | None:
