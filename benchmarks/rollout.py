@@ -83,15 +83,15 @@ def measure(name: str, run: str | None, suite: str, episodes: int, steps: int) -
     seeds = [episode_seed(0, suite, t, k) for t, k in zip(tasks, trials, strict=True)]
     out = {}
     for mode in ("batched", "loop"):
-        timer, start = Timer(), time.perf_counter()
+        timer, start, cpu = Timer(), time.perf_counter(), time.process_time()
         groups = [slice(0, episodes)] if mode == "batched" else [slice(i, i + 1) for i in range(episodes)]
         for g in groups:
             env = TabletopBatchEnv(suite, "none", size, wrist, max_steps=steps)
             policy = make(name, run, env) if name == "expert" else policy0
             rollout(env, policy, tasks[g], trials[g], seeds[g], timer=timer)
-        wall = time.perf_counter() - start
-        out[mode] = {"steps_s": timer.steps / wall, "policy": timer.policy, "env": timer.env, "wall": wall,
-                     "calls": timer.calls, "steps": timer.steps}
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+        out[mode] = {"steps_s": timer.steps / wall, "cpu_steps_s": timer.steps / cpu, "policy": timer.policy,
+                     "env": timer.env, "wall": wall, "cpu": cpu, "calls": timer.calls, "steps": timer.steps}
     return out
 
 
@@ -152,7 +152,10 @@ def main() -> None:
     print(f"threads: 1 (torch {torch.get_num_threads()}, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})  suite "
           f"{args.suite}, condition none, {args.episodes} episodes capped at {args.steps} steps; load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    print(f"{'policy':<22}{'mode':<9}{'steps/s':>9}{'wall s':>8}{'policy s':>10}{'env s':>8}{'calls':>7}{'speedup':>9}")
+    print("steps/s: environment steps per wall second; cpu steps/s: per CPU second of this process (what a busy "
+          "machine does not distort); policy / env: wall seconds inside the policy and the environment")
+    print(f"{'policy':<16}{'mode':<9}{'steps/s':>9}{'cpu st/s':>10}{'wall s':>8}{'cpu s':>7}{'policy s':>9}{'env s':>7}"
+          f"{'calls':>7}{'speedup':>9}{'cpu spd':>8}")
     names = ["expert", "tiny-vit"] + (["run"] if args.run else [])
     for name in names:
         r = measure(name, args.run, args.suite, args.episodes, args.steps)
@@ -160,8 +163,10 @@ def main() -> None:
         for mode in ("batched", "loop"):
             m = r[mode]
             speed = f"{r['batched']['steps_s'] / r['loop']['steps_s']:.1f}x" if mode == "batched" else ""
-            print(f"{label:<22}{mode:<9}{m['steps_s']:>9.0f}{m['wall']:>8.1f}{m['policy']:>10.1f}{m['env']:>8.1f}"
-                  f"{m['calls']:>7d}{speed:>9}")
+            cspeed = f"{r['batched']['cpu_steps_s'] / r['loop']['cpu_steps_s']:.1f}x" if mode == "batched" else ""
+            print(f"{label:<16}{mode:<9}{m['steps_s']:>9.0f}{m['cpu_steps_s']:>10.0f}{m['wall']:>8.1f}{m['cpu']:>7.1f}"
+                  f"{m['policy']:>9.1f}{m['env']:>7.1f}{m['calls']:>7d}{speed:>9}{cspeed:>8}")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -294,3 +294,27 @@ def test_truncated_last_line_tolerated_but_not_a_middle_one(tmp_path):
     path.write_text(json.dumps(good)[:20] + "\n" + json.dumps(good) + "\n")
     with pytest.raises(UserError, match="line 1"):
         records.read_records(path)
+
+
+def test_tables_over_training_seeds(tmp_path):
+    from predroute.eval.evaluate import seed_runs, write_seed_outputs
+    from predroute.stats import seed_summary
+
+    cfg = chunked_config(suites=("spatial",))
+    a = evaluate(cfg, tmp_path / "seed_0", make_policy=chunked)
+    b = evaluate(config("expert", suites=("spatial",)), tmp_path / "seed_1")
+    out = write_seed_outputs("variant", [a, b], tmp_path)
+    mean, std = seed_summary([a["table_1"]["none"]["estimate"], b["table_1"]["none"]["estimate"]])
+    assert out["table_1"]["none"]["mean"] == pytest.approx(mean)
+    assert out["table_1"]["none"]["std"] == pytest.approx(std)
+    row = (tmp_path / "table_1.md").read_text().splitlines()[4]
+    assert row.startswith(f"| variant | {mean:.1f} ± {std:.1f} |")
+    lang = np.mean([a["success"]["spatial"]["language"], b["success"]["spatial"]["language"]])
+    assert f"| Spatial | {np.mean([a['success']['spatial']['none'], 100.0]):.1f} | {lang:.1f} |" in \
+        (tmp_path / "table_d1.md").read_text()
+    (tmp_path / "multi" / "seed_2").mkdir(parents=True)
+    (tmp_path / "multi" / "seed_2" / "config.json").write_text("{}")
+    (tmp_path / "multi" / "seed_10").mkdir()
+    (tmp_path / "multi" / "seed_10" / "config.json").write_text("{}")
+    assert [d.name for d in seed_runs(str(tmp_path / "multi"))] == ["seed_2", "seed_10"]
+    assert seed_runs(str(tmp_path / "multi" / "seed_2")) is None

@@ -26,7 +26,6 @@ from functools import partial
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import tyro
 
 from predroute.errors import UserError
@@ -66,7 +65,8 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
     """Closed-loop evaluation of a policy under perturbations: Table 1 and Table D.1 (Section 6).
 
     Args:
-        run: a trained policy's run directory (or give --policy).
+        run: a trained policy's run directory, or a multi-seed training folder (its seed_<s> runs are each
+            evaluated into OUT/seed_<s> and Table 1 is written over seeds); or give --policy.
         policy: expert (the scripted expert, the ceiling) or random (uniform actions, the floor).
         suites: suites to evaluate (comma or space separated).
         conditions: none and perturbation specs the tabletop parses (language, position:0.5, blur:2, ...).
@@ -89,10 +89,47 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
 
     if launcher not in ("local", "slurm"):
         raise UserError(f"--launcher: expected local or slurm, got {launcher!r}")
-    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos, device)
     slurm = None if launcher == "local" else SlurmOptions(partition=slurm_partition, timeout_min=slurm_timeout_min,
                                                           gpus_per_node=slurm_gpus, cpus_per_task=1)
+    seeds = seed_runs(run) if run is not None else None
+    if seeds:  # a multi-seed training folder: every seed into OUT/seed_<s>, then the tables over seeds
+        per_seed = [evaluate(make_config(str(d), None, suites, conditions, trials, seed, replan, backend, batch,
+                                         videos, device), Path(out) / d.name, jobs, slurm=slurm) for d in seeds]
+        return write_seed_outputs(Path(run).name, per_seed, Path(out))
+    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos, device)
     return evaluate(cfg, Path(out), jobs, slurm=slurm)
+
+
+def seed_runs(run: str) -> list[Path] | None:
+    """The seed_<s> run directories of a multi-seed training folder (`train policy --seeds`), or None
+    when `run` is itself a run directory."""
+    root = Path(run)
+    if (root / "config.json").exists():
+        return None
+    dirs = [d for d in root.glob("seed_*") if (d / "config.json").exists() and d.name[5:].isdigit()]
+    return sorted(dirs, key=lambda d: int(d.name[5:])) or None
+
+
+def write_seed_outputs(name: str, per_seed: list[dict], root: Path) -> dict:
+    """table_1.md (mean ± std over training seeds, Table 1's layout), table_d1.md (seed means) and
+    results.json over the seeds' evaluations in root/seed_<s>."""
+    from predroute.eval import tables
+
+    cfg = per_seed[0]["config"]
+    columns = tables.seed_columns([r["table_1"] for r in per_seed])
+    note = (f"Success (%) over {len(per_seed)} training seeds ({', '.join(r['policy'] for r in per_seed)}): "
+            "LIBERO, Position and PRO mean are mean ± sample std over seeds, the other columns seed means; each "
+            f"seed's 95% bootstrap intervals are in its folder. {cfg['trials']} trials per task, evaluation seed "
+            f"{cfg['seed']}; episode limits (steps): " + ", ".join(f"{s} {n}" for s, n in cfg["limits"].items()) + ".")
+    atomic_text(root / "table_1.md", tables.seed_table_1(name, columns, len(per_seed), note))
+    atomic_text(root / "table_d1.md", tables.seed_table_d1(name, [r["success"] for r in per_seed],
+                                                           cfg["conditions"], note))
+    results = json_safe({"policy": name, "commit": git_commit(), "seeds": [r["policy"] for r in per_seed],
+                         "table_1": columns, "per_seed": {r["policy"]: r["table_1"] for r in per_seed},
+                         "success": {r["policy"]: r["success"] for r in per_seed}, "config": cfg})
+    atomic_text(root / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
+    print(f"eval {name} over {len(per_seed)} seeds written to {root}\n\n" + (root / "table_1.md").read_text())
+    return results
 
 
 def _split(values: tuple[str, ...]) -> list[str]:
@@ -121,7 +158,7 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
         env_backend.n_tasks(s)  # UserError for an unknown suite
     conds = sorted(dict.fromkeys(conds), key=lambda c: c != "none")
     spec = run if run is not None else policy
-    size, wrist = policy_needs(spec, device)
+    size, wrist = policy_needs(spec, device, replan)
     return EvalConfig(spec, backend, tuple(dict.fromkeys(suites_)), tuple(conds), int(trials), int(seed), replan,
                       int(size or DEFAULT_IMAGE_SIZE), bool(wrist), int(batch), int(videos),
                       {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)}, device)
@@ -171,7 +208,8 @@ def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, 
         for start in range(0, len(todo), size):
             part = todo[start:start + size]
             env = backend.make(suite, condition, cfg.image_size, cfg.wrist)
-            policy = (make_policy or partial(open_policy, cfg.policy, device=cfg.device))(backend, env)
+            make = make_policy or partial(open_policy, cfg.policy, device=cfg.device, replan=cfg.replan)
+            policy = make(backend, env)
             tasks, trials = [t for t, _ in part], [k for _, k in part]
             seeds = [episode_seed(cfg.seed, suite, t, k) for t, k in part]
             shots = [i for i, e in enumerate(part) if e in film]

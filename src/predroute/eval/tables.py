@@ -18,8 +18,8 @@ import numpy as np
 
 from predroute.errors import UserError
 from predroute.stats import PERTURBATIONS, UNPERTURBED, Interval, aggregate_suites, bootstrap_ci
-from predroute.stats.bootstrap import resample_indices
 from predroute.stats.aggregate import OPTIONAL_PERTURBATIONS
+from predroute.stats.bootstrap import resample_indices
 
 N_BOOT = 2000  # bootstrap resamples per interval
 SUITE_LABELS = {"spatial": "Spatial", "object": "Object", "goal": "Goal", "long": "LIBERO-10"}
@@ -179,3 +179,44 @@ def plot_summary(name: str, cells: dict[str, dict[str, Interval]], conditions: S
     ax.legend(fontsize=7, ncol=len(suites), loc="upper right")
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+SEED_STD = ("none", "position", "pro_mean")  # Table 1's columns with "± std over seeds"; the rest are seed means
+
+
+def seed_columns(per_seed: Sequence[dict | None]) -> dict[str, dict]:
+    """{column: seed_cell} of Table 1 over training seeds, from each seed's results["table_1"]."""
+    from predroute.stats.aggregate import seed_cell
+
+    tables = [t for t in per_seed if t]
+    if not tables:
+        return {}
+    return {k: seed_cell([t[k]["estimate"] for t in tables]) for k in tables[0]}
+
+
+def seed_table_1(name: str, columns: dict[str, dict], seeds: int, note: str) -> str:
+    """Table 1's layout over seeds (Section 6): LIBERO, Position and PRO mean as mean ± std, the other
+    columns seed means, retention a fraction."""
+    from predroute.stats.aggregate import format_cell
+
+    if not columns:
+        return f"# Table 1 ({name}, {seeds} seeds)\n\nTable 1 needs the paper's six conditions in every suite.\n"
+    keys = [k for k in columns if k != "retention"] + ["retention"]
+    cells = [format_cell(columns[k] if k in SEED_STD else {**columns[k], "std": None},
+                         digits=3 if k == "retention" else 1) for k in keys]
+    head = "| Variant | " + " | ".join(T1_LABELS.get(k, k) for k in keys) + " |"
+    return (f"# Table 1 ({name}, {seeds} seeds)\n\n{head}\n|---|" + "---:|" * len(keys) + f"\n| {name} | "
+            + " | ".join(cells) + f" |\n\n{note}\n")
+
+
+def seed_table_d1(name: str, per_seed: Sequence[dict], conditions: Sequence[str], note: str) -> str:
+    """Table D.1's layout over seeds (Appendix D.2): each cell the mean over seeds of its success %."""
+    suites = suite_order(per_seed[0])
+    head = "| Variant / suite | " + " | ".join(D1_LABELS.get(c, c) for c in conditions) + " |"
+    lines = [head, "|---|" + "---:|" * len(conditions), f"| *{name}* |" + " |" * len(conditions)]
+    for s in suites:
+        means = [np.mean([p[s][c] for p in per_seed]) if all(c in p.get(s, {}) for p in per_seed) else None
+                 for c in conditions]
+        lines.append(f"| {SUITE_LABELS.get(s, s)} | " + " | ".join("n/a" if m is None else f"{m:.1f}" for m in means)
+                     + " |")
+    return f"# Table D.1 ({name}, {len(per_seed)} seeds)\n\n" + "\n".join(lines) + f"\n\n{note}\n"
