@@ -173,10 +173,11 @@ def plot_summary(name: str, cells: dict[str, dict[str, Interval]], conditions: S
         hi = np.array([np.nan if iv is None else iv.high - iv.estimate for iv in ivs])
         ax.bar(x, est, width, yerr=[lo, hi], capsize=2, label=SUITE_LABELS.get(s, s))
     ax.set_xticks(np.arange(len(conditions)), [D1_LABELS.get(c, c) for c in conditions])
-    ax.set_ylim(0, 105)
+    ax.set_ylim(0, 118)  # room for the legend above the 100% bars
+    ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("success (%)")
     ax.set_title(f"{name}: closed-loop success per condition and suite (95% bootstrap)")
-    ax.legend(fontsize=7, ncol=len(suites), loc="upper right")
+    ax.legend(fontsize=7, ncol=len(suites), loc="upper center", frameon=False)
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -203,7 +204,7 @@ def seed_table_1(name: str, columns: dict[str, dict], seeds: int, note: str) -> 
         return f"# Table 1 ({name}, {seeds} seeds)\n\nTable 1 needs the paper's six conditions in every suite.\n"
     keys = [k for k in columns if k != "retention"] + ["retention"]
     cells = [format_cell(columns[k] if k in SEED_STD else {**columns[k], "std": None},
-                         digits=3 if k == "retention" else 1) for k in keys]
+                         digits=3 if k == "retention" else 1, missing="n/a") for k in keys]
     head = "| Variant | " + " | ".join(T1_LABELS.get(k, k) for k in keys) + " |"
     return (f"# Table 1 ({name}, {seeds} seeds)\n\n{head}\n|---|" + "---:|" * len(keys) + f"\n| {name} | "
             + " | ".join(cells) + f" |\n\n{note}\n")
