@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -56,11 +56,13 @@ class ChunkedExpert:
         return np.repeat(a, self.horizon, axis=1)
 
 
-@pytest.fixture
-def chunked(monkeypatch):
-    """Evaluations of `config(policy="expert")` run the ChunkedExpert instead."""
-    monkeypatch.setattr(baselines, "open_policy", lambda spec, backend, env: ChunkedExpert(env))
-    monkeypatch.setattr(baselines, "policy_needs", lambda spec: (32, False))
+def chunked(backend, env):
+    """`make_policy` of the evaluations that run the ChunkedExpert."""
+    return ChunkedExpert(env)
+
+
+def chunked_config(**kw):
+    return replace(config("expert", **kw), policy="chunked-expert", image_size=32)
 
 
 def test_protocols_are_implemented():
@@ -89,13 +91,14 @@ def test_records_are_complete_and_limits_stated(tmp_path):
     assert {r["condition"] for r in recs} == {"none", "blur:2"}
     assert all(r["steps"] == res["config"]["limits"]["object"] and r["first_success"] == -1 for r in recs)
     assert {(r["task"], r["trial"]) for r in recs} == {(t, 0) for t in range(10)}
-    assert "object 380" in (tmp_path / "table_d1.md").read_text()  # the limit is written beside the table
+    limit = res["config"]["limits"]["object"]
+    assert limit == BACKEND.max_steps("object") and f"object {limit}" in (tmp_path / "table_d1.md").read_text()
     assert "Table 1 needs" in (tmp_path / "table_1.md").read_text()  # not the paper's six conditions
 
 
-def test_resume_equals_uninterrupted(tmp_path, chunked, monkeypatch):
-    cfg = config("expert", suites=("object", "spatial"), batch=5)
-    full = evaluate(cfg, tmp_path / "full")
+def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
+    cfg = chunked_config(suites=("object", "spatial"), batch=5)
+    full = evaluate(cfg, tmp_path / "full", make_policy=chunked)
     writes = {"n": 0}
     original = records.RecordWriter.write
 
@@ -106,7 +109,7 @@ def test_resume_equals_uninterrupted(tmp_path, chunked, monkeypatch):
             raise KeyboardInterrupt  # killed mid-cell
     monkeypatch.setattr(records.RecordWriter, "write", dying)
     with pytest.raises(KeyboardInterrupt):
-        evaluate(cfg, tmp_path / "part")
+        evaluate(cfg, tmp_path / "part", make_policy=chunked)
     monkeypatch.setattr(records.RecordWriter, "write", original)
     done = records.read_all(tmp_path / "part")
     assert 0 < len(done) < full["episodes"]
@@ -121,7 +124,7 @@ def test_resume_equals_uninterrupted(tmp_path, chunked, monkeypatch):
         return real(env, policy, tasks, *args, **kw)
     import predroute.eval.runner as runner
     monkeypatch.setattr(runner, "rollout", counting)
-    resumed = evaluate(cfg, tmp_path / "part")
+    resumed = evaluate(cfg, tmp_path / "part", make_policy=chunked)
     assert len(ran) == full["episodes"] - len(done)  # nothing finished is rerun
     key = records.episode_key
     a = sorted(records.read_all(tmp_path / "full"), key=key)
@@ -196,26 +199,30 @@ def test_batched_equals_one_at_a_time():
     assert len({r["steps"] for r in rec_b}) > 3  # episodes finish at different steps: masking is exercised
 
 
-def test_replan_executes_that_many_actions_per_call():
+def test_replan_executes_the_first_replan_actions_of_each_chunk():
     env = TabletopBatchEnv("object", "none", 32)
     calls = []
 
-    class Still:
-        name, image_size, wrist, replan, uses_images = "still", None, False, 4, False
+    class Sway:  # x actions 0.5, -0.25, 0.25, 0.5 | 1, 1: executing the first four moves x by 1.0 * MAX_DELTA
+        name, image_size, wrist, replan, uses_images = "sway", None, False, 4, False
 
         def reset(self, seeds):
             pass
 
         def act(self, obs):
-            calls.append(obs["t"].copy())
-            return np.zeros((len(obs["t"]), 6, 7), np.float32)
-    rollout(env, Still(), [0, 1], [0, 0], [1, 2], replan=4)
+            calls.append((obs["t"].copy(), obs["state"][:, 0].copy()))
+            chunk = np.zeros((len(obs["t"]), 6, 7), np.float32)
+            chunk[:, :, 0] = [0.5, -0.25, 0.25, 0.5, 1.0, 1.0]
+            return chunk
+    rollout(env, Sway(), [0, 1], [0, 0], [1, 2], replan=4)
     assert len(calls) == int(np.ceil(env.max_steps / 4))
-    assert all((c == 4 * i).all() for i, c in enumerate(calls))
+    assert all((t == 4 * i).all() for i, (t, _) in enumerate(calls))
+    for (_, x0), (_, x1) in zip(calls[:3], calls[1:4], strict=True):
+        assert np.allclose(x1 - x0, 0.05, atol=1e-6)  # MAX_DELTA * (0.5 - 0.25 + 0.25 + 0.5)
 
 
-def test_table_1_equals_aggregate_suites(tmp_path, chunked):
-    res = evaluate(config("expert", suites=("object", "long")), tmp_path)
+def test_table_1_equals_aggregate_suites(tmp_path):
+    res = evaluate(chunked_config(suites=("object", "long")), tmp_path, make_policy=chunked)
     per_cell = {}
     for r in records.read_all(tmp_path):
         per_cell.setdefault(r["suite"], {}).setdefault(r["condition"], []).append(r["success"])
@@ -238,6 +245,17 @@ def test_jobs_spread_cells_same_records(tmp_path):
     evaluate(cfg, tmp_path / "two", jobs=2)
     key = records.episode_key
     assert sorted(records.read_all(tmp_path / "one"), key=key) == sorted(records.read_all(tmp_path / "two"), key=key)
+
+
+def test_slurm_launcher_runs_the_cells_as_jobs(tmp_path):
+    from predroute.train.launch import SlurmOptions
+
+    cfg = config("expert", suites=("goal",), conditions=("none", "language"))
+    res = evaluate(cfg, tmp_path / "slurm", slurm=SlurmOptions(cluster="debug"))
+    local = evaluate(cfg, tmp_path / "local")
+    assert res["success"] == local["success"] and res["episodes"] == 20
+    key = records.episode_key
+    assert sorted(records.read_all(tmp_path / "slurm"), key=key) == sorted(records.read_all(tmp_path / "local"), key=key)
 
 
 def test_videos_and_outputs(tmp_path):
@@ -276,3 +294,27 @@ def test_truncated_last_line_tolerated_but_not_a_middle_one(tmp_path):
     path.write_text(json.dumps(good)[:20] + "\n" + json.dumps(good) + "\n")
     with pytest.raises(UserError, match="line 1"):
         records.read_records(path)
+
+
+def test_tables_over_training_seeds(tmp_path):
+    from predroute.eval.evaluate import seed_runs, write_seed_outputs
+    from predroute.stats import seed_summary
+
+    cfg = chunked_config(suites=("spatial",))
+    a = evaluate(cfg, tmp_path / "seed_0", make_policy=chunked)
+    b = evaluate(config("expert", suites=("spatial",)), tmp_path / "seed_1")
+    out = write_seed_outputs("variant", [a, b], tmp_path)
+    mean, std = seed_summary([a["table_1"]["none"]["estimate"], b["table_1"]["none"]["estimate"]])
+    assert out["table_1"]["none"]["mean"] == pytest.approx(mean)
+    assert out["table_1"]["none"]["std"] == pytest.approx(std)
+    row = (tmp_path / "table_1.md").read_text().splitlines()[4]
+    assert row.startswith(f"| variant | {mean:.1f} ± {std:.1f} |")
+    lang = np.mean([a["success"]["spatial"]["language"], b["success"]["spatial"]["language"]])
+    assert f"| Spatial | {np.mean([a['success']['spatial']['none'], 100.0]):.1f} | {lang:.1f} |" in \
+        (tmp_path / "table_d1.md").read_text()
+    (tmp_path / "multi" / "seed_2").mkdir(parents=True)
+    (tmp_path / "multi" / "seed_2" / "config.json").write_text("{}")
+    (tmp_path / "multi" / "seed_10").mkdir()
+    (tmp_path / "multi" / "seed_10" / "config.json").write_text("{}")
+    assert [d.name for d in seed_runs(str(tmp_path / "multi"))] == ["seed_2", "seed_10"]
+    assert seed_runs(str(tmp_path / "multi" / "seed_2")) is None

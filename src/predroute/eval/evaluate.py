@@ -4,9 +4,9 @@ An evaluation is a grid of cells, suite x condition, with `trials` episodes per 
 trial k of task t has the same episode seed under every condition (`episode_seed`), so conditions
 are paired episode by episode. Each cell runs as batched rollouts (`runner.rollout`) and appends its
 records as episodes finish (`records`), so a killed evaluation resumes where it stopped. `--jobs N`
-spreads the cells over N one-thread worker processes (`studies.workers.run_tasks`); across machines,
-give each machine its own suites or conditions and the same --out on a shared disk (the records are
-per cell), e.g. through the Slurm launcher.
+spreads the cells over N one-thread worker processes (`studies.workers.run_tasks`); `--launcher slurm`
+submits one job per cell through submitit with the training launcher's `SlurmOptions` (the records
+are per cell, on the shared --out disk; a job that dies is resumed by rerunning the command).
 
 Outputs in --out: records/*.jsonl, config.json, results.json (git commit, full config, episode
 limits, per-cell success, Table 1 columns with intervals), table_1.md, table_d1.md, summary.png and
@@ -20,11 +20,12 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import tyro
 
 from predroute.errors import UserError
@@ -51,6 +52,7 @@ class EvalConfig:
     batch: int  # episodes stepped together (0: a whole cell)
     videos: int  # rollout GIFs per cell
     limits: dict  # suite -> episode limit (steps)
+    device: str = "cpu"  # where a trained policy runs (cpu | cuda)
 
 
 def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, policy: str | None = None,
@@ -58,11 +60,13 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
                     conditions: tuple[str, ...] = ("none", "language", "position", "object", "task", "environment"),
                     trials: int = 10, seed: int = 0, out: str = "runs/eval", jobs: int = 1,
                     replan: int | None = None, backend: str = "tabletop", batch: int = 0,
-                    videos: int = 2) -> dict:
+                    videos: int = 2, device: str = "cpu", launcher: str = "local",
+                    slurm_partition: str | None = None, slurm_timeout_min: int = 240, slurm_gpus: int = 0) -> dict:
     """Closed-loop evaluation of a policy under perturbations: Table 1 and Table D.1 (Section 6).
 
     Args:
-        run: a trained policy's run directory (or give --policy).
+        run: a trained policy's run directory, or a multi-seed training folder (its seed_<s> runs are each
+            evaluated into OUT/seed_<s> and Table 1 is written over seeds); or give --policy.
         policy: expert (the scripted expert, the ceiling) or random (uniform actions, the floor).
         suites: suites to evaluate (comma or space separated).
         conditions: none and perturbation specs the tabletop parses (language, position:0.5, blur:2, ...).
@@ -74,16 +78,66 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
         backend: environment backend (tabletop; LIBERO when installed).
         batch: episodes stepped together (0: all of a cell's).
         videos: rollout GIFs per cell (trial 0 of the first tasks).
+        device: where a trained policy runs (cpu, cuda); the environment always runs on the CPU.
+        launcher: local (--jobs worker processes here) or slurm (one submitit job per cell; --out must be
+            on a disk the nodes share; this command waits for the jobs and writes the tables).
+        slurm_partition: Slurm partition.
+        slurm_timeout_min: Slurm wall-clock limit per cell job, minutes (rerun the command to resume).
+        slurm_gpus: GPUs per Slurm job (0 for the scripted policies).
     """
-    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos)
-    return evaluate(cfg, Path(out), jobs)
+    from predroute.train.launch import SlurmOptions
+
+    if launcher not in ("local", "slurm"):
+        raise UserError(f"--launcher: expected local or slurm, got {launcher!r}")
+    slurm = None if launcher == "local" else SlurmOptions(partition=slurm_partition, timeout_min=slurm_timeout_min,
+                                                          gpus_per_node=slurm_gpus, cpus_per_task=1)
+    seeds = seed_runs(run) if run is not None else None
+    if seeds:  # a multi-seed training folder: every seed into OUT/seed_<s>, then the tables over seeds
+        per_seed = [evaluate(make_config(str(d), None, suites, conditions, trials, seed, replan, backend, batch,
+                                         videos, device), Path(out) / d.name, jobs, slurm=slurm) for d in seeds]
+        return write_seed_outputs(Path(run).name, per_seed, Path(out))
+    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos, device)
+    return evaluate(cfg, Path(out), jobs, slurm=slurm)
+
+
+def seed_runs(run: str) -> list[Path] | None:
+    """The seed_<s> run directories of a multi-seed training folder (`train policy --seeds`), or None
+    when `run` is itself a run directory."""
+    root = Path(run)
+    if (root / "config.json").exists():
+        return None
+    dirs = [d for d in root.glob("seed_*") if (d / "config.json").exists() and d.name[5:].isdigit()]
+    return sorted(dirs, key=lambda d: int(d.name[5:])) or None
+
+
+def write_seed_outputs(name: str, per_seed: list[dict], root: Path) -> dict:
+    """table_1.md (mean ± std over training seeds, Table 1's layout), table_d1.md (seed means) and
+    results.json over the seeds' evaluations in root/seed_<s>."""
+    from predroute.eval import tables
+
+    cfg = per_seed[0]["config"]
+    columns = tables.seed_columns([r["table_1"] for r in per_seed])
+    note = (f"Success (%) over {len(per_seed)} training seeds ({', '.join(r['policy'] for r in per_seed)}): "
+            "LIBERO, Position and PRO mean are mean ± sample std over seeds, the other columns seed means; each "
+            f"seed's 95% bootstrap intervals are in its folder. {cfg['trials']} trials per task, evaluation seed "
+            f"{cfg['seed']}; episode limits (steps): " + ", ".join(f"{s} {n}" for s, n in cfg["limits"].items()) + ".")
+    atomic_text(root / "table_1.md", tables.seed_table_1(name, columns, len(per_seed), note))
+    atomic_text(root / "table_d1.md", tables.seed_table_d1(name, [r["success"] for r in per_seed],
+                                                           cfg["conditions"], note))
+    results = json_safe({"policy": name, "commit": git_commit(), "seeds": [r["policy"] for r in per_seed],
+                         "table_1": columns, "per_seed": {r["policy"]: r["table_1"] for r in per_seed},
+                         "success": {r["policy"]: r["success"] for r in per_seed}, "config": cfg})
+    atomic_text(root / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
+    print(f"eval {name} over {len(per_seed)} seeds written to {root}\n\n" + (root / "table_1.md").read_text())
+    return results
 
 
 def _split(values: tuple[str, ...]) -> list[str]:
     return [v.strip() for text in values for v in text.split(",") if v.strip()]
 
 
-def make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos) -> EvalConfig:
+def make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos,
+                device: str = "cpu") -> EvalConfig:
     """Check the command's arguments (one-line UserErrors) and resolve them into an EvalConfig."""
     from predroute.eval.baselines import policy_needs
 
@@ -104,10 +158,10 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
         env_backend.n_tasks(s)  # UserError for an unknown suite
     conds = sorted(dict.fromkeys(conds), key=lambda c: c != "none")
     spec = run if run is not None else policy
-    size, wrist = policy_needs(spec)
+    size, wrist = policy_needs(spec, device, replan)
     return EvalConfig(spec, backend, tuple(dict.fromkeys(suites_)), tuple(conds), int(trials), int(seed), replan,
                       int(size or DEFAULT_IMAGE_SIZE), bool(wrist), int(batch), int(videos),
-                      {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)})
+                      {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)}, device)
 
 
 def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, int]]]:
@@ -137,8 +191,10 @@ def check_resume(cfg: EvalConfig, root: Path) -> None:
     atomic_text(path, json.dumps(json_safe(asdict(cfg)), indent=1) + "\n")
 
 
-def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, int]], root: str) -> dict:
-    """Run one cell's remaining episodes in batches, appending each record as its episode finishes."""
+def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, int]], root: str,
+             make_policy: Callable | None = None) -> dict:
+    """Run one cell's remaining episodes in batches, appending each record as its episode finishes.
+    `make_policy(backend, env) -> Policy` replaces `cfg.policy`'s (benchmarks, tests); it must pickle."""
     from predroute.eval.baselines import open_policy
     from predroute.eval.runner import Timer, rollout
     from predroute.eval.video import write_gif
@@ -152,7 +208,8 @@ def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, 
         for start in range(0, len(todo), size):
             part = todo[start:start + size]
             env = backend.make(suite, condition, cfg.image_size, cfg.wrist)
-            policy = open_policy(cfg.policy, backend, env)
+            make = make_policy or partial(open_policy, cfg.policy, device=cfg.device, replan=cfg.replan)
+            policy = make(backend, env)
             tasks, trials = [t for t, _ in part], [k for _, k in part]
             seeds = [episode_seed(cfg.seed, suite, t, k) for t, k in part]
             shots = [i for i, e in enumerate(part) if e in film]
@@ -227,8 +284,10 @@ class Progress:
             print(self._line(), flush=True)
 
 
-def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1) -> dict:
-    """Run (or resume) the evaluation of `cfg` into `root` and write its tables and figures."""
+def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1, make_policy: Callable | None = None,
+             slurm=None) -> dict:
+    """Run (or resume) the evaluation of `cfg` into `root` and write its tables and figures
+    (`make_policy`: see `run_cell`; `slurm`: a `train.launch.SlurmOptions` to run the cells as Slurm jobs)."""
     from predroute.studies.workers import run_tasks
 
     check_resume(cfg, root)
@@ -240,11 +299,27 @@ def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1) -> dict:
     start = time.perf_counter()
     progress = Progress(root, cells, total)
     try:
-        timing = run_tasks(run_cell, {cell: (cfg, *cell, left, str(root)) for cell, left in todo.items()},
-                           jobs, label="eval cells", name=lambda cell: f"{cell[0]}/{cell[1]}")
+        tasks = {cell: (cfg, *cell, left, str(root), make_policy) for cell, left in todo.items()}
+        timing = run_tasks(run_cell, tasks, jobs, label="eval cells", name=lambda cell: f"{cell[0]}/{cell[1]}") \
+            if slurm is None else run_slurm(tasks, root, slurm)
     finally:
         progress.close()
     return write_outputs(cfg, root, timing, time.perf_counter() - start, jobs)
+
+
+def run_slurm(tasks: dict, root: Path, options) -> dict:
+    """run_cell of every cell as one submitit job array (the training launcher's SlurmOptions); waits."""
+    import submitit
+
+    executor = submitit.AutoExecutor(folder=str(Path(root).resolve() / "slurm" / "%j"), cluster=options.cluster)
+    params = dict(name="predroute-eval", timeout_min=options.timeout_min, nodes=1, tasks_per_node=1,
+                  gpus_per_node=options.gpus_per_node, cpus_per_task=options.cpus_per_task,
+                  slurm_partition=options.partition, slurm_account=options.account, mem_gb=options.mem_gb)
+    executor.update_parameters(**{k: v for k, v in params.items() if v is not None})
+    keys = list(tasks)
+    jobs = executor.map_array(run_cell, *zip(*(tasks[k] for k in keys), strict=True))
+    print(f"eval: {len(jobs)} Slurm jobs ({jobs[0].job_id if jobs else '-'} ...); logs in {root}/slurm", flush=True)
+    return {k: job.result() for k, job in zip(keys, jobs, strict=True)}
 
 
 def git_commit() -> str | None:
