@@ -106,22 +106,51 @@ def wrist_camera(eef: np.ndarray, size: int) -> Camera:
 
 
 # --- ray casting ------------------------------------------------------------------------------------
+def part_frame(part: Part, base) -> tuple[float, float, float, float]:
+    """(centre x, centre y, bottom z, top z) of a primitive placed at a body's base."""
+    return base[0] + part.dx, base[1] + part.dy, base[2] + part.z0, base[2] + part.z1
+
+
+def part_bounds(part: Part, base) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) corners (3,) of a box primitive placed at a body's base."""
+    cx, cy, z0, z1 = part_frame(part, base)
+    return np.array([cx - part.hx, cy - part.hy, z0]), np.array([cx + part.hx, cy + part.hy, z1])
+
+
 def _hit_part(o, d, part: Part, base) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast one primitive. o (3,), d (n, 3) -> t (n,) (inf = miss), normal (n, 3), u, v (n,)."""
-    cx, cy, bz = base[0] + part.dx, base[1] + part.dy, base[2]
-    z0, z1 = bz + part.z0, bz + part.z1
     if part.kind == "box":
-        return _hit_box(o, d, np.array([cx - part.hx, cy - part.hy, z0]), np.array([cx + part.hx, cy + part.hy, z1]))
+        return _hit_box(o, d, *part_bounds(part, base))
+    cx, cy, z0, z1 = part_frame(part, base)
     return _hit_cyl(o, d, cx, cy, z0, z1, part.hx)
 
 
-def _hit_box(o, d, lo, hi):
-    t1, t2 = (lo - o) / d, (hi - o) / d
-    tn, tf = np.minimum(t1, t2), np.maximum(t1, t2)
-    tmin, tmax = tn.max(1), tf.min(1)
+def part_depth(o, dx, dy, dz, part: Part, base) -> np.ndarray:
+    """Depth only (inf = miss) of one primitive along rays given by components that broadcast
+    together: (n,) each, or a column (1, w) and rows (h, 1) for a separable grid of rays."""
+    if part.kind == "box":
+        return _box_slabs(o, dx, dy, dz, *part_bounds(part, base))[0]
+    cx, cy, z0, z1 = part_frame(part, base)
+    return _cyl_depth(o, dx, dy, dz, cx, cy, z0, z1, part.hx)[0]
+
+
+def _box_slabs(o, dx, dy, dz, lo, hi):
+    """Slab test: -> t (inf = miss), entry parameter tmin and the entry parameters (tnx, tny, tnz)."""
+    tn, tmax = [], None
+    for a, da in enumerate((dx, dy, dz)):
+        t1, t2 = (lo[a] - o[a]) / da, (hi[a] - o[a]) / da
+        tn.append(np.minimum(t1, t2))
+        tf = np.maximum(t1, t2)
+        tmax = tf if tmax is None else np.minimum(tmax, tf)
+    tmin = np.maximum(tn[0], np.maximum(tn[1], tn[2]))
     hit = (tmax >= tmin) & (tmin > 1e-6)
-    axis = tn.argmax(1)
-    t = np.where(hit, tmin, np.inf)
+    return np.where(hit, tmin, np.inf), tmin, tn
+
+
+def _hit_box(o, d, lo, hi):
+    t, tmin, (tnx, tny, tnz) = _box_slabs(o, d[:, 0], d[:, 1], d[:, 2], lo, hi)
+    hit = np.isfinite(t)
+    axis = np.where(tnx >= np.maximum(tny, tnz), 0, np.where(tny >= tnz, 1, 2))  # first max, as argmax
     n = np.zeros_like(d)
     rows = np.arange(len(d))
     n[rows, axis] = -np.sign(d[rows, axis])
@@ -133,9 +162,9 @@ def _hit_box(o, d, lo, hi):
     return t, n, u, np.where(top, -1.0 - np.maximum(np.abs(rel[:, 0] - 0.5), np.abs(rel[:, 1] - 0.5)) * 2, v)
 
 
-def _hit_cyl(o, d, cx, cy, z0, z1, r):
+def _cyl_depth(o, dx, dy, dz, cx, cy, z0, z1, r):
+    """Vertical cylinder: -> t (inf = miss), side parameter ts, whether the top disc is hit, rad2."""
     ox, oy = o[0] - cx, o[1] - cy
-    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
     a = dx * dx + dy * dy
     b = ox * dx + oy * dy
     c = ox * ox + oy * oy - r * r
@@ -149,7 +178,13 @@ def _hit_cyl(o, d, cx, cy, z0, z1, r):
     top = (tt > 1e-6) & (rad2 <= 1.0)
     t = np.where(side, ts, np.inf)
     use_top = top & (tt < t)
-    t = np.where(use_top, tt, t)
+    return np.where(use_top, tt, t), ts, use_top, rad2, zs
+
+
+def _hit_cyl(o, d, cx, cy, z0, z1, r):
+    dx, dy = d[:, 0], d[:, 1]
+    t, ts, use_top, rad2, zs = _cyl_depth(o, dx, dy, d[:, 2], cx, cy, z0, z1, r)
+    ox, oy = o[0] - cx, o[1] - cy
     sx, sy = ox + ts * dx, oy + ts * dy
     n = np.stack([sx / r, sy / r, np.zeros_like(sx)], 1)
     n[use_top] = (0.0, 0.0, 1.0)
@@ -203,6 +238,11 @@ def _spot(style: Style, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return style.light * (1.08 - 0.5 * np.minimum(r2 / 0.8, 1.0))
 
 
+def surface_light(style: Style, nrm: np.ndarray) -> np.ndarray:
+    """nrm (n, 3) -> (n,) ambient plus Lambert factor of a body's surface (before the lamp falloff)."""
+    return 0.42 + 0.62 * np.maximum(0.0, -(nrm @ light_direction(style)))
+
+
 def cast_body(o, d, body: Body, base, style: Style) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast a body: d (n, 3) -> depth (n,) (inf = miss), shaded colour (n, 3) in [0, 1]."""
     best = np.full(len(d), np.inf)
@@ -217,9 +257,8 @@ def cast_body(o, d, body: Body, base, style: Style) -> tuple[np.ndarray, np.ndar
         col[closer] = _pattern(part, u[closer], v[closer])
         nrm[closer] = n[closer]
     hit = np.isfinite(best)
-    lam = np.maximum(0.0, -(nrm @ light_direction(style)))
     p = o + np.where(hit, best, 0.0)[:, None] * d
-    shade = (0.42 + 0.62 * lam) * _spot(style, p[:, 0], p[:, 1])
+    shade = surface_light(style, nrm) * _spot(style, p[:, 0], p[:, 1])
     return best, col * shade[:, None] * np.asarray(style.tint)
 
 
@@ -234,18 +273,25 @@ def body_extent(body: Body) -> np.ndarray:
     return lo + g * (hi - lo)
 
 
+def pixel_boxes(cam: Camera, pts: np.ndarray, margin: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel boxes of N point sets at once: pts (N, M, 3) -> (N, 4) int (r0, r1, c0, c1) clipped to
+    the image, and (N,) bool: the box is not empty. A set with a point at or behind the camera plane
+    covers the whole image (none if all are)."""
+    n, m = pts.shape[:2]
+    rc, z = cam.project(pts.reshape(-1, 3))
+    rc, near = rc.reshape(n, m, 2), (z <= 1e-3).reshape(n, m)
+    lo = np.maximum(np.floor(rc.min(1)).astype(np.int64) - margin, 0)  # (N, 2) row, col
+    hi = np.minimum(np.ceil(rc.max(1)).astype(np.int64) + margin + 1, cam.size)
+    partly = near.any(1)
+    lo[partly], hi[partly] = 0, cam.size
+    boxes = np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]], 1)
+    return boxes, ~near.all(1) & (lo < hi).all(1)
+
+
 def pixel_box(cam: Camera, pts: np.ndarray, margin: int = 1) -> tuple[int, int, int, int] | None:
     """Pixel box (r0, r1, c0, c1) covering projected points, clipped to the image; None if empty."""
-    rc, z = cam.project(pts)
-    if (z <= 1e-3).all():
-        return None
-    if (z <= 1e-3).any():
-        return 0, cam.size, 0, cam.size
-    r0 = max(0, int(np.floor(rc[:, 0].min())) - margin)
-    r1 = min(cam.size, int(np.ceil(rc[:, 0].max())) + margin + 1)
-    c0 = max(0, int(np.floor(rc[:, 1].min())) - margin)
-    c1 = min(cam.size, int(np.ceil(rc[:, 1].max())) + margin + 1)
-    return None if r0 >= r1 or c0 >= c1 else (r0, r1, c0, c1)
+    boxes, ok = pixel_boxes(cam, np.asarray(pts, np.float64)[None], margin)
+    return tuple(int(v) for v in boxes[0]) if ok[0] else None
 
 
 # --- table, background, shadows -------------------------------------------------------------------
@@ -264,6 +310,12 @@ def _table_texture(style: Style, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return base * k[..., None]
 
 
+def lit_table(style: Style, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Table-top colour (..., 3) at table points (x, y), lit and before the tint."""
+    lam = -light_direction(style)[2] * 0.62 + 0.42
+    return _table_texture(style, x, y) * (lam * _spot(style, x, y))[..., None]
+
+
 @dataclass
 class TableImage:
     """The empty scene seen from one camera: colour, depth and the table point under each pixel."""
@@ -280,8 +332,7 @@ def table_image(cam: Camera, style: Style) -> TableImage:
     t = -o[2] / np.minimum(d[..., 2], -1e-9)
     x, y = o[0] + t * d[..., 0], o[1] + t * d[..., 1]
     on = (d[..., 2] < 0) & (x >= TABLE_X[0]) & (x <= TABLE_X[1]) & (y >= TABLE_Y[0]) & (y <= TABLE_Y[1])
-    lam = -light_direction(style)[2] * 0.62 + 0.42
-    rgb = _table_texture(style, x, y) * (lam * _spot(style, x, y))[..., None]
+    rgb = lit_table(style, x, y)
     # the table's front edge, then the wall and floor behind and below it
     te = (TABLE_Y[0] - o[1]) / d[..., 1]
     ze, xe = o[2] + te * d[..., 2], o[0] + te * d[..., 0]
@@ -298,13 +349,18 @@ def table_image(cam: Camera, style: Style) -> TableImage:
                       np.stack([x, y], -1).astype(np.float32), on)
 
 
-def shadow_box(cam: Camera, style: Style, x: float, y: float, z0: float, z1: float, r: float):
+def shadow_segment(style: Style, x: float, y: float, z0: float, z1: float, r: float):
     """Where the shadow of an upright column (footprint radius r, heights z0..z1) falls on the table:
-    the segment a->b of shadow centres and the pixel box around it."""
+    the segment a -> b (2,) of shadow centres and the world box lo, hi (2,) outside which it is 1."""
     ld = light_direction(style)
     s = ld[:2] / -ld[2]
     a, b = np.array([x, y]) + s * z0, np.array([x, y]) + s * z1
-    lo, hi = np.minimum(a, b) - r - 0.01, np.maximum(a, b) + r + 0.01
+    return a, b, np.minimum(a, b) - r - 0.01, np.maximum(a, b) + r + 0.01
+
+
+def shadow_box(cam: Camera, style: Style, x: float, y: float, z0: float, z1: float, r: float):
+    """The shadow segment a -> b of a column and the pixel box around its world box."""
+    a, b, lo, hi = shadow_segment(style, x, y, z0, z1, r)
     corners = np.array([[lo[0], lo[1], 0], [lo[0], hi[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0]])
     return a, b, pixel_box(cam, corners, 0)
 
