@@ -148,18 +148,27 @@ def _box_slabs(o, dx, dy, dz, lo, hi):
 
 
 def _hit_box(o, d, lo, hi):
-    t, tmin, (tnx, tny, tnz) = _box_slabs(o, d[:, 0], d[:, 1], d[:, 2], lo, hi)
+    t, tmin, tn = _box_slabs(o, d[:, 0], d[:, 1], d[:, 2], lo, hi)
     hit = np.isfinite(t)
-    axis = np.where(tnx >= np.maximum(tny, tnz), 0, np.where(tny >= tnz, 1, 2))  # first max, as argmax
+    axis = box_axis(*tn)
     n = np.zeros_like(d)
     rows = np.arange(len(d))
     n[rows, axis] = -np.sign(d[rows, axis])
-    p = o + np.where(hit, tmin, 0.0)[:, None] * d
+    return (t, n, *box_uv(o + np.where(hit, tmin, 0.0)[:, None] * d, axis, lo, hi))
+
+
+def box_axis(tnx, tny, tnz) -> np.ndarray:
+    """Axis (0, 1, 2) of the face a ray enters a box through: the first largest entry parameter."""
+    return np.where(tnx >= np.maximum(tny, tnz), 0, np.where(tny >= tnz, 1, 2))
+
+
+def box_uv(p: np.ndarray, axis: np.ndarray, lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    """Surface coordinates (u, v) (n,) of hit points p (n, 3) on the faces `axis` of box lo..hi."""
     rel = (p - lo) / (hi - lo)
     top = axis == 2
     u = np.where(top, rel[:, 0], np.where(axis == 0, rel[:, 1], rel[:, 0]))
     v = np.where(top, rel[:, 1], rel[:, 2])
-    return t, n, u, np.where(top, -1.0 - np.maximum(np.abs(rel[:, 0] - 0.5), np.abs(rel[:, 1] - 0.5)) * 2, v)
+    return u, np.where(top, -1.0 - np.maximum(np.abs(rel[:, 0] - 0.5), np.abs(rel[:, 1] - 0.5)) * 2, v)
 
 
 def _cyl_depth(o, dx, dy, dz, cx, cy, z0, z1, r):
@@ -188,9 +197,20 @@ def _hit_cyl(o, d, cx, cy, z0, z1, r):
     sx, sy = ox + ts * dx, oy + ts * dy
     n = np.stack([sx / r, sy / r, np.zeros_like(sx)], 1)
     n[use_top] = (0.0, 0.0, 1.0)
-    u = np.arctan2(sy, sx) / (2 * np.pi) + 0.5
-    v = np.where(use_top, -1.0 - np.sqrt(rad2), (zs - z0) / (z1 - z0))
-    return t, n, u, v
+    return t, n, cyl_u(sx, sy), cyl_v(use_top, rad2, zs, z0, z1)
+
+
+def cyl_u(sx, sy) -> np.ndarray:
+    """Surface coordinate u (angle / 2 pi) of side hit points (sx, sy) relative to a cylinder's axis."""
+    return np.arctan2(sy, sx) / (2 * np.pi) + 0.5
+
+
+def cyl_v(use_top, rad2, zs, z0, z1) -> np.ndarray:
+    """Surface coordinate v of cylinder hits from `_cyl_depth`'s terms (top: -1 - radial fraction)."""
+    return np.where(use_top, -1.0 - np.sqrt(rad2), (zs - z0) / (z1 - z0))
+
+
+PATTERNS_WITH_U = ("vstripes", "checker", "dots", "woven")  # the others read only v (and "plain" only v < 0)
 
 
 def _pattern(part: Part, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -262,6 +282,11 @@ def cast_body(o, d, body: Body, base, style: Style) -> tuple[np.ndarray, np.ndar
     return best, col * shade[:, None] * np.asarray(style.tint)
 
 
+def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    g = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
+    return lo + g * (hi - lo)
+
+
 @lru_cache(maxsize=4096)
 def body_extent(body: Body) -> np.ndarray:
     """(8, 3) corners of the body's bounding box relative to its base."""
@@ -269,8 +294,13 @@ def body_extent(body: Body) -> np.ndarray:
                    min(p.z0 for p in body.parts)])
     hi = np.array([max(p.dx + p.hx for p in body.parts), max(p.dy + p.hy for p in body.parts),
                    max(p.z1 for p in body.parts)])
-    g = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
-    return lo + g * (hi - lo)
+    return _box_corners(lo, hi)
+
+
+@lru_cache(maxsize=4096)
+def part_extents(body: Body) -> np.ndarray:
+    """(P, 8, 3) corners of each primitive's bounding box relative to the body's base."""
+    return np.stack([_box_corners(*part_bounds(p, np.zeros(3))) for p in body.parts])
 
 
 def pixel_boxes(cam: Camera, pts: np.ndarray, margin: int = 1) -> tuple[np.ndarray, np.ndarray]:

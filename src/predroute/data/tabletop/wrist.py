@@ -1,0 +1,373 @@
+"""The fast path of the eye-in-hand (wrist) camera, which moves with the end effector every step.
+
+The camera never rotates (`render.wrist_camera`) and its right axis is the world x axis, so a
+pixel ray's x component depends only on its column and its y, z components only on its row
+(`_wrist_rays` checks this). Every test along a row or a column then separates:
+
+- the table: the table point of pixel (i, j) is (o_x + t_i X_j, o_y + t_i Y_i), t_i = -o_z / Z_i
+  (its depth, a function of the row). Its colour is looked up (nearest texel, 1 mm) in a world-space
+  map of the lit table top, into which the resting bodies' shadows are baked once per change of the
+  resting set (a grasp, a release, a landing); a moving body's shadow is applied per frame;
+- the fingers are fixed in the camera frame: one cached layer per opening level
+  (`render._wrist_fingers`, the same one the reference draws);
+- a body is cast only if its bounding box projects into the image, each primitive only inside its
+  own pixel box and the rows whose ray plane meets it, first for depth alone from row and column
+  terms (`render._box_slabs`, `_cyl_depth` on broadcast rays), then shaded with the reference terms
+  (`box_axis`, `box_uv`, `cyl_u`, `cyl_v`, `_pattern`) on the pixels it wins. A held body keeps its
+  pose relative to the camera, so its cast is kept while it is held; only the lamp falloff, a
+  function of the world point, is applied per frame.
+
+A frame whose view leaves the table top (its edge, the wall, the floor) takes the reference table
+layer (`render.table_image`, `shade_table`). `render.render_full(..., fingers_only=True)` is the
+reference this path is tested against (tests/test_tabletop.py states the tolerance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from predroute.data.tabletop.render import (
+    GRIPPER_ID,
+    PATTERNS_WITH_U,
+    TABLE_X,
+    TABLE_Y,
+    WRIST_OFFSET,
+    Camera,
+    Style,
+    _box_slabs,
+    _cyl_depth,
+    _pattern,
+    _spot,
+    _wrist_fingers,
+    _wrist_template,
+    body_extent,
+    body_shadow,
+    box_axis,
+    box_uv,
+    cyl_u,
+    cyl_v,
+    light_direction,
+    lit_table,
+    part_bounds,
+    part_extents,
+    part_frame,
+    pixel_boxes,
+    shade_table,
+    shadow_box,
+    shadow_factor,
+    shadow_segment,
+    table_image,
+    wrist_camera,
+)
+from predroute.data.tabletop.world import Body
+
+TEXEL = 0.001  # metres per texel of the table map (a wrist pixel spans 0.8 mm or more at 128 x 128)
+NX = int(round((TABLE_X[1] - TABLE_X[0]) / TEXEL)) + 1  # texels; the last row and column sit on the far edges
+NY = int(round((TABLE_Y[1] - TABLE_Y[0]) / TEXEL)) + 1
+RGB = np.dtype("V3")  # one pixel's three bytes: images are handled as flat (H*W,) arrays of these
+
+
+@lru_cache(maxsize=16)
+def _wrist_rays(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(W,) x components per column, (H,) y and z components per row of the wrist camera's rays."""
+    d = _wrist_template(size).rays
+    x, y, z = d[0, :, 0], d[:, 0, 1], d[:, 0, 2]
+    if not ((d[..., 0] == x).all() and (d[..., 1] == y[:, None]).all() and (d[..., 2] == z[:, None]).all()):
+        raise RuntimeError("wrist camera: rays do not separate into rows and columns (has it been rotated?)")
+    return x, y, z
+
+
+def _quantize(rgb: np.ndarray) -> np.ndarray:
+    """Float colour (..., 3) -> uint8, rounded as `render_full` rounds (through float32)."""
+    return (np.clip(rgb.astype(np.float32), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def _pixels(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 -> flat array of RGB pixels (a view when contiguous)."""
+    return np.ascontiguousarray(rgb).view(RGB).reshape(-1)
+
+
+def _texel_centres(iy0: int, iy1: int, ix0: int, ix1: int) -> tuple[np.ndarray, np.ndarray]:
+    """World (x, y) of the centres of texels [iy0, iy1) x [ix0, ix1): (h, w) each, float64."""
+    xs = TABLE_X[0] + (np.arange(ix0, ix1) + 0.5) * TEXEL
+    ys = TABLE_Y[0] + (np.arange(iy0, iy1) + 0.5) * TEXEL
+    return np.broadcast_to(xs, (iy1 - iy0, ix1 - ix0)), np.broadcast_to(ys[:, None], (iy1 - iy0, ix1 - ix0))
+
+
+def _texels(style: Style, iy0: int, iy1: int, ix0: int, ix1: int, shadows=()) -> np.ndarray:
+    """The lit table over a texel window, darkened by shadows (a, b, r), as (h, w, 3) uint8.
+    Same arithmetic as `table_image` then `shade_table` at the texel centres."""
+    x, y = _texel_centres(iy0, iy1, ix0, ix1)
+    rgb = np.clip(lit_table(style, x, y) * np.asarray(style.tint), 0, 1).astype(np.float32)
+    if shadows:
+        xy = np.stack([x, y], -1).astype(np.float32)
+        for a, b, r in shadows:
+            rgb *= shadow_factor(xy, a, b, r)[..., None].astype(np.float32)
+    return _quantize(rgb)
+
+
+@lru_cache(maxsize=4)
+def _table_map(style: Style) -> np.ndarray:
+    """(NY, NX, 3) uint8 map of the lit, shadowless table top, read-only."""
+    tex = np.zeros((NY, NX, 3), np.uint8)
+    for iy in range(0, NY, 250):  # in strips: bounded temporaries
+        tex[iy:iy + 250] = _texels(style, iy, min(iy + 250, NY), 0, NX)
+    tex.flags.writeable = False
+    return tex
+
+
+def _texel_window(lo: np.ndarray, hi: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Texel window (iy0, iy1, ix0, ix1) covering the world box lo..hi (2,), clipped; None if off the map."""
+    ix0, iy0 = (int(np.floor((lo[k] - org) / TEXEL)) for k, org in ((0, TABLE_X[0]), (1, TABLE_Y[0])))
+    ix1, iy1 = (int(np.ceil((hi[k] - org) / TEXEL)) + 1 for k, org in ((0, TABLE_X[0]), (1, TABLE_Y[0])))
+    ix0, iy0, ix1, iy1 = max(ix0, 0), max(iy0, 0), min(ix1, NX), min(iy1, NY)
+    return None if ix0 >= ix1 or iy0 >= iy1 else (iy0, iy1, ix0, ix1)
+
+
+@dataclass
+class _Cast:
+    """A body cast from one pose relative to the camera: the pixels it covers, before the lamp falloff."""
+
+    key: tuple  # (body id, rounded position relative to the camera)
+    pix: np.ndarray  # (n,) flat pixel indices into the image
+    depth: np.ndarray  # (n,) float64 ray parameter (z-depth)
+    offset: np.ndarray  # (n, 2) hit point minus camera position, x and y
+    color: np.ndarray  # (n, 3) surface colour (pattern)
+    light: np.ndarray  # (n,) ambient + Lambert factor
+
+
+def _row_span(o, y: np.ndarray, z: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int] | None:
+    """Rows [i0, i1) (relative) whose ray plane meets the y-z extent lo..hi (3,) of a primitive in front
+    of the camera: every ray of another row misses it (the rows that do are consecutive)."""
+    tn, tf = None, None
+    for a, da in ((1, y), (2, z)):
+        t1, t2 = (lo[a] - o[a]) / da, (hi[a] - o[a]) / da
+        tn = np.minimum(t1, t2) if tn is None else np.maximum(tn, np.minimum(t1, t2))
+        tf = np.maximum(t1, t2) if tf is None else np.minimum(tf, np.maximum(t1, t2))
+    rows = np.flatnonzero((tn <= tf + 1e-9) & (tf > 1e-6))
+    return None if len(rows) == 0 else (int(rows[0]), int(rows[-1]) + 1)
+
+
+class WristRenderer:
+    """The wrist camera for one episode. `render(world)` -> ((H, W, 3) uint8, (H, W) uint8 ids);
+    `cam` is the camera of the last frame (its `project` gives the wrist ground truth)."""
+
+    def __init__(self, size: int, style: Style):
+        self.size, self.style = int(size), style
+        self.rays = _wrist_rays(self.size)
+        x, y, z = self.rays
+        ld = light_direction(style)
+        # Lambert term of a box face met through the x, y or z slab: the face looks back along the ray
+        self._lam = (np.maximum(0.0, np.sign(x) * ld[0]), np.maximum(0.0, np.sign(y) * ld[1]),
+                     np.maximum(0.0, np.sign(z) * ld[2]))
+        self._tint = np.asarray(style.tint)
+        self._tex = _table_map(style).copy()  # this episode's map, with its resting shadows baked in
+        self._tex_px = self._tex.view(RGB).reshape(-1)
+        self._baked: dict[tuple, tuple] = {}  # rest shadow key -> (texel window, (a, b, r), (lo, hi))
+        self._version = None
+        self._fingers: dict[int, tuple] = {}
+        self._casts: dict[int, _Cast] = {}
+        self._extents: tuple | None = None  # (the bodies list, (K, 8, 3) box corners)
+
+    # --- the table ---------------------------------------------------------------------------------
+    def _bake_shadows(self, world) -> None:
+        """Bake the resting bodies' shadows into the map: redo every window whose shadows changed."""
+        moving = set(world.moving())
+        now = {}
+        for k, body in enumerate(world.bodies):
+            if k in moving:
+                continue
+            x, y, z0, z1, r = body_shadow(body, world.base[k])
+            a, b, lo, hi = shadow_segment(self.style, x, y, z0, z1, r)
+            now[(k, *np.round([x, y, z0, z1, r], 9))] = (_texel_window(lo, hi), (a, b, r), (lo, hi))
+        changed = [v for key, v in {**self._baked, **now}.items() if (key in now) != (key in self._baked)]
+        for win, _, _ in changed:
+            if win is None:
+                continue
+            iy0, iy1, ix0, ix1 = win
+            x0, y0 = TABLE_X[0] + ix0 * TEXEL, TABLE_Y[0] + iy0 * TEXEL
+            x1, y1 = TABLE_X[0] + ix1 * TEXEL, TABLE_Y[0] + iy1 * TEXEL
+            over = [s for _, s, (lo, hi) in now.values() if lo[0] < x1 and hi[0] > x0 and lo[1] < y1 and hi[1] > y0]
+            self._tex[iy0:iy1, ix0:ix1] = _texels(self.style, iy0, iy1, ix0, ix1, over)
+        self._baked = now
+
+    def _inside_table(self, o: np.ndarray, t_row: np.ndarray) -> bool:
+        """Whether every pixel's table point lies on the table top: the corner pixels bound them
+        (x grows along a row, y is monotonic down the columns)."""
+        x, y, _ = self.rays
+        tmax = max(t_row[0], t_row[-1])
+        y0, y1 = o[1] + t_row[0] * y[0], o[1] + t_row[-1] * y[-1]
+        return bool(o[0] + tmax * x[0] >= TABLE_X[0] and o[0] + tmax * x[-1] <= TABLE_X[1]
+                    and TABLE_Y[0] <= min(y0, y1) and max(y0, y1) <= TABLE_Y[1])
+
+    def _table_from_map(self, o: np.ndarray, t_row: np.ndarray) -> np.ndarray:
+        """(H*W,) RGB table layer of a view inside the table top, from the baked map (nearest texel)."""
+        x, y, _ = self.rays
+        row = np.floor((o[1] + t_row * y - TABLE_Y[0]) / TEXEL) * NX + (o[0] - TABLE_X[0]) / TEXEL
+        idx = np.multiply.outer(t_row / TEXEL, x)
+        idx += row[:, None]
+        return self._tex_px.take(idx.astype(np.intp).reshape(-1))
+
+    def _moving_shadow(self, img: np.ndarray, cam: Camera, t_row: np.ndarray, column) -> None:
+        """Darken the table under a held or falling body's shadow (the view is all table top)."""
+        a, b, box = shadow_box(cam, self.style, *column)
+        if box is None:
+            return
+        r0, r1, c0, c1 = box
+        x, y, _ = self.rays
+        o = cam.pos
+        xy = np.empty((r1 - r0, c1 - c0, 2), np.float32)
+        xy[..., 0] = o[0] + t_row[r0:r1, None] * x[c0:c1]
+        xy[..., 1] = (o[1] + t_row[r0:r1] * y[r0:r1])[:, None]
+        f = shadow_factor(xy, a, b, column[4]).astype(np.float32)
+        sub = img.view(np.uint8).reshape(self.size, self.size, 3)[r0:r1, c0:c1]
+        sub[:] = (sub * f[..., None] + 0.5).astype(np.uint8)
+
+    def _table(self, world, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """-> (H*W,) RGB colour and (H*W,) float32 depth of the table layer with its shadows."""
+        o = cam.pos
+        t_row = -o[2] / np.minimum(self.rays[2], -1e-9)
+        if world.version != self._version:
+            self._bake_shadows(world)
+            self._version = world.version
+        if not self._inside_table(o, t_row):  # rare: the reference table layer
+            tab = table_image(cam, self.style)
+            rgb, ids = tab.rgb.copy(), np.zeros((self.size, self.size), np.uint8)
+            for k, body in enumerate(world.bodies):
+                shade_table(cam, self.style, tab, rgb, ids, body_shadow(body, world.base[k]))
+            return _pixels(_quantize(rgb)), tab.depth.reshape(-1).copy()
+        img = self._table_from_map(o, t_row)
+        for k in world.moving():
+            self._moving_shadow(img, cam, t_row, body_shadow(world.bodies[k], world.base[k]))
+        return img, np.repeat(t_row.astype(np.float32), self.size)
+
+    # --- fingers and bodies ------------------------------------------------------------------------
+    def _finger_layer(self, level: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(n,) flat pixels, (n,) float32 depth, (n,) RGB colour of the fingers at opening level/10."""
+        if level not in self._fingers:
+            fd, fc = _wrist_fingers(self.size, self.style, level)
+            pix = np.flatnonzero(np.isfinite(fd))
+            self._fingers[level] = (pix, fd.reshape(-1)[pix], _pixels(_quantize(fc.reshape(-1, 3)[pix])))
+        return self._fingers[level]
+
+    def _depth_pass(self, body: Body, base, o, box, cam: Camera):
+        """Depth of each primitive inside its pixel box (rows pruned), from row and column terms, and
+        the nearest over the body's box: -> best (h, w), owner (h, w) int8 (part + 1, 0 = none) and
+        per part (row0, col0, width, terms) for the shading."""
+        x, y, z = self.rays
+        r0, r1, c0, c1 = box
+        best = np.full((r1 - r0, c1 - c0), np.inf)
+        owner = np.zeros(best.shape, np.int8)
+        if len(body.parts) > 1:
+            pboxes, pok = pixel_boxes(cam, part_extents(body) + base, 1)
+        else:
+            pboxes, pok = np.array([box]), np.array([True])
+        geo = []
+        for q, part in enumerate(body.parts):
+            a0, a1 = max(pboxes[q, 0], r0), min(pboxes[q, 1], r1)
+            b0, b1 = max(pboxes[q, 2], c0), min(pboxes[q, 3], c1)
+            lo, hi = part_bounds(part, base)
+            span = _row_span(o, y[a0:a1], z[a0:a1], lo, hi) if pok[q] and a0 < a1 and b0 < b1 else None
+            if span is None:
+                geo.append(None)
+                continue
+            a0, a1 = a0 + span[0], a0 + span[1]
+            cols, ys, zs = x[None, b0:b1], y[a0:a1, None], z[a0:a1, None]
+            if part.kind == "box":
+                t, _, tn = _box_slabs(o, cols, ys, zs, lo, hi)
+                terms = (lo, hi, tn)
+            else:
+                fr = part_frame(part, base)
+                t, *terms = _cyl_depth(o, cols, ys, zs, *fr, part.hx)
+                terms = (fr, *terms)
+            win = best[a0 - r0:a1 - r0, b0 - c0:b1 - c0]
+            closer = t < win
+            np.copyto(win, t, where=closer)
+            np.copyto(owner[a0 - r0:a1 - r0, b0 - c0:b1 - c0], np.int8(q + 1), where=closer)
+            geo.append((a0, b0, b1 - b0, terms))
+        return best, owner, geo
+
+    def _cast(self, key: tuple, body: Body, base: np.ndarray, o: np.ndarray, box, cam: Camera) -> _Cast:
+        """Cast a body inside its pixel box: the depth pass, then the reference shading terms
+        (box_axis, box_uv, cyl_u, cyl_v, _pattern, the Lambert term) on the pixels each primitive wins."""
+        x, y, z = self.rays
+        best, owner, geo = self._depth_pass(body, base, o, box, cam)
+        w = best.shape[1]
+        local = np.flatnonzero(owner)
+        rows, cols = box[0] + local // w, box[2] + local % w
+        depth = best.reshape(-1)[local]
+        td = depth[:, None] * np.stack([x[cols], y[rows], z[rows]], 1)  # (n, 3) hit point - camera
+        color, lam = np.empty((len(local), 3)), np.empty(len(local))
+        who = owner.reshape(-1)[local]
+        for q, part in enumerate(body.parts):
+            if geo[q] is None:
+                continue
+            sel = slice(None) if len(body.parts) == 1 else np.flatnonzero(who == q + 1)
+            shade = self._box_shading if part.kind == "box" else self._cyl_shading
+            color[sel], lam[sel] = shade(part, geo[q], rows[sel], cols[sel], o, td[sel])
+        return _Cast(key, rows * self.size + cols, depth, td[:, :2], color, 0.42 + 0.62 * lam)
+
+    def _box_shading(self, part, geo, rr, cc, o, td) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (m, 3) and Lambert term (m,) of a box primitive's hits at image rows rr, columns cc."""
+        a0, b0, _, (lo, hi, (tnx, tny, tnz)) = geo
+        axis = box_axis(tnx[0, cc - b0], tny[rr - a0, 0], tnz[rr - a0, 0])
+        lx, ly, lz = self._lam
+        lam = np.where(axis == 0, lx[cc], np.where(axis == 1, ly[rr], lz[rr]))
+        if part.pattern == "plain":  # only top versus side matters
+            v = np.where(axis == 2, -1.0, 0.0)
+            return _pattern(part, v, v), lam
+        return _pattern(part, *box_uv(o + td, axis, lo, hi)), lam
+
+    def _cyl_shading(self, part, geo, rr, cc, o, td) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (m, 3) and Lambert term (m,) of a cylinder primitive's hits."""
+        a0, b0, pw, ((cx, cy, z0, z1), ts, use_top, rad2, zs) = geo
+        li = (rr - a0) * pw + (cc - b0)
+        ts, use_top = ts.reshape(-1)[li], use_top.reshape(-1)[li]
+        x, y, _ = self.rays
+        ld, r = light_direction(self.style), part.hx
+        sx, sy = (o[0] - cx) + ts * x[cc], (o[1] - cy) + ts * y[rr]
+        lam = np.maximum(0.0, np.where(use_top, -ld[2], -(sx / r * ld[0] + sy / r * ld[1])))
+        if part.pattern == "plain":
+            v = np.where(use_top, -1.0, 0.0)
+            return _pattern(part, v, v), lam
+        v = cyl_v(use_top, rad2.reshape(-1)[li], zs.reshape(-1)[li], z0, z1)
+        return _pattern(part, cyl_u(sx, sy) if part.pattern in PATTERNS_WITH_U else v, v), lam
+
+    def _body(self, k: int, body: Body, base: np.ndarray, cam: Camera, box, img, ids, zbuf) -> None:
+        """Draw body k where it is nearer than what is drawn (flat img (H*W,) RGB, ids, zbuf)."""
+        o = cam.pos
+        key = (id(body), tuple(np.round(base - o, 9)))
+        cast = self._casts.get(k)
+        if cast is None or cast.key != key:
+            cast = self._casts[k] = self._cast(key, body, base, o, tuple(int(v) for v in box), cam)
+        m = cast.depth < zbuf[cast.pix]
+        sel = slice(None) if m.all() else np.flatnonzero(m)
+        pix = cast.pix[sel]
+        if len(pix) == 0:
+            return
+        zbuf[pix], ids[pix] = cast.depth[sel], k + 1
+        p = cast.offset[sel] + o[:2]
+        shade = cast.light[sel] * _spot(self.style, p[:, 0], p[:, 1])
+        img[pix] = _pixels(_quantize(cast.color[sel] * shade[:, None] * self._tint))
+
+    def render(self, world) -> tuple[np.ndarray, np.ndarray]:
+        """-> (H, W, 3) uint8 frame and (H, W) uint8 id mask (0 table, k + 1 body k, GRIPPER_ID)."""
+        self.cam = cam = wrist_camera(world.eef, self.size)
+        img, zbuf = self._table(world, cam)
+        ids = np.zeros(self.size * self.size, np.uint8)
+        pix, fd, fc = self._finger_layer(int(round(world.opening * 10)))
+        m = fd < zbuf[pix]
+        zbuf[pix[m]], img[pix[m]], ids[pix[m]] = fd[m], fc[m], GRIPPER_ID
+        if self._extents is None or self._extents[0] is not world.bodies:
+            self._extents = (world.bodies, np.stack([body_extent(b) for b in world.bodies]))
+        boxes, ok = pixel_boxes(cam, self._extents[1] + world.base[:, None], 1)
+        for k in np.flatnonzero(ok):
+            self._body(int(k), world.bodies[k], world.base[k], cam, boxes[k], img, ids, zbuf)
+        s = self.size
+        return img.view(np.uint8).reshape(s, s, 3), ids.reshape(s, s)
+
+
+__all__ = ["WRIST_OFFSET", "WristRenderer"]
