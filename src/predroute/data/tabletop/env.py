@@ -14,9 +14,9 @@ from predroute.data.schema import Episode, GroundTruth
 from predroute.data.tabletop.agentview import MainRenderer
 from predroute.data.tabletop.expert import ScriptedExpert
 from predroute.data.tabletop.perturb import apply_perturbation, blur_image, parse_perturbation
-from predroute.data.tabletop.render import render_full, wrist_camera
 from predroute.data.tabletop.tasks import SPREAD, SUITES, TRUNCATE, Scene, Task, sample_scene
 from predroute.data.tabletop.world import World
+from predroute.data.tabletop.wrist import WristRenderer
 from predroute.errors import UserError
 
 STATE_FIELDS = ("eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_opening")
@@ -65,6 +65,7 @@ class TabletopEnv:
         self.world = World(self.scene.bodies, self.scene.base(), self.scene.eef0, [(g.obj, g.receptacle)
                                                                                    for g in self.scene.goals])
         self.renderer = MainRenderer(self.size, self.scene.style)
+        self.wrist_renderer = WristRenderer(self.size, self.scene.style) if self.wrist else None
         self.t = 0
         return self._observe()
 
@@ -91,9 +92,7 @@ class TabletopEnv:
         state = np.array([*w.eef, *EEF_AXIS_ANGLE, w.opening], np.float32)
         obs = {"agentview": img, "state": state, "instruction": self.scene.instruction}
         if self.wrist:
-            self._wrist_cam = wrist_camera(w.eef, self.size)
-            obs["wrist"], _ = render_full(self._wrist_cam, w.bodies, w.base, self.scene.style, w.eef, w.opening,
-                                          fingers_only=True)
+            obs["wrist"], self.wrist_ids = self.wrist_renderer.render(w)
         return obs
 
     def ground_truth(self) -> dict:
@@ -110,7 +109,7 @@ class TabletopEnv:
               "gripper": np.float32(w.opening), "success": self._success,
               "visible": inside & (hit == np.arange(1, len(centers) + 1))}
         if self.wrist:
-            gt["wrist_object_centers_px"] = self._wrist_cam.project(centers)[0].astype(np.float32)
+            gt["wrist_object_centers_px"] = self.wrist_renderer.cam.project(centers)[0].astype(np.float32)
         return gt
 
 

@@ -56,7 +56,6 @@ from predroute.data.tabletop.render import (
     part_frame,
     pixel_boxes,
     shade_table,
-    shadow_box,
     shadow_factor,
     shadow_segment,
     table_image,
@@ -67,7 +66,6 @@ from predroute.data.tabletop.world import Body
 TEXEL = 0.001  # metres per texel of the table map (a wrist pixel spans 0.8 mm or more at 128 x 128)
 NX = int(round((TABLE_X[1] - TABLE_X[0]) / TEXEL)) + 1  # texels; the last row and column sit on the far edges
 NY = int(round((TABLE_Y[1] - TABLE_Y[0]) / TEXEL)) + 1
-RGB = np.dtype("V3")  # one pixel's three bytes: images are handled as flat (H*W,) arrays of these
 
 
 @lru_cache(maxsize=16)
@@ -85,9 +83,28 @@ def _quantize(rgb: np.ndarray) -> np.ndarray:
     return (np.clip(rgb.astype(np.float32), 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
-def _pixels(rgb: np.ndarray) -> np.ndarray:
-    """(..., 3) uint8 -> flat array of RGB pixels (a view when contiguous)."""
-    return np.ascontiguousarray(rgb).view(RGB).reshape(-1)
+def _packed(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 -> flat (n,) uint32 pixels, R | G << 8 | B << 16 (images are handled so: numpy
+    is slow on arrays whose last axis has three elements)."""
+    out = np.zeros(rgb.shape[:-1] + (4,), np.uint8)
+    out[..., :3] = rgb
+    return out.view(np.uint32).reshape(-1)
+
+
+def _pack_planes(v: np.ndarray) -> np.ndarray:
+    """(3, n) float32 colour already scaled to [0, 255.5) and offset by 0.5 -> (n,) packed uint32."""
+    u = v.astype(np.uint32)
+    np.left_shift(u[1], 8, out=u[1])
+    np.left_shift(u[2], 16, out=u[2])
+    return u[0] | u[1] | u[2]
+
+
+def _unpack(img: np.ndarray, size: int) -> np.ndarray:
+    """(H*W,) packed uint32 -> (H, W, 3) uint8 (three strided byte copies: the fast way in numpy)."""
+    b = img.view(np.uint8)
+    out = np.empty(size * size * 3, np.uint8)
+    out[0::3], out[1::3], out[2::3] = b[0::4], b[1::4], b[2::4]
+    return out.reshape(size, size, 3)
 
 
 def _texel_centres(iy0: int, iy1: int, ix0: int, ix1: int) -> tuple[np.ndarray, np.ndarray]:
@@ -97,24 +114,18 @@ def _texel_centres(iy0: int, iy1: int, ix0: int, ix1: int) -> tuple[np.ndarray, 
     return np.broadcast_to(xs, (iy1 - iy0, ix1 - ix0)), np.broadcast_to(ys[:, None], (iy1 - iy0, ix1 - ix0))
 
 
-def _texels(style: Style, iy0: int, iy1: int, ix0: int, ix1: int, shadows=()) -> np.ndarray:
-    """The lit table over a texel window, darkened by shadows (a, b, r), as (h, w, 3) uint8.
-    Same arithmetic as `table_image` then `shade_table` at the texel centres."""
+def _texels(style: Style, iy0: int, iy1: int, ix0: int, ix1: int) -> np.ndarray:
+    """The lit table over a texel window as (h, w, 3) uint8: `table_image`'s arithmetic at the texel centres."""
     x, y = _texel_centres(iy0, iy1, ix0, ix1)
-    rgb = np.clip(lit_table(style, x, y) * np.asarray(style.tint), 0, 1).astype(np.float32)
-    if shadows:
-        xy = np.stack([x, y], -1).astype(np.float32)
-        for a, b, r in shadows:
-            rgb *= shadow_factor(xy, a, b, r)[..., None].astype(np.float32)
-    return _quantize(rgb)
+    return _quantize(np.clip(lit_table(style, x, y) * np.asarray(style.tint), 0, 1))
 
 
 @lru_cache(maxsize=4)
 def _table_map(style: Style) -> np.ndarray:
-    """(NY, NX, 3) uint8 map of the lit, shadowless table top, read-only."""
-    tex = np.zeros((NY, NX, 3), np.uint8)
+    """(NY, NX, 4) uint8 map of the lit, shadowless table top (RGB and a zero byte), read-only."""
+    tex = np.zeros((NY, NX, 4), np.uint8)
     for iy in range(0, NY, 250):  # in strips: bounded temporaries
-        tex[iy:iy + 250] = _texels(style, iy, min(iy + 250, NY), 0, NX)
+        tex[iy:iy + 250, :, :3] = _texels(style, iy, min(iy + 250, NY), 0, NX)
     tex.flags.writeable = False
     return tex
 
@@ -134,21 +145,9 @@ class _Cast:
     key: tuple  # (body id, rounded position relative to the camera)
     pix: np.ndarray  # (n,) flat pixel indices into the image
     depth: np.ndarray  # (n,) float64 ray parameter (z-depth)
-    offset: np.ndarray  # (n, 2) hit point minus camera position, x and y
-    color: np.ndarray  # (n, 3) surface colour (pattern)
+    offset: np.ndarray  # (2, n) hit point minus camera position, x and y
+    color: np.ndarray  # (3, n) float32 surface colour (pattern) times the tint, times 255
     light: np.ndarray  # (n,) ambient + Lambert factor
-
-
-def _row_span(o, y: np.ndarray, z: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int] | None:
-    """Rows [i0, i1) (relative) whose ray plane meets the y-z extent lo..hi (3,) of a primitive in front
-    of the camera: every ray of another row misses it (the rows that do are consecutive)."""
-    tn, tf = None, None
-    for a, da in ((1, y), (2, z)):
-        t1, t2 = (lo[a] - o[a]) / da, (hi[a] - o[a]) / da
-        tn = np.minimum(t1, t2) if tn is None else np.maximum(tn, np.minimum(t1, t2))
-        tf = np.maximum(t1, t2) if tf is None else np.minimum(tf, np.maximum(t1, t2))
-    rows = np.flatnonzero((tn <= tf + 1e-9) & (tf > 1e-6))
-    return None if len(rows) == 0 else (int(rows[0]), int(rows[-1]) + 1)
 
 
 class WristRenderer:
@@ -165,7 +164,10 @@ class WristRenderer:
                      np.maximum(0.0, np.sign(z) * ld[2]))
         self._tint = np.asarray(style.tint)
         self._tex = _table_map(style).copy()  # this episode's map, with its resting shadows baked in
-        self._tex_px = self._tex.view(RGB).reshape(-1)
+        self._tex32 = self._tex.view(np.uint32).reshape(-1)
+        self._tex_rows = self._tex.reshape(NY, NX * 4)  # byte rows, for shadow overlays
+        self._tint255 = np.asarray(style.tint, np.float32)[:, None] * np.float32(255)
+        self._overlays: dict[tuple, tuple] = {}  # moving shadow shape -> its factor over texel offsets
         self._baked: dict[tuple, tuple] = {}  # rest shadow key -> (texel window, (a, b, r), (lo, hi))
         self._version = None
         self._fingers: dict[int, tuple] = {}
@@ -174,7 +176,8 @@ class WristRenderer:
 
     # --- the table ---------------------------------------------------------------------------------
     def _bake_shadows(self, world) -> None:
-        """Bake the resting bodies' shadows into the map: redo every window whose shadows changed."""
+        """Bake the resting bodies' shadows into the map: redo every window whose shadows changed,
+        from the shadowless map (the product of the factors, then one more rounding)."""
         moving = set(world.moving())
         now = {}
         for k, body in enumerate(world.bodies):
@@ -190,8 +193,14 @@ class WristRenderer:
             iy0, iy1, ix0, ix1 = win
             x0, y0 = TABLE_X[0] + ix0 * TEXEL, TABLE_Y[0] + iy0 * TEXEL
             x1, y1 = TABLE_X[0] + ix1 * TEXEL, TABLE_Y[0] + iy1 * TEXEL
-            over = [s for _, s, (lo, hi) in now.values() if lo[0] < x1 and hi[0] > x0 and lo[1] < y1 and hi[1] > y0]
-            self._tex[iy0:iy1, ix0:ix1] = _texels(self.style, iy0, iy1, ix0, ix1, over)
+            f = np.ones((iy1 - iy0, ix1 - ix0), np.float32)
+            xy = None
+            for _, (a, b, r), (lo, hi) in now.values():
+                if lo[0] < x1 and hi[0] > x0 and lo[1] < y1 and hi[1] > y0:
+                    xy = np.stack(_texel_centres(iy0, iy1, ix0, ix1), -1).astype(np.float32) if xy is None else xy
+                    f *= shadow_factor(xy, a, b, r).astype(np.float32)
+            clean = _table_map(self.style)[iy0:iy1, ix0:ix1].reshape(iy1 - iy0, -1)  # byte rows
+            self._tex_rows[iy0:iy1, 4 * ix0:4 * ix1] = clean * np.repeat(f, 4, axis=1) + np.float32(0.5)
         self._baked = now
 
     def _inside_table(self, o: np.ndarray, t_row: np.ndarray) -> bool:
@@ -204,30 +213,47 @@ class WristRenderer:
                     and TABLE_Y[0] <= min(y0, y1) and max(y0, y1) <= TABLE_Y[1])
 
     def _table_from_map(self, o: np.ndarray, t_row: np.ndarray) -> np.ndarray:
-        """(H*W,) RGB table layer of a view inside the table top, from the baked map (nearest texel)."""
+        """(H*W,) packed table layer of a view inside the table top, from the map (nearest texel)."""
         x, y, _ = self.rays
         row = np.floor((o[1] + t_row * y - TABLE_Y[0]) / TEXEL) * NX + (o[0] - TABLE_X[0]) / TEXEL
         idx = np.multiply.outer(t_row / TEXEL, x)
         idx += row[:, None]
-        return self._tex_px.take(idx.astype(np.intp).reshape(-1))
+        return self._tex32.take(idx.astype(np.intp).reshape(-1))
 
-    def _moving_shadow(self, img: np.ndarray, cam: Camera, t_row: np.ndarray, column) -> None:
-        """Darken the table under a held or falling body's shadow (the view is all table top)."""
-        a, b, box = shadow_box(cam, self.style, *column)
-        if box is None:
-            return
-        r0, r1, c0, c1 = box
-        x, y, _ = self.rays
-        o = cam.pos
-        xy = np.empty((r1 - r0, c1 - c0, 2), np.float32)
-        xy[..., 0] = o[0] + t_row[r0:r1, None] * x[c0:c1]
-        xy[..., 1] = (o[1] + t_row[r0:r1] * y[r0:r1])[:, None]
-        f = shadow_factor(xy, a, b, column[4]).astype(np.float32)
-        sub = img.view(np.uint8).reshape(self.size, self.size, 3)[r0:r1, c0:c1]
-        sub[:] = (sub * f[..., None] + 0.5).astype(np.uint8)
+    def _overlay(self, column) -> tuple:
+        """Darken the map under a held or falling body's shadow; -> what `_restore` puts back.
+        The shadow is a rigid shape on the table that moves with its column: its factor over texel
+        offsets from the texel nearest the shadow's start is computed once per shape."""
+        x, y, z0, z1, r = column
+        a, b, lo, hi = shadow_segment(self.style, x, y, z0, z1, r)
+        key = tuple(np.round([*(b - a), a[0] - lo[0], a[1] - lo[1], hi[0] - a[0], hi[1] - a[1], r], 9))
+        if key not in self._overlays:
+            before = np.ceil((a - lo) / TEXEL).astype(int) + 1  # texels before the start, (x, y)
+            after = np.ceil((hi - a) / TEXEL).astype(int) + 1
+            ox = np.arange(-before[0], after[0] + 1) * TEXEL
+            oy = np.arange(-before[1], after[1] + 1) * TEXEL
+            xy = np.stack(np.broadcast_arrays(ox[None, :], oy[:, None]), -1).astype(np.float32)
+            f = shadow_factor(xy, np.zeros(2), b - a, r).astype(np.float32)
+            self._overlays[key] = (before, np.repeat(f, 4, axis=1))  # one factor per byte
+        before, f = self._overlays[key]
+        ia = np.floor((a - (TABLE_X[0], TABLE_Y[0])) / TEXEL).astype(int) - before  # window start (x, y)
+        h, w4 = f.shape
+        i0, j0 = max(ia[1], 0), max(ia[0], 0)
+        i1, j1 = min(ia[1] + h, NY), min(ia[0] + w4 // 4, NX)
+        if i0 >= i1 or j0 >= j1:
+            return None
+        win = (slice(i0, i1), slice(4 * j0, 4 * j1))
+        old = self._tex_rows[win].copy()
+        sub = f[i0 - ia[1]:i1 - ia[1], 4 * (j0 - ia[0]):4 * (j1 - ia[0])]
+        self._tex_rows[win] = old * sub + np.float32(0.5)
+        return win, old
+
+    def _restore(self, saved) -> None:
+        if saved is not None:
+            self._tex_rows[saved[0]] = saved[1]
 
     def _table(self, world, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
-        """-> (H*W,) RGB colour and (H*W,) float32 depth of the table layer with its shadows."""
+        """-> (H*W,) packed colour and (H*W,) float32 depth of the table layer with its shadows."""
         o = cam.pos
         t_row = -o[2] / np.minimum(self.rays[2], -1e-9)
         if world.version != self._version:
@@ -238,19 +264,20 @@ class WristRenderer:
             rgb, ids = tab.rgb.copy(), np.zeros((self.size, self.size), np.uint8)
             for k, body in enumerate(world.bodies):
                 shade_table(cam, self.style, tab, rgb, ids, body_shadow(body, world.base[k]))
-            return _pixels(_quantize(rgb)), tab.depth.reshape(-1).copy()
+            return _packed(_quantize(rgb)), tab.depth.reshape(-1).copy()
+        saved = [self._overlay(body_shadow(world.bodies[k], world.base[k])) for k in world.moving()]
         img = self._table_from_map(o, t_row)
-        for k in world.moving():
-            self._moving_shadow(img, cam, t_row, body_shadow(world.bodies[k], world.base[k]))
+        for sv in saved[::-1]:
+            self._restore(sv)
         return img, np.repeat(t_row.astype(np.float32), self.size)
 
     # --- fingers and bodies ------------------------------------------------------------------------
     def _finger_layer(self, level: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(n,) flat pixels, (n,) float32 depth, (n,) RGB colour of the fingers at opening level/10."""
+        """(n,) flat pixels, (n,) float32 depth, (n,) packed colour of the fingers at opening level/10."""
         if level not in self._fingers:
             fd, fc = _wrist_fingers(self.size, self.style, level)
             pix = np.flatnonzero(np.isfinite(fd))
-            self._fingers[level] = (pix, fd.reshape(-1)[pix], _pixels(_quantize(fc.reshape(-1, 3)[pix])))
+            self._fingers[level] = (pix, fd.reshape(-1)[pix], _packed(_quantize(fc.reshape(-1, 3)[pix])))
         return self._fingers[level]
 
     def _depth_pass(self, body: Body, base, o, box, cam: Camera):
@@ -269,12 +296,10 @@ class WristRenderer:
         for q, part in enumerate(body.parts):
             a0, a1 = max(pboxes[q, 0], r0), min(pboxes[q, 1], r1)
             b0, b1 = max(pboxes[q, 2], c0), min(pboxes[q, 3], c1)
-            lo, hi = part_bounds(part, base)
-            span = _row_span(o, y[a0:a1], z[a0:a1], lo, hi) if pok[q] and a0 < a1 and b0 < b1 else None
-            if span is None:
+            if not (pok[q] and a0 < a1 and b0 < b1):
                 geo.append(None)
                 continue
-            a0, a1 = a0 + span[0], a0 + span[1]
+            lo, hi = part_bounds(part, base)
             cols, ys, zs = x[None, b0:b1], y[a0:a1, None], z[a0:a1, None]
             if part.kind == "box":
                 t, _, tn = _box_slabs(o, cols, ys, zs, lo, hi)
@@ -308,7 +333,8 @@ class WristRenderer:
             sel = slice(None) if len(body.parts) == 1 else np.flatnonzero(who == q + 1)
             shade = self._box_shading if part.kind == "box" else self._cyl_shading
             color[sel], lam[sel] = shade(part, geo[q], rows[sel], cols[sel], o, td[sel])
-        return _Cast(key, rows * self.size + cols, depth, td[:, :2], color, 0.42 + 0.62 * lam)
+        color = (color.T * self._tint255).astype(np.float32)
+        return _Cast(key, rows * self.size + cols, depth, td[:, :2].T.copy(), color, 0.42 + 0.62 * lam)
 
     def _box_shading(self, part, geo, rr, cc, o, td) -> tuple[np.ndarray, np.ndarray]:
         """Colour (m, 3) and Lambert term (m,) of a box primitive's hits at image rows rr, columns cc."""
@@ -337,7 +363,7 @@ class WristRenderer:
         return _pattern(part, cyl_u(sx, sy) if part.pattern in PATTERNS_WITH_U else v, v), lam
 
     def _body(self, k: int, body: Body, base: np.ndarray, cam: Camera, box, img, ids, zbuf) -> None:
-        """Draw body k where it is nearer than what is drawn (flat img (H*W,) RGB, ids, zbuf)."""
+        """Draw body k where it is nearer than what is drawn (flat img (H*W,) packed, ids, zbuf)."""
         o = cam.pos
         key = (id(body), tuple(np.round(base - o, 9)))
         cast = self._casts.get(k)
@@ -349,9 +375,11 @@ class WristRenderer:
         if len(pix) == 0:
             return
         zbuf[pix], ids[pix] = cast.depth[sel], k + 1
-        p = cast.offset[sel] + o[:2]
-        shade = cast.light[sel] * _spot(self.style, p[:, 0], p[:, 1])
-        img[pix] = _pixels(_quantize(cast.color[sel] * shade[:, None] * self._tint))
+        off = cast.offset[:, sel]
+        shade = (cast.light[sel] * _spot(self.style, off[0] + o[0], off[1] + o[1])).astype(np.float32)
+        v = cast.color[:, sel] * shade
+        v += np.float32(0.5)
+        img[pix] = _pack_planes(np.minimum(v, np.float32(255.5), out=v))
 
     def render(self, world) -> tuple[np.ndarray, np.ndarray]:
         """-> (H, W, 3) uint8 frame and (H, W) uint8 id mask (0 table, k + 1 body k, GRIPPER_ID)."""
@@ -366,8 +394,7 @@ class WristRenderer:
         boxes, ok = pixel_boxes(cam, self._extents[1] + world.base[:, None], 1)
         for k in np.flatnonzero(ok):
             self._body(int(k), world.bodies[k], world.base[k], cam, boxes[k], img, ids, zbuf)
-        s = self.size
-        return img.view(np.uint8).reshape(s, s, 3), ids.reshape(s, s)
+        return _unpack(img, self.size), ids.reshape(self.size, self.size)
 
 
 __all__ = ["WRIST_OFFSET", "WristRenderer"]
