@@ -1,11 +1,15 @@
 """Speed and expert success of the embedded tabletop benchmark (issue 2 targets: >= 2,000 frames/s of
 `generate` at 128 x 128 on one thread, main camera only; expert success >= 95 % in every suite).
 
-    python benchmarks/tabletop_speed.py [--episodes 50] [--size 128]
+    python benchmarks/tabletop_speed.py [--episodes 50] [--size 128] [--wrist [--reference-every 10]]
 
 Frames/s counts everything `generate_episode` does: simulation, the scripted expert, rendering the
-main camera and the per-frame ground truth. One warm-up episode per suite is excluded (it fills the
-gripper-sprite cache that every later episode shares).
+main camera (and with --wrist the wrist camera) and the per-frame ground truth. One warm-up episode
+per suite is excluded (it fills the gripper-sprite and table-map caches that later episodes share).
+
+With --wrist a second table times each camera's render call alone on the same expert rollouts
+(issue 13): the main camera's fast path, the wrist camera's fast path (its per-episode set-up
+included) and the wrist camera's reference full ray cast (`render_full`, on every Nth frame).
 """
 
 from __future__ import annotations
@@ -19,7 +23,10 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from predroute.data.tabletop import SUITES, generate_episode  # noqa: E402
+from predroute.data.tabletop import SUITES, ScriptedExpert, TabletopEnv, generate_episode  # noqa: E402
+from predroute.data.tabletop.agentview import MainRenderer  # noqa: E402
+from predroute.data.tabletop.render import render_full, wrist_camera  # noqa: E402
+from predroute.data.tabletop.wrist import WristRenderer  # noqa: E402
 
 
 def measure(suite: str, episodes: int, size: int, wrist: bool = False) -> dict:
@@ -36,11 +43,50 @@ def measure(suite: str, episodes: int, size: int, wrist: bool = False) -> dict:
             "min": int(np.min(lengths)), "max": int(np.max(lengths))}
 
 
+def camera_rates(suite: str, episodes: int, size: int, ref_every: int) -> dict:
+    """CPU frames/s of each camera's render call alone, over the expert's rollouts (warm-up excluded)."""
+    clock = time.process_time
+    spent = {"main": 0.0, "wrist": 0.0, "ref": 0.0}
+    frames = refs = 0
+    for i in range(-1, episodes):
+        env = TabletopEnv(suite, max(i, 0) % len(SUITES[suite]), size)
+        env.reset(max(i, 0))
+        expert = ScriptedExpert(env.scene, max(i, 0))
+        t0 = clock()
+        main_cam = MainRenderer(size, env.scene.style)
+        t1 = clock()
+        wrist_cam = WristRenderer(size, env.scene.style)
+        took = {"main": t1 - t0, "wrist": clock() - t1, "ref": 0.0}
+        while True:
+            w = env.world
+            t0 = clock()
+            main_cam.render(w)
+            t1 = clock()
+            wrist_cam.render(w)
+            took["main"], took["wrist"] = took["main"] + t1 - t0, took["wrist"] + clock() - t1
+            if i >= 0 and ref_every and frames % ref_every == 0:
+                t0 = clock()
+                render_full(wrist_camera(w.eef, size), w.bodies, w.base, env.scene.style, w.eef, w.opening,
+                            fingers_only=True)
+                took["ref"] += clock() - t0
+                refs += 1
+            frames += i >= 0
+            _, _, term, trunc, _ = env.step(expert.act(w))
+            if term or trunc:
+                break
+        if i >= 0:  # the first episode is the warm-up
+            spent = {k: spent[k] + took[k] for k in spent}
+    return {"main": frames / spent["main"], "wrist": frames / spent["wrist"],
+            "ref": refs / spent["ref"] if refs else float("nan")}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=50, help="episodes per suite (tasks in turn)")
     p.add_argument("--size", type=int, default=128)
-    p.add_argument("--wrist", action="store_true", help="also render the wrist camera")
+    p.add_argument("--wrist", action="store_true", help="also render the wrist camera, and time the cameras alone")
+    p.add_argument("--reference-every", type=int, default=10,
+                   help="with --wrist: time the wrist camera's reference ray cast on every Nth frame (0: never)")
     args = p.parse_args()
     print(f"threads: 1 (single Python thread, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})  "
           f"size: {args.size}  episodes/suite: {args.episodes}  wrist: {args.wrist}")
@@ -53,6 +99,13 @@ def main() -> None:
               f"{r['min']:>7d}{r['max']:>7d}")
     mean = {k: np.mean([r[k] for r in rows.values()]) for k in ("fps", "cpu_fps", "success")}
     print(f"{'mean':<9}{mean['fps']:>10.0f}{mean['cpu_fps']:>10.0f}{mean['success'] * 100:>9.1f}%")
+    if args.wrist:
+        print(f"render call alone, CPU frames/s (same rollouts; wrist ref: render_full on every "
+              f"{args.reference_every}th frame)")
+        print(f"{'suite':<9}{'main':>10}{'wrist':>10}{'wrist ref':>11}{'wrist/main':>12}")
+        cams = {s: camera_rates(s, args.episodes, args.size, args.reference_every) for s in SUITES}
+        for s, r in {**cams, "mean": {k: np.mean([c[k] for c in cams.values()]) for k in ("main", "wrist", "ref")}}.items():
+            print(f"{s:<9}{r['main']:>10.0f}{r['wrist']:>10.0f}{r['ref']:>11.0f}{r['main'] / r['wrist']:>11.1f}x")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
