@@ -136,12 +136,12 @@ def part_depth(o, dx, dy, dz, part: Part, base) -> np.ndarray:
 
 def _box_slabs(o, dx, dy, dz, lo, hi):
     """Slab test: -> t (inf = miss), entry parameter tmin and the entry parameters (tnx, tny, tnz)."""
-    tn, tmax = [], None
+    tn, tf = [], []
     for a, da in enumerate((dx, dy, dz)):
         t1, t2 = (lo[a] - o[a]) / da, (hi[a] - o[a]) / da
         tn.append(np.minimum(t1, t2))
-        tf = np.maximum(t1, t2)
-        tmax = tf if tmax is None else np.minimum(tmax, tf)
+        tf.append(np.maximum(t1, t2))
+    tmax = np.minimum(tf[0], np.minimum(tf[1], tf[2]))  # y, z first: per row on a separable grid
     tmin = np.maximum(tn[0], np.maximum(tn[1], tn[2]))
     hit = (tmax >= tmin) & (tmin > 1e-6)
     return np.where(hit, tmin, np.inf), tmin, tn
@@ -154,7 +154,8 @@ def _hit_box(o, d, lo, hi):
     n = np.zeros_like(d)
     rows = np.arange(len(d))
     n[rows, axis] = -np.sign(d[rows, axis])
-    return (t, n, *box_uv(o + np.where(hit, tmin, 0.0)[:, None] * d, axis, lo, hi))
+    p = o + np.where(hit, tmin, 0.0)[:, None] * d
+    return (t, n, *box_uv(p[:, 0], p[:, 1], p[:, 2], axis, lo, hi))
 
 
 def box_axis(tnx, tny, tnz) -> np.ndarray:
@@ -162,13 +163,13 @@ def box_axis(tnx, tny, tnz) -> np.ndarray:
     return np.where(tnx >= np.maximum(tny, tnz), 0, np.where(tny >= tnz, 1, 2))
 
 
-def box_uv(p: np.ndarray, axis: np.ndarray, lo, hi) -> tuple[np.ndarray, np.ndarray]:
-    """Surface coordinates (u, v) (n,) of hit points p (n, 3) on the faces `axis` of box lo..hi."""
-    rel = (p - lo) / (hi - lo)
+def box_uv(px, py, pz, axis: np.ndarray, lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    """Surface coordinates (u, v) (n,) of hit points (px, py, pz) (n,) on the faces `axis` of box lo..hi."""
+    rx, ry, rz = ((c - lo[a]) / (hi[a] - lo[a]) for a, c in enumerate((px, py, pz)))
     top = axis == 2
-    u = np.where(top, rel[:, 0], np.where(axis == 0, rel[:, 1], rel[:, 0]))
-    v = np.where(top, rel[:, 1], rel[:, 2])
-    return u, np.where(top, -1.0 - np.maximum(np.abs(rel[:, 0] - 0.5), np.abs(rel[:, 1] - 0.5)) * 2, v)
+    u = np.where(top, rx, np.where(axis == 0, ry, rx))
+    v = np.where(top, ry, rz)
+    return u, np.where(top, -1.0 - np.maximum(np.abs(rx - 0.5), np.abs(ry - 0.5)) * 2, v)
 
 
 def _cyl_depth(o, dx, dy, dz, cx, cy, z0, z1, r):
@@ -215,6 +216,15 @@ PATTERNS_WITH_U = ("vstripes", "checker", "dots", "woven")  # the others read on
 
 def _pattern(part: Part, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(n, 3) surface colour. v >= 0 on sides (height fraction); v = -1 - radial fraction on tops."""
+    top, alt = v < 0, pattern_alt(part, u, v)
+    col = np.where(alt[:, None], np.asarray(part.color2), np.asarray(part.color))
+    if part.top is not None:
+        col = np.where(top[:, None], np.asarray(part.top), col)
+    return col
+
+
+def pattern_alt(part: Part, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(n,) bool: where the surface shows the pattern colour `color2` (see `_pattern`)."""
     top, rad = v < 0, -1.0 - v
     p = part.pattern
     if p == "band":
@@ -237,10 +247,7 @@ def _pattern(part: Part, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         alt = (np.floor(u * 12) + np.floor(np.where(top, rad, v) * 6)) % 2 == 1
     else:
         alt = np.zeros(u.shape, bool)
-    col = np.where(alt[:, None], np.asarray(part.color2), np.asarray(part.color))
-    if part.top is not None:
-        col = np.where(top[:, None], np.asarray(part.top), col)
-    return col
+    return alt
 
 
 @lru_cache(maxsize=256)

@@ -39,7 +39,6 @@ from predroute.data.tabletop.render import (
     Style,
     _box_slabs,
     _cyl_depth,
-    _pattern,
     _spot,
     _wrist_fingers,
     _wrist_template,
@@ -54,6 +53,7 @@ from predroute.data.tabletop.render import (
     part_bounds,
     part_extents,
     part_frame,
+    pattern_alt,
     pixel_boxes,
     shade_table,
     shadow_factor,
@@ -150,6 +150,26 @@ class _Cast:
     light: np.ndarray  # (n,) ambient + Lambert factor
 
 
+def _box_corners(bodies: list[Body]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bounding-box corners relative to the base of every body, then of every primitive:
+    -> (K + P, 8, 3), the body of each row (K + P,), and where each body's primitives start (K + 1,)."""
+    parts = [part_extents(b) for b in bodies]
+    starts = len(bodies) + np.concatenate([[0], np.cumsum([len(p) for p in parts])])
+    owner = np.concatenate([np.arange(len(bodies))] + [np.full(len(p), k) for k, p in enumerate(parts)])
+    return np.concatenate([np.stack([body_extent(b) for b in bodies]), *parts]), owner, starts
+
+
+def _colour(part, alt: np.ndarray | None, top: np.ndarray) -> np.ndarray:
+    """(3, m) surface colour, `_pattern`'s result laid out planar: alt (m,) where the pattern colour
+    shows (None: nowhere), top (m,) the top faces."""
+    col = np.asarray(part.color, np.float32)[:, None]
+    if alt is not None:
+        col = np.where(alt, np.asarray(part.color2, np.float32)[:, None], col)
+    if part.top is not None:
+        col = np.where(top, np.asarray(part.top, np.float32)[:, None], col)
+    return np.broadcast_to(col, (3, len(top)))
+
+
 class WristRenderer:
     """The wrist camera for one episode. `render(world)` -> ((H, W, 3) uint8, (H, W) uint8 ids);
     `cam` is the camera of the last frame (its `project` gives the wrist ground truth)."""
@@ -172,7 +192,7 @@ class WristRenderer:
         self._version = None
         self._fingers: dict[int, tuple] = {}
         self._casts: dict[int, _Cast] = {}
-        self._extents: tuple | None = None  # (the bodies list, (K, 8, 3) box corners)
+        self._extents: tuple | None = None  # (the bodies list, *_box_corners(it))
 
     # --- the table ---------------------------------------------------------------------------------
     def _bake_shadows(self, world) -> None:
@@ -280,23 +300,21 @@ class WristRenderer:
             self._fingers[level] = (pix, fd.reshape(-1)[pix], _packed(_quantize(fc.reshape(-1, 3)[pix])))
         return self._fingers[level]
 
-    def _depth_pass(self, body: Body, base, o, box, cam: Camera):
-        """Depth of each primitive inside its pixel box (rows pruned), from row and column terms, and
-        the nearest over the body's box: -> best (h, w), owner (h, w) int8 (part + 1, 0 = none) and
-        per part (row0, col0, width, terms) for the shading."""
+    def _depth_pass(self, body: Body, base, o, box, pboxes):
+        """Depth of each primitive inside its pixel box (pboxes (P, 4), clipped to the body's box),
+        from row and column terms, and the nearest over the body's box: -> best (h, w) (inf = miss),
+        owner (h, w) int8 (part + 1, 0 = none; None for a single primitive) and per part
+        (row0, col0, width, terms) for the shading."""
         x, y, z = self.rays
         r0, r1, c0, c1 = box
-        best = np.full((r1 - r0, c1 - c0), np.inf)
-        owner = np.zeros(best.shape, np.int8)
-        if len(body.parts) > 1:
-            pboxes, pok = pixel_boxes(cam, part_extents(body) + base, 1)
-        else:
-            pboxes, pok = np.array([box]), np.array([True])
+        single = len(body.parts) == 1
+        if not single:
+            best = np.full((r1 - r0, c1 - c0), np.inf)
+            owner = np.zeros(best.shape, np.int8)
         geo = []
         for q, part in enumerate(body.parts):
-            a0, a1 = max(pboxes[q, 0], r0), min(pboxes[q, 1], r1)
-            b0, b1 = max(pboxes[q, 2], c0), min(pboxes[q, 3], c1)
-            if not (pok[q] and a0 < a1 and b0 < b1):
+            a0, a1, b0, b1 = (int(v) for v in pboxes[q])
+            if a0 >= a1 or b0 >= b1:
                 geo.append(None)
                 continue
             lo, hi = part_bounds(part, base)
@@ -308,47 +326,56 @@ class WristRenderer:
                 fr = part_frame(part, base)
                 t, *terms = _cyl_depth(o, cols, ys, zs, *fr, part.hx)
                 terms = (fr, *terms)
+            geo.append((a0, b0, b1 - b0, terms))
+            if single:
+                return t, None, geo
             win = best[a0 - r0:a1 - r0, b0 - c0:b1 - c0]
             closer = t < win
             np.copyto(win, t, where=closer)
             np.copyto(owner[a0 - r0:a1 - r0, b0 - c0:b1 - c0], np.int8(q + 1), where=closer)
-            geo.append((a0, b0, b1 - b0, terms))
-        return best, owner, geo
+        return (best, owner, geo) if not single else (np.full((r1 - r0, c1 - c0), np.inf), None, geo)
 
-    def _cast(self, key: tuple, body: Body, base: np.ndarray, o: np.ndarray, box, cam: Camera) -> _Cast:
+    def _cast(self, key: tuple, body: Body, base: np.ndarray, o: np.ndarray, box, pboxes) -> _Cast:
         """Cast a body inside its pixel box: the depth pass, then the reference shading terms
-        (box_axis, box_uv, cyl_u, cyl_v, _pattern, the Lambert term) on the pixels each primitive wins."""
-        x, y, z = self.rays
-        best, owner, geo = self._depth_pass(body, base, o, box, cam)
+        (box_axis, box_uv, cyl_u, cyl_v, _pattern, the Lambert term) on the pixels each primitive wins.
+        Per-pixel arrays are planar ((3, n), not (n, 3)): numpy is slow on a last axis of three."""
+        x, y, _ = self.rays
+        best, owner, geo = self._depth_pass(body, base, o, box, pboxes)
+        local = np.flatnonzero(best < np.inf)
         w = best.shape[1]
-        local = np.flatnonzero(owner)
-        rows, cols = box[0] + local // w, box[2] + local % w
+        rows = ((local + 0.5) * (1.0 / w)).astype(np.intp)  # local // w (integer division is slow)
+        cols = local - rows * w
         depth = best.reshape(-1)[local]
-        td = depth[:, None] * np.stack([x[cols], y[rows], z[rows]], 1)  # (n, 3) hit point - camera
-        color, lam = np.empty((len(local), 3)), np.empty(len(local))
-        who = owner.reshape(-1)[local]
+        who = None if owner is None else owner.reshape(-1)[local]
+        if owner is None:  # a single primitive: its own box
+            box = (geo[0][0], 0, geo[0][1]) if geo[0] is not None else box
+        rows += box[0]
+        cols += box[2]
+        off = np.stack([depth * x[cols], depth * y[rows]])  # (2, n) hit point - camera, x and y
+        color, lam = np.empty((3, len(depth)), np.float32), np.empty(len(depth))
         for q, part in enumerate(body.parts):
             if geo[q] is None:
                 continue
-            sel = slice(None) if len(body.parts) == 1 else np.flatnonzero(who == q + 1)
+            sel = slice(None) if who is None else np.flatnonzero(who == q + 1)
             shade = self._box_shading if part.kind == "box" else self._cyl_shading
-            color[sel], lam[sel] = shade(part, geo[q], rows[sel], cols[sel], o, td[sel])
-        color = (color.T * self._tint255).astype(np.float32)
-        return _Cast(key, rows * self.size + cols, depth, td[:, :2].T.copy(), color, 0.42 + 0.62 * lam)
+            color[:, sel], lam[sel] = shade(part, geo[q], rows[sel], cols[sel], o, depth[sel])
+        color *= self._tint255
+        return _Cast(key, rows * self.size + cols, depth, off, color, 0.42 + 0.62 * lam)
 
-    def _box_shading(self, part, geo, rr, cc, o, td) -> tuple[np.ndarray, np.ndarray]:
-        """Colour (m, 3) and Lambert term (m,) of a box primitive's hits at image rows rr, columns cc."""
+    def _box_shading(self, part, geo, rr, cc, o, t) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (3, m) and Lambert term (m,) of a box primitive's hits at image rows rr, columns cc."""
         a0, b0, _, (lo, hi, (tnx, tny, tnz)) = geo
         axis = box_axis(tnx[0, cc - b0], tny[rr - a0, 0], tnz[rr - a0, 0])
         lx, ly, lz = self._lam
         lam = np.where(axis == 0, lx[cc], np.where(axis == 1, ly[rr], lz[rr]))
         if part.pattern == "plain":  # only top versus side matters
-            v = np.where(axis == 2, -1.0, 0.0)
-            return _pattern(part, v, v), lam
-        return _pattern(part, *box_uv(o + td, axis, lo, hi)), lam
+            return _colour(part, None, axis == 2), lam
+        x, y, z = self.rays
+        u, v = box_uv(o[0] + t * x[cc], o[1] + t * y[rr], o[2] + t * z[rr], axis, lo, hi)
+        return _colour(part, pattern_alt(part, u, v), v < 0), lam
 
-    def _cyl_shading(self, part, geo, rr, cc, o, td) -> tuple[np.ndarray, np.ndarray]:
-        """Colour (m, 3) and Lambert term (m,) of a cylinder primitive's hits."""
+    def _cyl_shading(self, part, geo, rr, cc, o, t) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (3, m) and Lambert term (m,) of a cylinder primitive's hits."""
         a0, b0, pw, ((cx, cy, z0, z1), ts, use_top, rad2, zs) = geo
         li = (rr - a0) * pw + (cc - b0)
         ts, use_top = ts.reshape(-1)[li], use_top.reshape(-1)[li]
@@ -357,18 +384,19 @@ class WristRenderer:
         sx, sy = (o[0] - cx) + ts * x[cc], (o[1] - cy) + ts * y[rr]
         lam = np.maximum(0.0, np.where(use_top, -ld[2], -(sx / r * ld[0] + sy / r * ld[1])))
         if part.pattern == "plain":
-            v = np.where(use_top, -1.0, 0.0)
-            return _pattern(part, v, v), lam
+            return _colour(part, None, use_top), lam
         v = cyl_v(use_top, rad2.reshape(-1)[li], zs.reshape(-1)[li], z0, z1)
-        return _pattern(part, cyl_u(sx, sy) if part.pattern in PATTERNS_WITH_U else v, v), lam
+        return _colour(part, pattern_alt(part, cyl_u(sx, sy) if part.pattern in PATTERNS_WITH_U else v, v), use_top), lam
 
-    def _body(self, k: int, body: Body, base: np.ndarray, cam: Camera, box, img, ids, zbuf) -> None:
-        """Draw body k where it is nearer than what is drawn (flat img (H*W,) packed, ids, zbuf)."""
+    def _body(self, k: int, body: Body, base: np.ndarray, cam: Camera, boxes, img, ids, zbuf) -> None:
+        """Draw body k where it is nearer than what is drawn (flat img (H*W,) packed, ids, zbuf);
+        boxes (1 + P, 4): the body's pixel box, then its primitives' (clipped to it)."""
         o = cam.pos
         key = (id(body), tuple(np.round(base - o, 9)))
         cast = self._casts.get(k)
         if cast is None or cast.key != key:
-            cast = self._casts[k] = self._cast(key, body, base, o, tuple(int(v) for v in box), cam)
+            box = tuple(int(v) for v in boxes[0])
+            cast = self._casts[k] = self._cast(key, body, base, o, box, boxes[1:])
         m = cast.depth < zbuf[cast.pix]
         sel = slice(None) if m.all() else np.flatnonzero(m)
         pix = cast.pix[sel]
@@ -390,10 +418,15 @@ class WristRenderer:
         m = fd < zbuf[pix]
         zbuf[pix[m]], img[pix[m]], ids[pix[m]] = fd[m], fc[m], GRIPPER_ID
         if self._extents is None or self._extents[0] is not world.bodies:
-            self._extents = (world.bodies, np.stack([body_extent(b) for b in world.bodies]))
-        boxes, ok = pixel_boxes(cam, self._extents[1] + world.base[:, None], 1)
-        for k in np.flatnonzero(ok):
-            self._body(int(k), world.bodies[k], world.base[k], cam, boxes[k], img, ids, zbuf)
+            self._extents = (world.bodies, *_box_corners(world.bodies))
+        _, corners, owner, starts = self._extents
+        boxes, ok = pixel_boxes(cam, corners + world.base[owner][:, None], 1)  # bodies, then primitives
+        boxes[~ok] = 0
+        for k in np.flatnonzero(ok[:len(world.bodies)]):
+            rows = boxes[[k, *range(starts[k], starts[k + 1])]]
+            rows[1:, 0::2] = np.maximum(rows[1:, 0::2], rows[0, 0::2])  # primitives inside the body's box
+            rows[1:, 1::2] = np.minimum(rows[1:, 1::2], rows[0, 1::2])
+            self._body(int(k), world.bodies[k], world.base[k], cam, rows, img, ids, zbuf)
         return _unpack(img, self.size), ids.reshape(self.size, self.size)
 
 
