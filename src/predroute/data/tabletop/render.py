@@ -1,8 +1,8 @@
 """Rendering: pinhole cameras, ray-cast primitives, the table, shadows, the gripper, full renders.
 
 `render_full(camera, ...)` ray-casts a whole scene (inside each body's projected pixel box): the
-wrist camera, which moves every step, and the reference the tests compare the fast path against.
-The fixed main camera's fast path lives in `agentview.py` and casts its sprites with these functions.
+reference the tests compare the fast paths against. The fixed main camera's fast path lives in
+`agentview.py`, the wrist camera's in `wrist.py`; both cast with these functions.
 
 Pixel convention: (row, col) of pixel centres in the upright image, row 0 at the top.
 Id masks: 0 = table or background, k + 1 = body k, GRIPPER_ID = the gripper.
@@ -125,17 +125,10 @@ def _hit_part(o, d, part: Part, base) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return _hit_cyl(o, d, cx, cy, z0, z1, part.hx)
 
 
-def part_depth(o, dx, dy, dz, part: Part, base) -> np.ndarray:
-    """Depth only (inf = miss) of one primitive along rays given by components that broadcast
-    together: (n,) each, or a column (1, w) and rows (h, 1) for a separable grid of rays."""
-    if part.kind == "box":
-        return _box_slabs(o, dx, dy, dz, *part_bounds(part, base))[0]
-    cx, cy, z0, z1 = part_frame(part, base)
-    return _cyl_depth(o, dx, dy, dz, cx, cy, z0, z1, part.hx)[0]
-
-
 def _box_slabs(o, dx, dy, dz, lo, hi):
-    """Slab test: -> t (inf = miss), entry parameter tmin and the entry parameters (tnx, tny, tnz)."""
+    """Slab test along rays given by components that broadcast together ((n,) each, or a column
+    (1, w) and rows (h, 1) for a separable grid): -> t (inf = miss), entry parameter tmin and the
+    entry parameters (tnx, tny, tnz)."""
     tn, tf = [], []
     for a, da in enumerate((dx, dy, dz)):
         t1, t2 = (lo[a] - o[a]) / da, (hi[a] - o[a]) / da
@@ -173,7 +166,8 @@ def box_uv(px, py, pz, axis: np.ndarray, lo, hi) -> tuple[np.ndarray, np.ndarray
 
 
 def _cyl_depth(o, dx, dy, dz, cx, cy, z0, z1, r):
-    """Vertical cylinder: -> t (inf = miss), side parameter ts, whether the top disc is hit, rad2."""
+    """Vertical cylinder along rays by components (as `_box_slabs`): -> t (inf = miss), the side's
+    parameter ts, whether the top disc is hit, its radial fraction squared rad2, the side hit height zs."""
     ox, oy = o[0] - cx, o[1] - cy
     a = dx * dx + dy * dy
     b = ox * dx + oy * dy

@@ -1,25 +1,27 @@
 """The fast path of the eye-in-hand (wrist) camera, which moves with the end effector every step.
 
-The camera never rotates (`render.wrist_camera`) and its right axis is the world x axis, so a
-pixel ray's x component depends only on its column and its y, z components only on its row
-(`_wrist_rays` checks this). Every test along a row or a column then separates:
+The camera never rotates (`render.wrist_camera`) and its right axis is the world x axis (it looks
+down, tilted 5.7 degrees towards the main camera), so a pixel ray's x component depends only on its
+column and its y, z components only on its row (`_wrist_rays` checks this). The tests along rows
+and columns then separate:
 
 - the table: the table point of pixel (i, j) is (o_x + t_i X_j, o_y + t_i Y_i), t_i = -o_z / Z_i
-  (its depth, a function of the row). Its colour is looked up (nearest texel, 1 mm) in a world-space
-  map of the lit table top, into which the resting bodies' shadows are baked once per change of the
-  resting set (a grasp, a release, a landing); a moving body's shadow is applied per frame;
+  (also its depth, a function of the row alone). Its colour is looked up (nearest texel, 1 mm) in a
+  world-space map of the lit table top, into which the resting bodies' shadows are baked once per
+  change of the resting set (a grasp, a release, a landing); a held or falling body's shadow is
+  overlaid on the map for the frame's lookup (a rigid shape, computed once);
 - the fingers are fixed in the camera frame: one cached layer per opening level
   (`render._wrist_fingers`, the same one the reference draws);
 - a body is cast only if its bounding box projects into the image, each primitive only inside its
-  own pixel box and the rows whose ray plane meets it, first for depth alone from row and column
-  terms (`render._box_slabs`, `_cyl_depth` on broadcast rays), then shaded with the reference terms
-  (`box_axis`, `box_uv`, `cyl_u`, `cyl_v`, `_pattern`) on the pixels it wins. A held body keeps its
-  pose relative to the camera, so its cast is kept while it is held; only the lamp falloff, a
-  function of the world point, is applied per frame.
+  own pixel box, first for depth alone from row and column terms (`render._box_slabs`, `_cyl_depth`
+  on broadcast rays), then shaded with the reference terms (`box_axis`, `box_uv`, `cyl_u`, `cyl_v`,
+  `pattern_alt`, the Lambert and lamp factors) on the pixels it covers. A held body keeps its pose
+  relative to the camera, so its cast is kept while it is held; only the lamp falloff, a function
+  of the world point, is applied per frame.
 
 A frame whose view leaves the table top (its edge, the wall, the floor) takes the reference table
-layer (`render.table_image`, `shade_table`). `render.render_full(..., fingers_only=True)` is the
-reference this path is tested against (tests/test_tabletop.py states the tolerance).
+layer (`render.table_image`, `shade_table`). `render.render_full(..., fingers_only=True)` stays the
+reference; tests/test_tabletop_wrist.py states the tolerance of this path against it.
 """
 
 from __future__ import annotations
@@ -182,7 +184,7 @@ class WristRenderer:
         # Lambert term of a box face met through the x, y or z slab: the face looks back along the ray
         self._lam = (np.maximum(0.0, np.sign(x) * ld[0]), np.maximum(0.0, np.sign(y) * ld[1]),
                      np.maximum(0.0, np.sign(z) * ld[2]))
-        self._tint = np.asarray(style.tint)
+        self._z_down = np.minimum(z, -1e-9)  # as `table_image` guards it
         self._tex = _table_map(style).copy()  # this episode's map, with its resting shadows baked in
         self._tex32 = self._tex.view(np.uint32).reshape(-1)
         self._tex_rows = self._tex.reshape(NY, NX * 4)  # byte rows, for shadow overlays
@@ -275,7 +277,7 @@ class WristRenderer:
     def _table(self, world, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
         """-> (H*W,) packed colour and (H*W,) float32 depth of the table layer with its shadows."""
         o = cam.pos
-        t_row = -o[2] / np.minimum(self.rays[2], -1e-9)
+        t_row = -o[2] / self._z_down
         if world.version != self._version:
             self._bake_shadows(world)
             self._version = world.version
