@@ -1,6 +1,6 @@
 """The wrist camera's fast path (issue 13) against the reference full ray cast, its ground truth, determinism.
 
-Tolerance of the fast path (measured on the scenes below: mean absolute difference 0.12 grey levels,
+Tolerance of the fast path (measured on the scenes below, 282 frames: mean absolute difference 0.12 grey levels,
 worst frame 0.43, at most 0.17 % of a frame's pixels off by more than 8 levels, id masks identical):
 per frame, mean absolute difference <= 1 level and <= 0.5 % of pixels off by more than 8 levels (the
 table is looked up in a 1 mm texel map and shadows are rounded twice), id masks agree on >= 99.9 %.
@@ -16,8 +16,8 @@ from predroute.data.tabletop import wrist as wrist_mod
 from predroute.data.tabletop.render import render_full, wrist_camera
 from predroute.data.tabletop.wrist import WristRenderer
 
-SCENES = (("object", 0, None), ("spatial", 1, "environment"), ("goal", 2, "object"), ("long", 3, None),
-          ("object", 5, "position"))
+SCENES = (("object", 0, None, 64), ("spatial", 1, "environment", 64), ("goal", 2, "object", 64),
+          ("long", 3, None, 64), ("object", 5, "position", 64), ("goal", 7, None, 128))
 
 
 def _reference(env: TabletopEnv):
@@ -38,9 +38,9 @@ def _check(fast, ref, where) -> float:
     return mad
 
 
-@pytest.mark.parametrize("suite,task,perturb", SCENES)
-def test_fast_wrist_frames_match_the_reference_raycast(suite, task, perturb):
-    env = TabletopEnv(suite, task, size=64, wrist=True, perturb=perturb)
+@pytest.mark.parametrize("suite,task,perturb,size", SCENES)
+def test_fast_wrist_frames_match_the_reference_raycast(suite, task, perturb, size):
+    env = TabletopEnv(suite, task, size=size, wrist=True, perturb=perturb)
     env.reset(3)
     expert = ScriptedExpert(env.scene, 3)
     mads, held, fell = [], 0, 0
