@@ -5,7 +5,12 @@ flags) registered below by import path, so that `predroute --help` stays fast an
 its own command. Flags are parsed by tyro, following openpi's pattern; named presets are resolved
 inside the command (`--preset cpu`) and individual fields override them.
 
-User errors (`predroute.errors.UserError`) are printed as one line and exit with status 2.
+Errors (issue 18): a user error (`predroute.errors.UserError`) and an operating-system error about a
+path the user gave (a read-only folder, a full disk, a file where a folder goes) print one line
+`predroute: error: ...` and exit with status 2; Ctrl-C prints `predroute: interrupted` and exits with
+130 (`predroute.interrupts` makes sure it is never swallowed); a closed output pipe (`| head`) ends
+quietly with 141, as a shell tool killed by SIGPIPE does. Anything else is a bug and keeps its
+traceback. `--debug` (before the command) shows the traceback of every error.
 """
 
 from __future__ import annotations
@@ -29,7 +34,8 @@ COMMANDS: dict[tuple[str, ...], str] = {
 
 
 def _usage() -> str:
-    lines = ["usage: predroute COMMAND [ARGS]   (predroute COMMAND --help for its flags)", "", "commands:"]
+    lines = ["usage: predroute [--debug] COMMAND [ARGS]   (predroute COMMAND --help for its flags;",
+             "       --debug shows the traceback of an error)", "", "commands:"]
     for key, target in COMMANDS.items():
         lines.append(f"  predroute {' '.join(key):<20s} {_summary(target)}")
     return "\n".join(lines)
@@ -57,29 +63,91 @@ def _match(argv: list[str]) -> tuple[tuple[str, ...], list[str]] | None:
     return None
 
 
+def _unknown(argv: list[str]) -> str:
+    """One line for a command that does not exist, with the ones that do (of its group, if it has one)."""
+    group = [" ".join(k) for k in COMMANDS if k[0] == argv[0]]
+    words = " ".join(argv[:2] if group else argv[:1])
+    known = group or [" ".join(k) for k in COMMANDS]
+    return f"predroute: error: unknown command {words!r}; expected one of: {', '.join(known)} (predroute --help)"
+
+
 def main(argv: list[str] | None = None) -> int:
-    import tyro
+    try:
+        return _main(list(sys.argv[1:] if argv is None else argv))
+    except BrokenPipeError:
+        return _broken_pipe()
 
-    from predroute.errors import UserError
 
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _main(argv: list[str]) -> int:
+    debug = "--debug" in argv[:1]
+    argv = argv[1:] if debug else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
     found = _match(argv)
     if found is None:
-        print(_usage(), file=sys.stderr if argv and argv[0] not in ("-h", "--help") else sys.stdout)
-        return 0 if not argv or argv[0] in ("-h", "--help") else 2
-    key, rest = found
-    fn = _load(COMMANDS[key])
-    try:
-        result = tyro.cli(fn, args=rest, prog="predroute " + " ".join(key))
-    except UserError as err:
-        print(f"predroute: error: {err}", file=sys.stderr)
+        print(_unknown(argv), file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    key, rest = found
+    from predroute import interrupts
+
+    interrupts.install()
+    result = _run(key, rest, debug)
+    if isinstance(result, int) and result in (2, 130, 141):
+        return result
+    if interrupts.interrupted():  # every check point passed, but the interrupt came: still not a success
         print("predroute: interrupted", file=sys.stderr)
         return 130
     if os.environ.get("PREDROUTE_DEBUG_RESULT") and result is not None:
         print(result)
     return 0 if not isinstance(result, int) else result
+
+
+def _run(key: tuple[str, ...], rest: list[str], debug: bool):
+    """Run one command; user errors, path errors and Ctrl-C become one line and an exit status."""
+    import tyro
+
+    from predroute.errors import UserError
+
+    try:
+        fn = _load(COMMANDS[key])
+        return tyro.cli(fn, args=rest, prog="predroute " + " ".join(key))
+    except BrokenPipeError:
+        raise
+    except KeyboardInterrupt:
+        _debug_trace(debug)
+        print("predroute: interrupted", file=sys.stderr)
+        return 130
+    except (UserError, OSError) as err:
+        _debug_trace(debug)
+        print(f"predroute: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+
+
+def _one_line(err: Exception) -> str:
+    """A UserError's message; an OSError as 'PATH: reason' (the path the user gave, the system's words)."""
+    if isinstance(err, OSError) and not type(err).__module__.startswith("predroute"):
+        where = " -> ".join(os.fspath(f) for f in (err.filename, err.filename2) if f is not None)
+        reason = err.strerror or str(err)
+        return f"{where}: {reason}" if where else reason
+    return " ".join(str(err).split())
+
+
+def _debug_trace(debug: bool) -> None:
+    if debug:
+        import traceback
+
+        traceback.print_exc()
+
+
+def _broken_pipe() -> int:
+    """The reader of our output went away (`| head`): stop quietly, as `cat` would."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # so that the interpreter's final flush does not fail again
+    except OSError:
+        pass
+    return 141
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ a no-op for frozen teachers) and `prepare(frames)` (what a frozen teacher must f
 from __future__ import annotations
 
 import copy
-import json
 import math
 import warnings
 from pathlib import Path
@@ -31,6 +30,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from predroute.errors import UserError
+from predroute.models.config import load_visual_stream, read_run_model_config  # noqa: F401
 from predroute.models.images import as_float_images, resize_images
 
 
@@ -116,8 +116,6 @@ class FrozenRunTarget(nn.Module):
 
     def __init__(self, run_dir: str | Path, grid: int):
         super().__init__()
-        from predroute.models.forecast import load_visual_stream
-
         self.encoder = load_visual_stream(run_dir).requires_grad_(False).eval()
         self.grid = grid
         self.image_size, self.dim = self.encoder.image_size, self.encoder.width
@@ -246,12 +244,3 @@ def build_target(spec: str, online: nn.Module, grid: int, momentum: float = 0.99
     if kind == "frozen-encoder" and where:
         return FrozenEncoderTarget(where, grid, target_dim or online.width, teacher_image_size)
     raise UserError(f"target: unknown {spec!r}; expected 'ema', 'frozen-run:DIR' or 'frozen-encoder:PATH'")
-
-
-def read_run_model_config(run_dir: str | Path) -> dict:
-    """The model section of a run's `config.json` (the resolved TrainConfig, or a bare model config)."""
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise UserError(f"frozen-run: {path} not found (expected a predroute run directory)")
-    data = json.loads(path.read_text())
-    return data.get("model", data)

@@ -11,6 +11,7 @@ import h5py
 import numpy as np
 import tyro
 
+from predroute import interrupts
 from predroute.data.contact_sheet import contact_sheet
 from predroute.data.hdf5 import (
     COMPRESSIONS,
@@ -42,14 +43,18 @@ def _rollouts(suite: str, n: int, size: int, wrist: bool, perturb: str | None, m
 
     tabletop = _tabletop()
     n_tasks = len(tabletop.SUITES[suite])
-    for i in tqdm(range(n), desc=f"generate {suite}", unit="episode", file=sys.stderr, disable=None):
+    bar = tqdm(range(n), desc=f"generate {suite}", unit="episode", file=sys.stderr, disable=None)
+    if bar.disable:  # off a terminal: one line, so a log (or a test) sees that generation has begun
+        print(f"generate {suite}: {n} episodes", file=sys.stderr, flush=True)
+    for i in bar:
+        interrupts.check()  # a Ctrl-C that an h5py finalizer swallowed stops here
         yield tabletop.generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size, wrist=wrist,
                                         perturb=perturb, magnitude=magnitude)
 
 
 def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 128,
              perturb: str | None = None, seed: int = 0, wrist: bool = False, compression: str = "lzf",
-             image_convention: str = "opencv") -> int:
+             image_convention: str = "opencv", force: bool = False) -> int:
     """Generate scripted-expert episodes of the tabletop benchmark into one LIBERO-layout HDF5 file.
 
     Args:
@@ -62,6 +67,7 @@ def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 
         wrist: also render the eye-in-hand camera.
         compression: lzf (fast) | gzip (smaller) | none.
         image_convention: opencv (upright) | opengl (upside down, as LIBERO's simulator stores them).
+        force: replace an existing --out file (it is kept until the new one is complete).
     """
     tabletop = _tabletop()
     if suite not in tabletop.SUITES:
@@ -77,12 +83,27 @@ def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 
             name, magnitude = tabletop.parse_perturbation(perturb)
         except (ValueError, KeyError) as err:
             raise UserError(f"--perturb {perturb!r}: {err}; expected NAME or NAME:MAGNITUDE") from None
+    check_output_file(Path(out), "--out", force)
     env_args = {"env_name": "predroute_tabletop", "suite": suite, "size": size, "wrist": wrist,
                 "perturb": name, "magnitude": magnitude, "seed": seed, "episodes": episodes}
     path = write_episodes(out, _rollouts(suite, episodes, size, wrist, name, magnitude, seed),
                           image_convention=image_convention, compression=compression, env_args=env_args)
     print(f"wrote {episodes} episodes of suite {suite!r} to {path} ({path.stat().st_size / 2**20:.1f} MiB)")
     return 0
+
+
+def check_output_file(out: Path, flag: str, force: bool) -> None:
+    """Refuse, before any work, an output path that is a folder, lies under a file, or is an existing
+    file (unless `force`): a file the user may not be able to recreate is never overwritten silently."""
+    if out.is_dir():
+        raise UserError(f"{flag} {out}: is a folder; expected the path of the .hdf5 file to write")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"{flag} {out}: {parent} is a file, not a folder")
+            break
+    if out.exists() and not force:
+        raise UserError(f"{flag} {out}: exists; choose another path, or add --force to replace it")
 
 
 # ------------------------------------------------------------------------------------------ inspect

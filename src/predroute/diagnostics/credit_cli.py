@@ -18,7 +18,6 @@ means and counted in `undefined_clips`.
 from __future__ import annotations
 
 import dataclasses
-import json as jsonlib
 import os
 from pathlib import Path
 from typing import Annotated, Literal
@@ -28,8 +27,8 @@ import tyro
 from tqdm.auto import tqdm
 
 from predroute.diagnostics import credit
-from predroute.errors import UserError
-from predroute.io import atomic_text
+from predroute.errors import UserError, check_number
+from predroute.io import atomic_json, strict_json
 from predroute.stats.aggregate import format_cell, seed_cell
 
 INTERFACES = ("vision", "special", "shuffled")
@@ -93,7 +92,7 @@ def _write_outputs(out: Path, result: dict, routing, regions, grid: int, source:
     credit.plot_credit_maps({name: credit.credit_map(routing, source)}, source, grid,
                             out / "credit_map.png", share)
     credit.plot_region_matrices({name: regions}, out / "region_routing.png", share)
-    atomic_text(out / "credit.json", jsonlib.dumps(result, indent=2) + "\n")
+    atomic_json(out / "credit.json", result)
 
 
 def audit_credit(
@@ -117,7 +116,8 @@ def audit_credit(
     Args:
         run: a training run directory (loaded with predroute.train.load_run); omit with --init.
         init: audit untrained initializations of --preset/--interface, one per --seeds.
-        preset: model-shape preset for --init (smoke, cpu, paper).
+        preset: model-shape preset for --init (smoke, cpu, paper). paper by default, unlike `train`'s cpu:
+            an audit at initialization trains nothing, so Table C.1's own architecture is affordable on a CPU.
         interface: vision, special (unindexed special tokens) or shuffled (vision, shuffled route).
         seeds: initialization seeds for --init.
         clips: number of (t, t + h) clips audited.
@@ -131,8 +131,8 @@ def audit_credit(
         json: print the result as one JSON object.
     """
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
-    if clips < 1 or batch < 1 or episodes < 1:
-        raise UserError("--clips, --batch and --episodes: expected positive integers")
+    for flag, value in (("--clips", clips), ("--batch", batch), ("--episodes", episodes), ("--grid", grid)):
+        check_number(flag, value, low=1, integer=True)
     if not 0 <= source < grid * grid:
         raise UserError(f"--source {source}: expected a region index in 0..{grid * grid - 1}")
     if init == (run is not None):
@@ -157,7 +157,7 @@ def audit_credit(
     if out is not None:
         _write_outputs(Path(out), result, routing, regions, grid, source, name)
     if json:
-        print(jsonlib.dumps(result))
+        print(strict_json(result))
     else:
         s, r = result["same_region_share"], result["centered_grad_rank"]
         fmt = lambda c, d: format_cell(c, digits=d, missing="n/a")

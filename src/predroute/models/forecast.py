@@ -17,118 +17,26 @@ its `get_state()` for an exact resume. Diagnostics (`credit_terms`) use their ow
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
-from pathlib import Path
-
 import torch
 import torch.nn as nn
 from torch import Tensor
 
 from predroute.errors import UserError
-from predroute.interfaces import READOUT_SITES, SPECIAL_INDEX, PredictionInterface, special_positions
+from predroute.interfaces import PredictionInterface, special_positions
+from predroute.models.config import (  # noqa: F401 - the config and presets are also importable from here
+    CPU_MODEL,
+    MODEL_PRESETS,
+    PAPER_MODEL,
+    SMOKE_MODEL,
+    ForecastModelConfig,
+    config_from_json,
+    load_visual_stream,
+    visual_stream,
+)
 from predroute.models.images import as_float_images, resize_images
-from predroute.models.vit import TwoStreamEncoder, VisionTransformer
+from predroute.models.vit import TwoStreamEncoder
 from predroute.objective import forecast_loss
-from predroute.targets import build_target, read_run_model_config, residual_target
-
-ROUTES = ("native", "block", "shuffle", "pool16", "pool4", "pool1")  # predroute.routing.ROUTES
-
-
-@dataclass(frozen=True)
-class ForecastModelConfig:
-    """Shape, interface, target and interventions of one controlled forecasting model."""
-
-    image_size: int = 128  # input side S: every entry point area-resizes frames to S x S
-    patch_size: int = 16  # patch side p; the token grid is (S/p) x (S/p), N = (S/p)^2
-    depth: int = 12  # Transformer blocks (per stream when untied)
-    width: int = 192  # token width D
-    heads: int = 3  # attention heads (D/heads must be even under RoPE)
-    mlp_ratio: float = 4.0  # MLP hidden width = mlp_ratio * D
-    positions: str = "learned"  # "learned" absolute embeddings | "rope" (1-D, raster patch order)
-    rope_base: float = 10000.0  # RoPE frequency base
-    interface: str = "vision"  # readout site: "vision" | "special" | "aligned" (Sections 3.2, 4)
-    gamma: float = 0.2  # aligned-path strength (aligned only; Table C.2's moderate path)
-    special_index: str = "learned"  # special-token RoPE index: "learned" (shared) | "anchored" (N+i) | "native"
-    untied: bool = False  # separate blocks and final norm for the special stream (Appendix C.3)
-    isolate_special: bool = False  # patch queries do not read special tokens (always so when untied)
-    horizon: int = 24  # h: frames between the current and the future observation
-    target: str = "ema"  # "ema" | "frozen-run:DIR" | "frozen-encoder:PATH" (Appendix B.4)
-    ema_momentum: float = 0.996  # m of the momentum target encoder
-    target_dim: int = 0  # PCA dims of a frozen-encoder teacher; 0 = width
-    teacher_image_size: int = 224  # input side of a frozen-encoder teacher
-    readout_route: str = "native"  # backward route of the visual tokens the head reads (C.1, C.4)
-    attn_route: str = "native"  # backward route of patch K/V read by special queries (C.3)
-    route_seed: int = 0  # seed of the shuffled routes' permutations
-    loss_eps: float = 1e-6  # eps of the motion-weight normalization (predroute.objective)
-
-    def __post_init__(self) -> None:
-        _check_choice("positions", self.positions, ("learned", "rope"))
-        _check_choice("interface", self.interface, READOUT_SITES)
-        _check_choice("special_index", self.special_index, SPECIAL_INDEX)
-        _check_choice("readout_route", self.readout_route, ROUTES)
-        _check_choice("attn_route", self.attn_route, ROUTES)
-        if self.image_size % self.patch_size:
-            raise UserError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
-        if self.width % self.heads or (self.positions == "rope" and (self.width // self.heads) % 2):
-            raise UserError(f"width {self.width} must split into {self.heads} heads (of even size under RoPE)")
-        if self.special_index != "learned" and self.positions != "rope":
-            raise UserError(f"special_index={self.special_index!r} is a RoPE index: it needs positions='rope'")
-        special = self.interface != "vision"
-        if (self.untied or self.attn_route != "native") and not special:
-            raise UserError("untied / attn_route act on the special-token stream: use interface special or aligned")
-        if self.readout_route != "native" and self.interface == "special":
-            raise UserError("readout_route acts on the visual tokens the head reads: use interface vision or aligned")
-        if not 0.0 <= self.ema_momentum <= 1.0:
-            raise UserError(f"ema_momentum: expected a value in [0, 1], got {self.ema_momentum}")
-
-    @property
-    def num_patches(self) -> int:
-        return (self.image_size // self.patch_size) ** 2
-
-
-def _check_choice(field: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise UserError(f"ForecastModelConfig.{field}: got {value!r}, expected one of {', '.join(choices)}")
-
-
-# Model shapes of the named presets (predroute.train.presets builds on these).
-PAPER_MODEL = ForecastModelConfig(image_size=128, patch_size=16, depth=12, width=192, heads=3)
-CPU_MODEL = ForecastModelConfig(image_size=64, patch_size=8, depth=4, width=96, heads=2)
-SMOKE_MODEL = ForecastModelConfig(image_size=32, patch_size=8, depth=2, width=32, heads=2, horizon=4)
-MODEL_PRESETS = {"paper": PAPER_MODEL, "cpu": CPU_MODEL, "smoke": SMOKE_MODEL}
-
-
-def visual_stream(cfg: ForecastModelConfig) -> VisionTransformer:
-    """The visual-stream ViT of a config (Table B.1 shapes)."""
-    return VisionTransformer(cfg.image_size, cfg.patch_size, cfg.depth, cfg.width, cfg.heads,
-                             cfg.positions, cfg.mlp_ratio, cfg.rope_base)
-
-
-def config_from_json(data: dict, where: str = "config.json") -> ForecastModelConfig:
-    """ForecastModelConfig from a JSON dict; unknown keys are an error naming them."""
-    names = {f.name for f in dataclasses.fields(ForecastModelConfig)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise UserError(f"{where}: unknown model field(s) {', '.join(unknown)}")
-    return ForecastModelConfig(**data)
-
-
-def load_visual_stream(run_dir: str | Path) -> VisionTransformer:
-    """The trained online visual stream of a run directory: `config.json` + `final/model.safetensors`."""
-    from safetensors.torch import load_file
-
-    cfg = config_from_json(read_run_model_config(run_dir), f"{run_dir}/config.json")
-    weights = Path(run_dir) / "final" / "model.safetensors"
-    if not weights.is_file():
-        raise UserError(f"frozen-run: {weights} not found (the run has not finished)")
-    prefix = "encoder.visual."
-    state = {k[len(prefix):]: v for k, v in load_file(str(weights)).items() if k.startswith(prefix)}
-    vit = visual_stream(cfg)
-    missing, unexpected = vit.load_state_dict(state, strict=False)
-    if missing:
-        raise UserError(f"frozen-run: {weights} lacks {len(missing)} visual-stream tensors, e.g. {prefix}{missing[0]}")
-    return vit
+from predroute.targets import build_target, residual_target
 
 
 def build_model(cfg: ForecastModelConfig, seed: int | None = None) -> ForecastModel:

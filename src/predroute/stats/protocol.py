@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from predroute.errors import UserError
-from predroute.io import atomic_text
+from predroute.errors import UserError, check_number
+from predroute.io import atomic_json, atomic_text, read_text
 
 BLOCK_COLUMNS = ("block", "condition", "instruction", "layout_id")
 OPTIONAL_BLOCK_COLUMNS = ("reference_photo", "ood", "task", "notes")
@@ -94,7 +94,7 @@ def read_blocks(path: Path) -> list[Block]:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: blocks file not found (expected a CSV with columns {', '.join(BLOCK_COLUMNS)})")
-    with path.open(newline="", encoding="utf-8") as f:
+    with io.StringIO(read_text(path, "blocks CSV"), newline="") as f:
         reader = checked_csv(f, path, BLOCK_COLUMNS)
         blocks, seen = [], {}
         for row in reader:
@@ -233,10 +233,16 @@ def build_key(blocks: list[Block], plans: list[dict], policies: list[str], trial
 
 
 def write_sheets(policies: list[str], blocks_csv: Path, trials: int, seed: int, out: Path,
-                 fmt: str = "md", stages: list[str] | None = None) -> dict[str, Path]:
-    """Write DIR/sheets/<block>.<fmt>, DIR/trials_template.csv and the key DIR/key/key.json."""
+                 fmt: str = "md", stages: list[str] | None = None, force: bool = False) -> dict[str, Path]:
+    """Write DIR/sheets/<block>.<fmt>, DIR/trials_template.csv and the key DIR/key/key.json.
+
+    The key of a real evaluation cannot be recreated once trials are logged against it, so an `out`
+    that holds one is refused; with `force` the sheets are rewritten only when they belong to that
+    same key (same policies, blocks, trials, seed and stages), which is then left untouched, and a
+    trials template that was edited (it may hold logged trials) is never replaced (issue 18)."""
     if fmt not in ("md", "csv"):
         raise UserError(f"format: expected 'md' or 'csv', got {fmt!r}")
+    check_number("--trials", trials, low=1, integer=True)
     stages = list(stages or [])
     bad = [s for s in stages if not _ID_RE.match(s)]
     if bad:
@@ -244,11 +250,37 @@ def write_sheets(policies: list[str], blocks_csv: Path, trials: int, seed: int, 
     blocks = read_blocks(blocks_csv)
     plans = block_plan(list(policies), len(blocks), trials, seed)
     out = Path(out)
+    key = build_key(blocks, plans, list(policies), trials, seed, stages)
+    template = trials_template(blocks, plans, stages)
+    keep_key = _check_existing(out, key, template, force)
     render = render_sheet_md if fmt == "md" else render_sheet_csv
     for b, p in zip(blocks, plans, strict=True):
         atomic_text(out / "sheets" / f"{b.block}.{fmt}", render(b, p, stages))
-    atomic_text(out / "trials_template.csv", trials_template(blocks, plans, stages))
-    key = build_key(blocks, plans, list(policies), trials, seed, stages)
-    atomic_text(out / "key" / "key.json", json.dumps(key, indent=2) + "\n")
-    atomic_text(out / "key" / "DO_NOT_SHARE.txt", KEY_WARNING + "\n")
+    atomic_text(out / "trials_template.csv", template)
+    if not keep_key:
+        atomic_json(out / "key" / "key.json", key)
+        atomic_text(out / "key" / "DO_NOT_SHARE.txt", KEY_WARNING + "\n")
     return {"sheets": out / "sheets", "template": out / "trials_template.csv", "key": out / "key" / "key.json"}
+
+
+def _check_existing(out: Path, key: dict, template: str, force: bool) -> bool:
+    """Whether `out` already holds this very key (kept as it is); refuses every other overwrite."""
+    path = out / "key" / "key.json"
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is a file; expected a folder for the sheets and the key")
+    if not path.exists():
+        return False
+    if not force:
+        raise UserError(f"--out {out}: already holds a blind key ({path}), which trials may be logged against; "
+                        "choose a new --out (or --force to rewrite the sheets of this same key)")
+    try:
+        same = json.loads(read_text(path, "key file")) == json.loads(json.dumps(key))
+    except json.JSONDecodeError:
+        same = False
+    if not same:
+        raise UserError(f"--out {out}: the key there ({path}) belongs to other policies, blocks, trials, seed or "
+                        "stages; --force rewrites only the sheets of the same key: choose a new --out")
+    old = out / "trials_template.csv"
+    if old.exists() and read_text(old, "trials template") != template:
+        raise UserError(f"--out {out}: {old} was edited (it may hold logged trials); move it away first")
+    return True

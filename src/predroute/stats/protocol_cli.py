@@ -3,14 +3,14 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
-from predroute.io import atomic_text
+from predroute.errors import check_number
+from predroute.io import atomic_json, atomic_text
 from predroute.stats.protocol import KEY_WARNING, write_sheets
 from predroute.stats.scoring import pairwise_sign_tests, read_key, read_trials, stage_counts, success_table
 
@@ -23,6 +23,7 @@ def sheets(
     seed: int = 0,
     format: Literal["md", "csv"] = "md",
     stages: list[str] | None = None,
+    force: bool = False,
 ) -> int:
     """Write one blind operator sheet per block, a blank trials CSV, and the key (kept apart).
 
@@ -35,8 +36,9 @@ def sheets(
         seed: Seed of the slot assignment and of the matched noise seeds.
         format: Sheet format, Markdown or CSV.
         stages: Optional intermediate stages to score, e.g. lid_removed (columns stage_<name>).
+        force: Rewrite the sheets in an --out that holds the same key (never the key itself).
     """
-    paths = write_sheets(policies, blocks, trials, seed, out, fmt=format, stages=stages or [])
+    paths = write_sheets(policies, blocks, trials, seed, out, fmt=format, stages=stages or [], force=force)
     n = len(list(paths["sheets"].glob(f"*.{format}")))
     print(f"wrote {n} sheets to {paths['sheets']} and the blank trials log {paths['template']}")
     print(f"wrote the key to {paths['key']}")
@@ -90,6 +92,7 @@ def score(
         seed: Seed of the block bootstrap.
         allow_missing: Score with runs missing (blank success); blocks lacking a policy are dropped.
     """
+    check_number("--n-boot", n_boot, low=1, integer=True)
     k = read_key(key)
     scored = read_trials(trials_csv, k, allow_missing=allow_missing)
     results = {
@@ -104,6 +107,6 @@ def score(
     text = format_results(results)
     print(text, end="")
     if out is not None:
-        atomic_text(Path(out) / "results.json", json.dumps(results, indent=2) + "\n")
+        atomic_json(Path(out) / "results.json", results)
         atomic_text(Path(out) / "table.md", text)
     return 0

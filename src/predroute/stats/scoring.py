@@ -15,6 +15,7 @@ TRIALS.csv columns (header row required, one row per run):
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass, field
 from itertools import combinations
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
+from predroute.io import read_text
 from predroute.stats.bootstrap import block_bootstrap_ci
 from predroute.stats.protocol import KEY_FORMAT, checked_csv, row_cells
 from predroute.stats.significance import sign_test
@@ -42,10 +44,10 @@ class ScoredTrials:
 
 def read_key(path: Path) -> dict:
     path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: key file not found (written by `predroute protocol sheets` under DIR/key/)")
     try:
-        key = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserError(f"{path}: key file not found (written by `predroute protocol sheets` under DIR/key/)") from None
+        key = json.loads(read_text(path, "key file"))
     except json.JSONDecodeError as err:
         raise UserError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
     if not isinstance(key, dict) or key.get("format") != KEY_FORMAT:
@@ -97,7 +99,7 @@ def read_trials(path: Path, key: dict, allow_missing: bool = False) -> ScoredTri
     success = np.full(shape, np.nan)
     seen: dict[tuple[int, int, int], int] = {}
     index = {blk["block"]: i for i, blk in enumerate(key["blocks"])}
-    with path.open(newline="", encoding="utf-8") as f:
+    with io.StringIO(read_text(path, "trials CSV"), newline="") as f:
         reader = checked_csv(f, path, TRIAL_COLUMNS)
         stage_cols = [h for h in reader.fieldnames if h.startswith("stage_")]
         stages = {c[len("stage_"):]: np.full(shape, np.nan) for c in stage_cols}

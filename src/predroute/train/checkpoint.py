@@ -5,21 +5,24 @@ A checkpoint is a directory `checkpoints/step_XXXXXXX/` holding
 - `state.pt`: optimizer, LR scheduler and clip-sampler states, the torch / numpy / python RNG states,
   the step count and the training time so far.
 Both files are written into a hidden temporary directory that is renamed into place in one
-`os.replace`, so a run killed at any moment leaves either a whole checkpoint or none.
+`os.replace` (`predroute.io.atomic_dir`), so a run killed at any moment leaves either a whole
+checkpoint or none. A checkpoint that is there but unreadable (a disk that filled up, a file cut
+short by hand) is passed over on resume for the previous one (`load_latest`), with a line saying so.
 """
 
 from __future__ import annotations
 
-import os
 import random
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 from safetensors.torch import load_model, save_model
 
-from predroute.io import atomic_text
+from predroute.errors import UserError
+from predroute.io import atomic_dir, atomic_text
 
 CHECKPOINTS = "checkpoints"
 FINAL = "final"
@@ -48,35 +51,17 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _publish(tmp: Path, final: Path) -> None:
-    """Rename the finished directory `tmp` to `final` (replacing an older one of the same name)."""
-    if final.exists():  # only after a manual edit of the run dir; move it aside so the rename is one step
-        trash = final.with_name(f".{final.name}.old-{os.getpid()}")
-        os.replace(final, trash)
-        os.replace(tmp, final)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, final)
-
-
 def _write_weights(model: torch.nn.Module, directory: Path) -> None:
     # save_model (not save_file) de-duplicates tied tensors, which safetensors refuses to store twice
     save_model(model, str(directory / WEIGHTS))
-    with open(directory / WEIGHTS, "rb") as f:
-        os.fsync(f.fileno())
 
 
 def save_checkpoint(run_dir: Path, step: int, model: torch.nn.Module, state: dict, keep: int) -> Path:
     """Write checkpoint `step` (weights + `state`) atomically and prune all but the newest `keep`."""
-    root = Path(run_dir) / CHECKPOINTS
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / f"step_{step:07d}"
-    tmp = root / f".{final.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    _write_weights(model, tmp)
-    torch.save(state, tmp / STATE)
-    _publish(tmp, final)
+    final = Path(run_dir) / CHECKPOINTS / f"step_{step:07d}"
+    with atomic_dir(final, fsync=True) as tmp:
+        _write_weights(model, tmp)
+        torch.save(state, tmp / STATE)
     for old in list_checkpoints(run_dir)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return final
@@ -92,10 +77,13 @@ def list_checkpoints(run_dir: Path) -> list[Path]:
 
 
 def clean_partial(run_dir: Path) -> None:
-    """Remove temporary directories a killed run left behind."""
+    """Remove the temporaries a killed run left in the run directory and its checkpoints folder.
+
+    Called by the process holding the run lock (`predroute.train.runlock`): no other process writes
+    there, so every temporary is stale, whichever process made it."""
     for root in (Path(run_dir) / CHECKPOINTS, Path(run_dir)):
         if root.is_dir():
-            for tmp in root.glob(".*.tmp-*"):
+            for tmp in [*root.glob(".*.tmp"), *root.glob(".*.tmp-*")]:
                 if tmp.is_dir():
                     shutil.rmtree(tmp, ignore_errors=True)
                 else:
@@ -104,17 +92,33 @@ def clean_partial(run_dir: Path) -> None:
 
 def load_checkpoint(path: Path, model: torch.nn.Module) -> dict:
     """Load the weights of checkpoint `path` into `model` and return its `state` dict."""
-    load_model(model, str(Path(path) / WEIGHTS), strict=True)
     # weights_only=False: the state holds numpy/python RNG states, and the file is one this loop wrote
-    return torch.load(Path(path) / STATE, map_location="cpu", weights_only=False)
+    state = torch.load(Path(path) / STATE, map_location="cpu", weights_only=False)
+    load_model(model, str(Path(path) / WEIGHTS), strict=True)
+    return state
+
+
+def load_latest(checkpoints: list[Path], model: torch.nn.Module) -> tuple[Path, dict] | None:
+    """Load the newest readable of `checkpoints` (oldest first) into `model`: (its path, its state),
+    or None when there are none. An unreadable one is passed over for the one before, saying so on
+    stderr; when none can be read that is a UserError naming them (move them away to start over)."""
+    failures = []
+    for path in reversed(checkpoints):
+        try:
+            return path, load_checkpoint(path, model)
+        except Exception as err:  # noqa: BLE001 - torch/safetensors raise many kinds on a damaged file
+            reason = str(err).strip().splitlines()[0][:160] if str(err).strip() else type(err).__name__
+            failures.append(path)
+            print(f"predroute: checkpoint {path} is unreadable ({reason}); trying the one before", file=sys.stderr)
+    if failures:
+        raise UserError(f"{failures[0].parent}: no readable checkpoint ({', '.join(p.name for p in failures)}); "
+                        "move the folder away to start the run over")
+    return None
 
 
 def save_final(run_dir: Path, model: torch.nn.Module) -> Path:
     """Write `final/model.safetensors` atomically; returns the weights file."""
     final = Path(run_dir) / FINAL
-    tmp = Path(run_dir) / f".{FINAL}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    _write_weights(model, tmp)
-    _publish(tmp, final)
+    with atomic_dir(final, fsync=True) as tmp:
+        _write_weights(model, tmp)
     return final / WEIGHTS

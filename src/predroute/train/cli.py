@@ -4,31 +4,42 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal, TypeVar
+
+import tyro
 
 from predroute.errors import UserError
+
+T = TypeVar("T")
+
+
+def Preset(kind: type[T], choices: str | None = None) -> type[T | None]:  # noqa: N802 - a type alias
+    """An optional flag whose unset value means "the preset's": help shows the choices and that default,
+    not a None choice (issue 18)."""
+    return Annotated[kind | None, tyro.conf.arg(metavar=choices, help_behavior_hint="(default: the preset's)")]
 
 
 def forecast(
     preset: str = "cpu",
-    interface: Literal["vision", "special", "aligned"] | None = None,
-    gamma: float | None = None,
-    positions: Literal["learned", "rope"] | None = None,
-    special_index: Literal["learned", "native", "anchored"] | None = None,
-    untied: bool | None = None,
-    target: str | None = None,
+    interface: Preset(Literal["vision", "special", "aligned"], "{vision,special,aligned}") = None,
+    gamma: Preset(float, "FLOAT") = None,
+    positions: Preset(Literal["learned", "rope"], "{learned,rope}") = None,
+    special_index: Preset(Literal["learned", "native", "anchored"], "{learned,native,anchored}") = None,
+    untied: Preset(bool, "{True,False}") = None,
+    target: Preset(str, "STR") = None,
     seed: int = 0,
-    seeds: tuple[int, ...] | None = None,
-    horizon: int | None = None,
-    data: Path | None = None,
-    out: Path | None = None,
-    steps: int | None = None,
-    batch_size: int | None = None,
-    lr: float | None = None,
-    warmup: int | None = None,
-    checkpoint_every: int | None = None,
-    device: Literal["auto", "cpu", "cuda"] | None = None,
-    num_threads: int | None = None,
+    seeds: Annotated[tuple[int, ...] | None, tyro.conf.arg(metavar="INT [INT ...]",
+                                                            help_behavior_hint="(default: one run, --seed)")] = None,
+    horizon: Preset(int, "INT") = None,
+    data: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")] = None,
+    out: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")] = None,
+    steps: Preset(int, "INT") = None,
+    batch_size: Preset(int, "INT") = None,
+    lr: Preset(float, "FLOAT") = None,
+    warmup: Preset(int, "INT") = None,
+    checkpoint_every: Preset(int, "INT") = None,
+    device: Preset(Literal["auto", "cpu", "cuda"], "{auto,cpu,cuda}") = None,
+    num_threads: Preset(int, "INT") = None,
     launcher: Literal["local", "slurm"] = "local",
     nproc: int = 1,
     jobs: int = 1,
@@ -40,7 +51,7 @@ def forecast(
 
     Args:
         preset: named preset: paper (GPU), cpu (minutes), smoke (seconds); the flags below override it.
-        interface: prediction interface: vision | special | aligned (default: the preset's).
+        interface: prediction interface: vision | special | aligned.
         gamma: aligned-path strength (interface aligned).
         positions: learned absolute positions or 1-D RoPE.
         special_index: RoPE index of special token i: learned (shared), native (cumulative) or anchored (N + i).
@@ -69,12 +80,17 @@ def forecast(
 
     cfg = get_preset(preset)
     model_over = dict(interface=interface, gamma=gamma, positions=positions, special_index=special_index,
-                      untied=untied, target=target, horizon=horizon)
+                      untied=untied, target=None if target is None else resolved_target(target), horizon=horizon)
     train_over = dict(horizon=horizon, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, num_threads=num_threads,
-                      data=None if data is None else str(data))
+                      data=None if data is None else str(Path(data).expanduser().resolve()))
     cfg = override(cfg, model_over, train_over)
     root = Path(out) if out is not None else default_out(preset, cfg)
+    check_out(root)
+    if seeds is not None and len(set(seeds)) != len(seeds):
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise UserError(f"--seeds {' '.join(map(str, seeds))}: seed(s) {', '.join(map(str, twice))} given "
+                        "more than once; each seed trains one run folder")
     runs = [(dataclasses.replace(cfg, seed=s), root / f"seed_{s}") for s in seeds] if seeds else [
         (dataclasses.replace(cfg, seed=seed), root)]
     for run in launch_runs(runs, launcher, nproc, jobs, slurm_partition, slurm_timeout_min, slurm_gpus):
@@ -91,6 +107,30 @@ def override(cfg, model_over: dict, train_over: dict):
         return dataclasses.replace(cfg, model=model, **train_over)
     except (TypeError, ValueError) as err:  # an unknown field or a value the config rejects
         raise UserError(f"train forecast: {err}") from None
+    except UserError as err:  # name the flag the user typed, not only the config field it sets
+        given = {**model_over, **train_over}
+        field = str(err).split(":", 1)[0].rsplit(".", 1)[-1]
+        if field in given:
+            raise UserError(f"--{field.replace('_', '-')} {given[field]}: {str(err).split(': ', 1)[-1]}") from None
+        raise
+
+
+def resolved_target(spec: str) -> str:
+    """frozen-run:DIR / frozen-encoder:PATH with the path made absolute, so that the same teacher
+    named from two folders is the same config (issue 18); "ema" as it is."""
+    kind, sep, where = spec.partition(":")
+    if sep and where and kind in ("frozen-run", "frozen-encoder"):
+        return f"{kind}:{Path(where).expanduser().resolve()}"
+    return spec
+
+
+def check_out(root: Path) -> None:
+    """--out must be a folder (or not exist yet): refuse a file before anything is computed."""
+    for path in (root, *root.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise UserError(f"--out {root}: {path} is a file; expected a run folder (or a path that does not exist)")
+            return
 
 
 def default_out(preset: str, cfg) -> Path:

@@ -1,8 +1,10 @@
 """Launching several runs (seeds) at once: local processes by default, or Slurm through submitit.
 
-Each run is one run directory whose `config.json` is written here, before anything starts; the
-worker (`python -m predroute.train.launch RUN_DIR`) reads it back and calls `train`, so a job that is
-restarted (by hand, or by Slurm after a pre-emption) resumes from its newest checkpoint.
+Each run is one run directory; its config is handed to the worker as RUN_DIR/config.pending.json
+(`loop.PENDING`), written here before anything starts, and the worker (`python -m
+predroute.train.launch RUN_DIR`) reads it back and calls `train`, which writes `config.json` only
+once the run can start (issue 18: a run that fails on bad data does not claim the folder). A job that
+is restarted (by hand, or by Slurm after a pre-emption) resumes from its newest checkpoint.
 - local: one subprocess per run, at most `jobs` at a time, each logging to RUN_DIR/train.log; with
   `nproc > 1` each run is `torchrun --standalone --nproc_per_node NPROC` (DDP on this machine).
 - slurm: one submitit job array, one task per run, `nproc` tasks (GPUs) per job; the tasks join
@@ -12,6 +14,7 @@ restarted (by hand, or by Slurm after a pre-emption) resumes from its newest che
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -40,19 +43,21 @@ class SlurmOptions:
 
 
 def prepare_runs(cfgs: Sequence[TrainConfig], run_dirs: Sequence[Path]) -> list[Path]:
-    """Write each run's config.json (or check the one already there) before launching."""
-    from predroute.train.loop import CONFIG, check_config
+    """Check each run against the config.json already there (a started run) and hand its config to
+    the worker (`loop.PENDING`) before launching; two runs in one folder are refused."""
+    from predroute.train.loop import PENDING, check_config
 
     if len(cfgs) != len(run_dirs):
         raise UserError(f"{len(cfgs)} configs for {len(run_dirs)} run directories; expected one each")
-    out = []
+    resolved = [Path(r).resolve() for r in run_dirs]
+    twice = sorted({str(r) for r in resolved if resolved.count(r) > 1})
+    if twice:
+        raise UserError(f"{', '.join(twice)}: more than one run would train in this folder; give each run its own")
     for cfg, run in zip(cfgs, run_dirs, strict=True):
-        run = Path(run)
-        check_config(run, cfg)
-        if not (run / CONFIG).is_file():
-            save_config(cfg, run / CONFIG)
-        out.append(run)
-    return out
+        check_config(Path(run), cfg)
+    for cfg, run in zip(cfgs, run_dirs, strict=True):
+        save_config(cfg, Path(run) / PENDING)
+    return [Path(r) for r in run_dirs]
 
 
 def worker_command(run_dir: Path, nproc: int = 1) -> list[str]:
@@ -68,20 +73,37 @@ def worker_command(run_dir: Path, nproc: int = 1) -> list[str]:
 def launch_local(run_dirs: Sequence[Path], nproc: int = 1, jobs: int = 1) -> list[Path]:
     """Train prepared runs as local subprocesses, at most `jobs` at a time; raises if one fails."""
     pending, running, failed = list(run_dirs), [], []
-    while pending or running:
-        while pending and len(running) < max(1, jobs):
-            run = pending.pop(0)
-            log = open(Path(run) / LOG, "ab")  # closed below, once the process has ended
-            running.append((run, log, subprocess.Popen(worker_command(run, nproc), stdout=log, stderr=log)))
-        time.sleep(0.2)
-        for item in [r for r in running if r[2].poll() is not None]:
-            running.remove(item)
-            item[1].close()
-            if item[2].returncode != 0:
-                failed.append(f"{item[0]} (exit {item[2].returncode}, see {Path(item[0]) / LOG})")
+    try:
+        while pending or running:
+            while pending and len(running) < max(1, jobs):
+                run = pending.pop(0)
+                log = open(Path(run) / LOG, "ab")  # closed below, once the process has ended
+                running.append((run, log, subprocess.Popen(worker_command(run, nproc), stdout=log, stderr=log)))
+            time.sleep(0.2)
+            for item in [r for r in running if r[2].poll() is not None]:
+                running.remove(item)
+                item[1].close()
+                if item[2].returncode != 0:
+                    failed.append(f"{item[0]} (exit {item[2].returncode}, see {Path(item[0]) / LOG})")
+    except KeyboardInterrupt:  # a Ctrl-C at the terminal reached the workers too; a signal to us alone did not
+        _interrupt_all([proc for _, _, proc in running])
+        raise
     if failed:
         raise UserError("training failed for " + "; ".join(failed))
     return list(run_dirs)
+
+
+def _interrupt_all(procs: list[subprocess.Popen], wait_s: float = 30.0) -> None:
+    """SIGINT each worker still running and wait for it to stop (killing one that does not)."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    for proc in procs:
+        try:
+            proc.wait(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 class SlurmTrain:
@@ -92,9 +114,9 @@ class SlurmTrain:
 
         if submitit.JobEnvironment().num_tasks > 1:
             submitit.helpers.TorchDistributedEnvironment().export(set_cuda_visible_devices=False)
-        from predroute.train.loop import CONFIG, train
+        from predroute.train.loop import run_config_path, train
 
-        return str(train(load_config(Path(run_dir) / CONFIG), run_dir))
+        return str(train(load_config(run_config_path(run_dir)), run_dir))
 
     def checkpoint(self, run_dir: str):
         import submitit
@@ -119,17 +141,22 @@ def launch_slurm(run_dirs: Sequence[Path], nproc: int = 1, options: SlurmOptions
 
 def main(argv: list[str] | None = None) -> int:
     """Worker entry point: `python -m predroute.train.launch RUN_DIR` trains RUN_DIR/config.json."""
-    from predroute.train.loop import CONFIG, train
+    from predroute import interrupts
+    from predroute.train.loop import run_config_path, train
 
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1:
         print("usage: python -m predroute.train.launch RUN_DIR", file=sys.stderr)
         return 2
+    interrupts.install()
     try:
-        train(load_config(Path(args[0]) / CONFIG), args[0])
+        train(load_config(run_config_path(args[0])), args[0])
     except UserError as err:
         print(f"predroute: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("predroute: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -26,7 +26,9 @@ import torch
 from safetensors.torch import load_model
 from tqdm.auto import tqdm
 
+from predroute import interrupts
 from predroute.errors import UserError
+from predroute.io import strict_json
 from predroute.train import checkpoint as ckpt
 from predroute.train.data import data_path, load_episodes, prepare_frames
 from predroute.train.dist import (
@@ -40,9 +42,11 @@ from predroute.train.dist import (
     shutdown,
 )
 from predroute.train.presets import TrainConfig, config_to_dict, load_config, save_config
+from predroute.train.runlock import check_finite, hold_run
 from predroute.train.schedule import build_optimizer, build_scheduler
 
 CONFIG = "config.json"
+PENDING = "config.pending.json"  # what `launch.prepare_runs` hands a worker before its run has started
 METRICS = "metrics.jsonl"
 PLAIN_EVERY_S = 30.0  # off a terminal: at most one progress line per this many seconds
 # fields that change bookkeeping only, so a run may resume with other values of them
@@ -68,32 +72,48 @@ def _train(cfg: TrainConfig, run: Path, env: DistEnv) -> Path:
     check_config(run, cfg)
     if (run / ckpt.FINAL / ckpt.WEIGHTS).is_file():
         return run
-    if env.is_main:
-        ckpt.clean_partial(run)
-        if not (run / CONFIG).is_file():
-            save_config(cfg, run / CONFIG)
-        path = data_path(cfg)  # rank 0 generates the cached data first; the others then read it
-    barrier(env)
-    episodes = load_episodes(path if env.is_main else data_path(cfg), cfg.data_size)
-    from predroute.data.clips import ClipSampler, episode_split
-    from predroute.models.forecast import build_model
+    with hold_run(run, env):  # one trainer per folder; a folder a failed start made is removed again
+        check_config(run, cfg)  # again under the lock: another process may have started it meanwhile
+        if env.is_main:
+            ckpt.clean_partial(run)
+            path = data_path(cfg)  # rank 0 generates the cached data first; the others then read it
+        barrier(env)
+        episodes = load_episodes(path if env.is_main else data_path(cfg), cfg.data_size)
+        from predroute.data.clips import ClipSampler, episode_split
+        from predroute.models.forecast import build_model
 
-    train_ids, _ = episode_split(len(episodes))
-    seed_everything(cfg.seed)
-    model = build_model(cfg.model, seed=cfg.seed).to(env.device)
-    model.route_shard = (env.rank, env.world_size)  # shuffled routes: this rank's block of global draws
-    model.prepare(prepare_frames(episodes, train_ids, cfg.prepare_frames, cfg.seed))
-    sampler = ClipSampler(episodes, cfg.horizon, train_ids, seed=cfg.seed)
-    optimizer = build_optimizer(model, cfg)
-    scheduler = build_scheduler(optimizer, cfg)
-    start, elapsed = _resume(run, env, model, optimizer, scheduler, sampler)
-    if env.is_main:
-        _truncate_metrics(run / METRICS, start)
-    _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start, elapsed)
-    if env.is_main:
-        ckpt.save_final(run, model)
-    barrier(env)
+        train_ids, _ = episode_split(len(episodes))
+        seed_everything(cfg.seed)
+        model = build_model(cfg.model, seed=cfg.seed).to(env.device)
+        model.route_shard = (env.rank, env.world_size)  # shuffled routes: this rank's block of global draws
+        model.prepare(prepare_frames(episodes, train_ids, cfg.prepare_frames, cfg.seed))
+        sampler = ClipSampler(episodes, cfg.horizon, train_ids, seed=cfg.seed)
+        optimizer = build_optimizer(model, cfg)
+        scheduler = build_scheduler(optimizer, cfg)
+        if env.is_main:
+            write_config_once(run, cfg)  # only now: the data are read and the model is built (issue 18)
+        start, elapsed = _resume(run, env, model, optimizer, scheduler, sampler)
+        if env.is_main:
+            _truncate_metrics(run / METRICS, start)
+        _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start, elapsed)
+        if env.is_main:
+            ckpt.save_final(run, model)
+        barrier(env)
     return run
+
+
+def write_config_once(run: Path, cfg: TrainConfig) -> None:
+    """Write RUN/config.json when it is not there yet (it is what a resume is checked against); the
+    launcher's hand-over file (`PENDING`) is removed once the config is in place."""
+    if not (run / CONFIG).is_file():
+        save_config(cfg, run / CONFIG)
+    (run / PENDING).unlink(missing_ok=True)
+
+
+def run_config_path(run: str | Path) -> Path:
+    """The config a worker trains: RUN/config.json of a started run, else the launcher's hand-over."""
+    run = Path(run)
+    return run / CONFIG if (run / CONFIG).is_file() or not (run / PENDING).is_file() else run / PENDING
 
 
 def seed_everything(seed: int) -> None:
@@ -112,9 +132,23 @@ def config_differences(run: Path, cfg: TrainConfig) -> list[str]:
     from `cfg`; [] when it has none saved yet."""
     if not (run / CONFIG).is_file():
         return []
-    saved = _flat(json.loads((run / CONFIG).read_text()))
-    wanted = _flat(json.loads(json.dumps(config_to_dict(cfg))))
-    return sorted(k for k in set(saved) | set(wanted) if k not in RUNTIME_FIELDS and saved.get(k) != wanted.get(k))
+    saved = _flat(config_to_dict(load_config(run / CONFIG)))
+    wanted = _flat(config_to_dict(cfg))
+    return sorted(k for k in set(saved) | set(wanted)
+                  if k not in RUNTIME_FIELDS and not _same_value(k, saved.get(k), wanted.get(k)))
+
+
+def _same_value(field: str, a, b) -> bool:
+    """Field values equal; paths (data, a frozen teacher's) compared resolved, so one file named
+    relatively and absolutely is the same run (a relative path resolved against this working folder)."""
+    if a == b or not (isinstance(a, str) and isinstance(b, str)):
+        return a == b
+    if field == "data":
+        return Path(a).expanduser().resolve() == Path(b).expanduser().resolve()
+    if field == "model.target":
+        (ka, _, pa), (kb, _, pb) = a.partition(":"), b.partition(":")
+        return ka == kb and bool(pa) and Path(pa).expanduser().resolve() == Path(pb).expanduser().resolve()
+    return False
 
 
 def is_finished_run_of(run: Path, cfg: TrainConfig) -> bool:
@@ -144,12 +178,13 @@ def _flat(config: dict) -> dict:
 
 
 def _resume(run, env, model, optimizer, scheduler, sampler) -> tuple[int, float]:
-    """Load the newest checkpoint, if any, into everything; returns (completed steps, seconds so far)."""
-    found = ckpt.list_checkpoints(run)
-    latest = broadcast(str(found[-1]) if found else None, env)  # every rank resumes the same one
-    if latest is None:
+    """Load the newest readable checkpoint, if any, into everything; returns (completed steps, seconds
+    so far). An unreadable newest one falls back to the one before (`checkpoint.load_latest`)."""
+    found = broadcast([str(p) for p in ckpt.list_checkpoints(run)], env)  # every rank tries the same ones
+    loaded = ckpt.load_latest([Path(p) for p in found], model)
+    if loaded is None:
         return 0, 0.0
-    state = ckpt.load_checkpoint(Path(latest), model)
+    state = loaded[1]
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
     sampler.load_state_dict(state["sampler"])
@@ -192,16 +227,18 @@ def draw_batch(sampler, batch_size: int, env: DistEnv) -> tuple[torch.Tensor, to
     return tuple(torch.from_numpy(x).to(env.device) for x in sampler.frames(clips))
 
 
-def train_step(net, model, optimizer, scheduler, obs_t, obs_th):
+def train_step(net, model, optimizer, scheduler, obs_t, obs_th, step: int = 0):
     """One optimizer step on a batch obs_t, obs_th uint8 (B, H, W, 3); returns (loss, loss_dict).
 
     Order as in I-JEPA: L_fut forward/backward through `net` (the model, or its DDP wrapper, which
     averages the gradients over ranks), the AdamW and scheduler steps, then the EMA target step on
-    the updated online weights (`model.update_target`).
+    the updated online weights (`model.update_target`). A non-finite loss or gradient stops the run
+    before the optimizer step, naming `step` (`runlock.check_finite`).
     """
     loss, loss_dict = net(obs_t, obs_th)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    check_finite(step, loss, model)
     optimizer.step()
     scheduler.step()
     model.update_target()
@@ -223,7 +260,8 @@ def _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start: int, 
     for step in range(start, cfg.steps):
         lr = scheduler.get_last_lr()[0]
         batch = draw_batch(sampler, cfg.batch_size, env)
-        loss, loss_dict = train_step(net, model, optimizer, scheduler, *batch)
+        interrupts.check()  # a Ctrl-C that a finalizer swallowed stops the run here
+        loss, loss_dict = train_step(net, model, optimizer, scheduler, *batch, step=step + 1)
         done = step + 1
         if done % cfg.log_every == 0 or done == cfg.steps:
             record = _record(done, loss, loss_dict, lr, time.perf_counter() - t0, env)
@@ -233,7 +271,7 @@ def _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start: int, 
                 print(_progress_line(run.name, done - start, done, cfg.steps, record, last_line - began), flush=True)
             if env.is_main:
                 with open(run / METRICS, "a") as f:
-                    f.write(json.dumps(record) + "\n")
+                    f.write(strict_json(record) + "\n")
         if done % cfg.checkpoint_every == 0 and done < cfg.steps and env.is_main:
             state = _state(done, model, optimizer, scheduler, sampler, time.perf_counter() - t0)
             ckpt.save_checkpoint(run, done, model, state, cfg.keep_checkpoints)
@@ -279,10 +317,17 @@ def load_run(run_dir: str | Path) -> torch.nn.Module:
     from predroute.models.forecast import build_model
 
     run = Path(run_dir)
-    cfg = load_config(run / CONFIG)
+    cfg = load_config(run_config_path(run))
     weights = run / ckpt.FINAL / ckpt.WEIGHTS
     if not weights.is_file():
         raise UserError(f"{weights}: no final weights (has the run in {run} finished? train it again to resume)")
     model = build_model(cfg.model)
-    load_model(model, str(weights), strict=True)
+    try:
+        load_model(model, str(weights), strict=True)
+    except Exception as err:  # noqa: BLE001 - a damaged file raises safetensors' or torch's own kinds
+        raise UserError(f"{weights}: unreadable final weights ({str(err).splitlines()[0][:160]})") from None
+    bad = [name for name, p in model.state_dict().items() if p.is_floating_point() and not torch.isfinite(p).all()]
+    if bad:
+        raise UserError(f"{weights}: non-finite weights ({bad[0]} and {len(bad) - 1} more): the run diverged; "
+                        "train it again with a lower --lr")
     return model.eval()

@@ -26,8 +26,9 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
-from predroute.errors import UserError
-from predroute.models.forecast import MODEL_PRESETS, ForecastModelConfig
+from predroute.errors import UserError, check_number
+from predroute.io import atomic_json, read_text
+from predroute.models.config import MODEL_PRESETS, ForecastModelConfig
 
 
 @dataclass(frozen=True)
@@ -56,12 +57,17 @@ class TrainConfig:
     log_every: int = 10  # steps between lines of metrics.jsonl
 
     def __post_init__(self) -> None:
-        positive = ("steps", "batch_size", "checkpoint_every", "log_every", "keep_checkpoints")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise UserError(f"TrainConfig.{name}: expected a positive integer, got {getattr(self, name)}")
-        if self.warmup < 0:
-            raise UserError(f"TrainConfig.warmup: expected >= 0, got {self.warmup}")
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every", "keep_checkpoints", "horizon",
+                     "data_episodes", "data_size"):
+            check_number(f"TrainConfig.{name}", getattr(self, name), low=1, integer=True)
+        for name in ("warmup", "seed", "data_seed", "prepare_frames", "num_threads"):
+            check_number(f"TrainConfig.{name}", getattr(self, name), low=0, integer=True)
+        check_number("TrainConfig.lr", self.lr, low=0, low_open=True)
+        check_number("TrainConfig.weight_decay", self.weight_decay, low=0)
+        if len(self.betas) != 2:
+            raise UserError(f"TrainConfig.betas: expected two coefficients, got {self.betas}")
+        for beta in self.betas:
+            check_number("TrainConfig.betas", beta, low=0, high=1, high_open=True)
         model_h = getattr(self.model, "horizon", self.horizon)
         if model_h != self.horizon:
             raise UserError(
@@ -108,7 +114,10 @@ def config_from_dict(data: dict, cls: type = TrainConfig, where: str = "config")
     unknown = sorted(set(data) - names)
     if unknown:
         raise UserError(f"{where}: unknown field(s) {', '.join(unknown)} for {cls.__name__}")
-    return cls(**{k: _from_json(v, hints[k]) for k, v in data.items()})
+    try:
+        return cls(**{k: _from_json(v, hints[k]) for k, v in data.items()})
+    except TypeError as err:  # a required field missing, e.g. a config.json without "model"
+        raise UserError(f"{where}: {err}") from None
 
 
 def _from_json(value, hint):
@@ -126,10 +135,8 @@ def _from_json(value, hint):
 
 
 def save_config(cfg: TrainConfig, path: Path) -> None:
-    """Write `cfg` as JSON, atomically."""
-    from predroute.train.checkpoint import atomic_write_text
-
-    atomic_write_text(Path(path), json.dumps(config_to_dict(cfg), indent=2, sort_keys=True) + "\n")
+    """Write `cfg` as strict JSON, atomically (every number is finite: `TrainConfig.__post_init__`)."""
+    atomic_json(Path(path), config_to_dict(cfg), indent=2, fsync=True, sort_keys=True)
 
 
 def load_config(path: Path) -> TrainConfig:
@@ -138,7 +145,9 @@ def load_config(path: Path) -> TrainConfig:
     if not path.is_file():
         raise UserError(f"{path}: no such config file (expected a run directory's config.json)")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(read_text(path, "run config"))
     except json.JSONDecodeError as err:
         raise UserError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object (a run directory's config.json)")
     return config_from_dict(data, where=str(path))
