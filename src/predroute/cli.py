@@ -73,7 +73,9 @@ def _unknown(argv: list[str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        return _main(list(sys.argv[1:] if argv is None else argv))
+        status = _main(list(sys.argv[1:] if argv is None else argv))
+        sys.stdout.flush()  # here, not at interpreter exit, where a closed pipe could not be caught
+        return status
     except BrokenPipeError:
         return _broken_pipe()
 

@@ -27,9 +27,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from predroute.errors import UserError
-
-READOUT_SITES = ("vision", "special", "aligned")
-SPECIAL_INDEX = ("learned", "native", "anchored")
+from predroute.names import READOUT_SITES, SPECIAL_INDEX
 
 
 def special_positions(scheme: str, n_special: int, n_visual: int, native_start: int | None = None,

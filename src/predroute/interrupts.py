@@ -5,12 +5,15 @@ is inside a finalizer or a weakref callback (h5py closes its objects from those)
 printed as "Exception ignored in: ..." and lost, and the command runs on. `install()` replaces the
 handler with one that also sets a flag, and long loops call `check()` at safe points (each episode,
 each training step, before an output is renamed into place), so an interrupt lost once is raised at
-the next of them; `predroute.cli` turns it into `predroute: interrupted` and exit status 130.
+the next of them; `predroute.cli` turns it into `predroute: interrupted` and exit status 130. The
+"Exception ignored" report of such a lost interrupt is silenced (`sys.unraisablehook`): it is not
+lost any more, and the user sees one line, not a traceback.
 """
 
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 
 _interrupted = False
@@ -26,6 +29,19 @@ def install() -> None:
     """Use the remembering SIGINT handler (main thread only; elsewhere a no-op)."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, _handler)
+        if sys.unraisablehook is not _unraisable:
+            _previous.append(sys.unraisablehook)
+            sys.unraisablehook = _unraisable
+
+
+_previous: list = []
+
+
+def _unraisable(info) -> None:
+    """Drop the report of an interrupt raised inside a finalizer (the flag keeps it); pass on the rest."""
+    if _interrupted and info.exc_type is KeyboardInterrupt:
+        return
+    (_previous[-1] if _previous else sys.__unraisablehook__)(info)
 
 
 def interrupted() -> bool:

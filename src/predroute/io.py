@@ -44,7 +44,10 @@ def atomic_path(path: str | os.PathLike, suffix: str = "", fsync: bool = False) 
     `suffix` keeps an extension some writers require (np.savez adds ".npz" otherwise); `fsync`
     flushes the file to disk before the rename (checkpoints)."""
     path = _writable_target(path)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}-", suffix=suffix + ".tmp")
+    try:
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}-", suffix=suffix + ".tmp")
+    except OSError as err:
+        raise UserError(f"{path}: cannot write here ({err.strerror})") from None
     os.close(fd)
     tmp = Path(name)
     try:
@@ -104,6 +107,24 @@ def _writable_target(path: str | os.PathLike, folder: bool = False) -> Path:
             break
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale(path.parent, path.name)
+    return path
+
+
+def check_writable(path: str | os.PathLike, folder: bool = False) -> Path:
+    """Fail early, before any long computation, when `path` cannot be written: a UserError naming it
+    (a read-only or full file system, a file where a folder goes). Folders it had to make for the probe
+    are removed again when it fails."""
+    path = Path(path)
+    made = [p for p in [path.parent, *path.parent.parents] if not p.exists()]
+    try:
+        path = _writable_target(path, folder)
+        with tempfile.TemporaryFile(dir=path.parent, prefix=f".{path.name}.{os.getpid()}-probe"):
+            pass
+    except OSError as err:
+        for p in made:  # innermost first
+            with contextlib.suppress(OSError):
+                p.rmdir()
+        raise UserError(f"{path}: cannot write here ({err.strerror})") from None
     return path
 
 

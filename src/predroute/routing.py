@@ -24,7 +24,8 @@ import math
 import torch
 from torch import Tensor
 
-ROUTES = ("native", "block", "shuffle", "pool16", "pool4", "pool1")
+from predroute.names import ROUTES
+
 # region-grid side for each pooled route: Pool-k has k regions
 POOL_GRID = {"pool16": 4, "pool4": 2, "pool1": 1}
 

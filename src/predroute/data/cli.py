@@ -23,6 +23,7 @@ from predroute.data.hdf5 import (
 )
 from predroute.data.schema import Episode
 from predroute.errors import UserError
+from predroute.io import check_writable
 
 
 def _tabletop():
@@ -104,6 +105,7 @@ def check_output_file(out: Path, flag: str, force: bool) -> None:
             break
     if out.exists() and not force:
         raise UserError(f"{flag} {out}: exists; choose another path, or add --force to replace it")
+    check_writable(out)
 
 
 # ------------------------------------------------------------------------------------------ inspect

@@ -22,13 +22,10 @@ import os
 from pathlib import Path
 from typing import Annotated, Literal
 
-import torch
 import tyro
-from tqdm.auto import tqdm
 
-from predroute.diagnostics import credit
 from predroute.errors import UserError, check_number
-from predroute.io import atomic_json, strict_json
+from predroute.io import atomic_json, check_writable, strict_json
 from predroute.stats.aggregate import format_cell, seed_cell
 
 INTERFACES = ("vision", "special", "shuffled")
@@ -63,6 +60,11 @@ def init_config(preset: str, interface: str):
 
 def audit_model(model, frames_t, frames_th, grid: int, batch: int, seed: int) -> dict:
     """Per-sample credit diagnostics of `model` (its `credit_terms`) over all clips, `batch` at a time."""
+    import torch
+    from tqdm.auto import tqdm
+
+    from predroute.diagnostics import credit
+
     gen = torch.Generator().manual_seed(seed)
     shares, shuffled, ranks, routing, regions = [], [], [], 0.0, 0.0
     n = len(frames_t)
@@ -87,6 +89,8 @@ def _summary(values: list[float]) -> dict:
 
 
 def _write_outputs(out: Path, result: dict, routing, regions, grid: int, source: int, name: str) -> None:
+    from predroute.diagnostics import credit
+
     out.mkdir(parents=True, exist_ok=True)
     share = {name: result["same_region_share"]["mean"]}
     credit.plot_credit_maps({name: credit.credit_map(routing, source)}, source, grid,
@@ -130,14 +134,18 @@ def audit_credit(
         out: folder for credit.json, credit_map.png and region_routing.png.
         json: print the result as one JSON object.
     """
-    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
     for flag, value in (("--clips", clips), ("--batch", batch), ("--episodes", episodes), ("--grid", grid)):
         check_number(flag, value, low=1, integer=True)
     if not 0 <= source < grid * grid:
         raise UserError(f"--source {source}: expected a region index in 0..{grid * grid - 1}")
     if init == (run is not None):
         raise UserError("audit credit: give either a RUN directory or --init (not both)")
+    import torch  # here, after the flags are checked: a wrong flag answers without loading torch
+
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
     models, name, cfg = (_init_models(preset, interface, seeds) if init else _run_model(run))
+    if out is not None:
+        check_writable(Path(out) / "credit.json")  # before the audit, which may take minutes
     frames_t, frames_th = clip_batch(suite, cfg.model.image_size, cfg.horizon, clips, episodes, data_seed)
     per_seed, routing, regions = [], 0.0, 0.0
     for seed, model in models:

@@ -11,12 +11,14 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from predroute.errors import UserError, check_number
-from predroute.interfaces import READOUT_SITES, SPECIAL_INDEX
 from predroute.io import read_text
-from predroute.models.vit import VisionTransformer
-from predroute.routing import ROUTES
+from predroute.names import READOUT_SITES, ROUTES, SPECIAL_INDEX
+
+if TYPE_CHECKING:  # torch only where a model is built, so that configs (and flag checks) stay light
+    from predroute.models.vit import VisionTransformer
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,8 @@ MODEL_PRESETS = {"paper": PAPER_MODEL, "cpu": CPU_MODEL, "smoke": SMOKE_MODEL}
 
 def visual_stream(cfg: ForecastModelConfig) -> VisionTransformer:
     """The visual-stream ViT of a config (Table B.1 shapes)."""
+    from predroute.models.vit import VisionTransformer
+
     return VisionTransformer(cfg.image_size, cfg.patch_size, cfg.depth, cfg.width, cfg.heads,
                              cfg.positions, cfg.mlp_ratio, cfg.rope_base)
 

@@ -43,7 +43,8 @@ def forecast(
     launcher: Literal["local", "slurm"] = "local",
     nproc: int = 1,
     jobs: int = 1,
-    slurm_partition: str | None = None,
+    slurm_partition: Annotated[str | None, tyro.conf.arg(metavar="STR",
+                                                         help_behavior_hint="(default: the cluster's)")] = None,
     slurm_timeout_min: int = 240,
     slurm_gpus: int = 1,
 ) -> int:
@@ -76,6 +77,7 @@ def forecast(
         slurm_timeout_min: Slurm wall-clock limit per job, minutes.
         slurm_gpus: GPUs per Slurm job.
     """
+    from predroute.train.data import user_data_path
     from predroute.train.presets import get_preset
 
     cfg = get_preset(preset)
@@ -83,7 +85,7 @@ def forecast(
                       untied=untied, target=None if target is None else resolved_target(target), horizon=horizon)
     train_over = dict(horizon=horizon, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, num_threads=num_threads,
-                      data=None if data is None else str(Path(data).expanduser().resolve()))
+                      data=None if data is None else str(user_data_path(data)))
     cfg = override(cfg, model_over, train_over)
     root = Path(out) if out is not None else default_out(preset, cfg)
     check_out(root)

@@ -59,11 +59,16 @@ def cached_tabletop(suite: str, episodes: int, size: int, seed: int) -> Path:
 def data_path(cfg) -> Path:
     """The file or folder the run trains on: `cfg.data`, or the (generated) tabletop cache."""
     if cfg.data is not None:
-        path = Path(cfg.data).expanduser()
-        if not path.exists():
-            raise UserError(f"--data {cfg.data}: no such file or folder (expected LIBERO-layout HDF5)")
-        return path
+        return user_data_path(cfg.data)
     return cached_tabletop(cfg.data_suite, cfg.data_episodes, cfg.data_size, cfg.data_seed)
+
+
+def user_data_path(data: str | os.PathLike) -> Path:
+    """`--data` made absolute (so that the run's config names the file however it was typed); it must exist."""
+    path = Path(data).expanduser().resolve()
+    if not path.exists():
+        raise UserError(f"--data {data}: no such file or folder (expected LIBERO-layout HDF5)")
+    return path
 
 
 def load_episodes(path: Path, size: int) -> list[Episode]:

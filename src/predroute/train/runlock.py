@@ -95,5 +95,6 @@ def check_finite(step: int, loss: torch.Tensor, model: torch.nn.Module) -> None:
 
 
 def _non_finite(step: int, what: str) -> str:
-    return (f"step {step}: non-finite {what}; stopped before the optimizer step, so the weights and "
-            "checkpoints hold no NaN (resume continues from the last checkpoint: lower --lr or check the data)")
+    return (f"step {step}: non-finite {what}; stopped before the optimizer step, so no weights or checkpoint "
+            "hold it: train again with a lower --lr into a new --out (this folder's config keeps its lr), "
+            "or check the data")
