@@ -129,6 +129,10 @@ GEN = ("data", "generate", "--episodes", "2", "--size", "16")
 CASES = [
     Case("unknown command", ("bogus",), r"unknown command 'bogus'; expected one of: data generate"),
     Case("unknown subcommand", ("data", "bogus"), r"unknown command 'data bogus'; expected one of: data generate, data inspect"),
+    Case("not a number", (*SMOKE, "--steps", "abc"), r"Error parsing --steps: no type matching INT .* --help\)$"),
+    Case("unknown flag", (*SMOKE, "--bogus", "1"), r"Unrecognized options: --bogus, 1"),
+    Case("missing required flags", ("protocol", "sheets", "--policies", "a", "b"),
+         r"missing required option\(s\) --blocks, --out \(see predroute protocol sheets --help\)"),
     Case("gamma nan", (*SMOKE, "--gamma", "nan", "--out", "{d}/r"), r"--gamma nan: expected a finite number"),
     Case("lr inf", (*SMOKE, "--lr", "inf", "--out", "{d}/r"), r"--lr inf: expected a finite number"),
     Case("lr negative", (*SMOKE, "--lr", "-1", "--out", "{d}/r"), r"--lr -1.0: expected a value > 0"),
@@ -325,10 +329,12 @@ def test_non_finite_loss_stops_naming_the_step_with_finite_checkpoints(tmp_path)
 def test_resume_falls_back_to_the_previous_checkpoint_when_the_newest_is_truncated(tmp_path):
     from safetensors.torch import load_file
 
-    write_data(tmp_path / "data.hdf5")
-    args = [*SMOKE, "--data", "data.hdf5", "--out", "R"]  # 6 steps, checkpoints at 2 and 4
-    assert train_cli(args, tmp_path)[0] == 0
-    run = tmp_path / "R"
+    from predroute.train import get_preset, train
+
+    data = write_data(tmp_path / "data.hdf5")
+    run = tmp_path / "R"  # 6 steps, checkpoints at 2 and 4: trained here, as the command would
+    train(dataclasses.replace(get_preset("smoke"), data=str(data.resolve())), run)
+    args = [*SMOKE, "--data", "data.hdf5", "--out", "R"]
     whole = load_file(str(run / "final" / "model.safetensors"))
     newest = run / "checkpoints" / "step_0000004" / "model.safetensors"
     newest.write_bytes(newest.read_bytes()[:100])  # cut short

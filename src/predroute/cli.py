@@ -93,13 +93,13 @@ def _main(argv: list[str]) -> int:
     key, rest = found
     from predroute import interrupts
 
-    interrupts.install()
-    result = _run(key, rest, debug)
-    if isinstance(result, int) and result in (2, 130, 141):
-        return result
-    if interrupts.interrupted():  # every check point passed, but the interrupt came: still not a success
-        print("predroute: interrupted", file=sys.stderr)
-        return 130
+    with interrupts.installed():
+        result = _run(key, rest, debug)
+        if isinstance(result, int) and result in (2, 130, 141):
+            return result
+        if interrupts.interrupted():  # every check point passed, yet the interrupt came: no success
+            print("predroute: interrupted", file=sys.stderr)
+            return 130
     if os.environ.get("PREDROUTE_DEBUG_RESULT") and result is not None:
         print(result)
     return 0 if not isinstance(result, int) else result
@@ -107,13 +107,12 @@ def _main(argv: list[str]) -> int:
 
 def _run(key: tuple[str, ...], rest: list[str], debug: bool):
     """Run one command; user errors, path errors and Ctrl-C become one line and an exit status."""
-    import tyro
-
     from predroute.errors import UserError
 
+    prog = "predroute " + " ".join(key)
     try:
-        fn = _load(COMMANDS[key])
-        return tyro.cli(fn, args=rest, prog="predroute " + " ".join(key))
+        command = _parse(_load(COMMANDS[key]), rest, prog)
+        return command() if callable(command) else command
     except BrokenPipeError:
         raise
     except KeyboardInterrupt:
@@ -124,6 +123,48 @@ def _run(key: tuple[str, ...], rest: list[str], debug: bool):
         _debug_trace(debug)
         print(f"predroute: error: {_one_line(err)}", file=sys.stderr)
         return 2
+
+
+def _parse(fn, rest: list[str], prog: str):
+    """The command with its flags bound (a callable), parsed by tyro; `--help` prints and ends with 0
+    (returned as the status); a parse error is one line `predroute: error: ...` and status 2, not
+    tyro's framed box (kept for --help)."""
+    import contextlib
+    import functools
+    import io
+
+    import tyro
+
+    @functools.wraps(fn)  # same signature, annotations and docstring: tyro builds the same flags
+    def bind(*args, **kwargs):
+        return functools.partial(fn, *args, **kwargs)
+
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            return tyro.cli(bind, args=rest, prog=prog)
+    except SystemExit as end:
+        if end.code in (0, None):
+            return 0
+        print(f"predroute: error: {_tyro_line(box.getvalue())} (see {prog} --help)", file=sys.stderr)
+        return 2
+
+
+def _tyro_line(text: str) -> str:
+    """The first paragraph of a tyro error box, on one line; the flag names of a 'Required options' box."""
+    lines = [line.strip().strip("│╭╰").strip() for line in text.splitlines()]
+    title = next((" ".join("".join(c for c in line if c.isalnum() or c == " ").split())
+                  for line in text.splitlines() if "╭" in line), "")
+    body = []
+    for line in lines[1:] if title else lines:
+        if line.startswith(("─", "Got errors")) or "╰" in line:
+            break
+        body.append(line)
+    if title == "Required options":
+        flags = [line.split()[0] for line in body if line.startswith("--")]
+        return "missing required option(s) " + ", ".join(flags)
+    message = " ".join(" ".join(body).split()).replace("{None}|", "").replace("'None', ", "")
+    return message or "invalid arguments"
 
 
 def _one_line(err: Exception) -> str:

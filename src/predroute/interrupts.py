@@ -2,7 +2,7 @@
 
 Python's default handler raises KeyboardInterrupt wherever the main thread happens to be; when that
 is inside a finalizer or a weakref callback (h5py closes its objects from those), the exception is
-printed as "Exception ignored in: ..." and lost, and the command runs on. `install()` replaces the
+printed as "Exception ignored in: ..." and lost, and the command runs on. `installed()` replaces the
 handler with one that also sets a flag, and long loops call `check()` at safe points (each episode,
 each training step, before an output is renamed into place), so an interrupt lost once is raised at
 the next of them; `predroute.cli` turns it into `predroute: interrupted` and exit status 130. The
@@ -12,9 +12,11 @@ lost any more, and the user sees one line, not a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 
 _interrupted = False
 
@@ -25,27 +27,37 @@ def _handler(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def install() -> None:
-    """Use the remembering SIGINT handler (main thread only; elsewhere a no-op)."""
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, _handler)
-        if sys.unraisablehook is not _unraisable:
-            _previous.append(sys.unraisablehook)
-            sys.unraisablehook = _unraisable
-
-
-_previous: list = []
-
-
-def _unraisable(info) -> None:
-    """Drop the report of an interrupt raised inside a finalizer (the flag keeps it); pass on the rest."""
-    if _interrupted and info.exc_type is KeyboardInterrupt:
+@contextlib.contextmanager
+def installed() -> Iterator[None]:
+    """Use the remembering SIGINT handler (and silence the reports of swallowed interrupts) for the
+    block, from a clean flag; the previous handler and hook come back afterwards. Off the main thread,
+    where signals cannot be handled, the block runs unchanged."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
         return
-    (_previous[-1] if _previous else sys.__unraisablehook__)(info)
+    reset()
+    handler, hook = signal.signal(signal.SIGINT, _handler), sys.unraisablehook
+    sys.unraisablehook = _unraisable(hook)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, handler)
+        sys.unraisablehook = hook
+        reset()  # outside the block a library caller's own Ctrl-C handling applies
+
+
+def _unraisable(previous):
+    def hook(info) -> None:
+        """Drop the report of an interrupt raised inside a finalizer (the flag keeps it); pass on the rest."""
+        if _interrupted and info.exc_type is KeyboardInterrupt:
+            return
+        previous(info)
+
+    return hook
 
 
 def interrupted() -> bool:
-    """Whether a SIGINT arrived since `install()` (or the last `reset()`)."""
+    """Whether a SIGINT arrived inside the current `installed()` block."""
     return _interrupted
 
 

@@ -148,9 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     if len(args) != 1:
         print("usage: python -m predroute.train.launch RUN_DIR", file=sys.stderr)
         return 2
-    interrupts.install()
     try:
-        train(load_config(run_config_path(args[0])), args[0])
+        with interrupts.installed():
+            train(load_config(run_config_path(args[0])), args[0])
     except UserError as err:
         print(f"predroute: error: {err}", file=sys.stderr)
         return 2
