@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-TIMEOUT_S = 60
+TIMEOUT_S = 120  # per command; they take seconds, unless the machine is heavily shared
+PARALLEL = 6  # table cases at once (each mostly imports torch: more only thrashes a small machine)
 
 
 def cli_env(cache: Path) -> dict:
@@ -176,28 +177,30 @@ CASES = [
 
 @pytest.fixture(scope="module")
 def outcomes(tmp_path_factory) -> dict[str, tuple]:
-    """Start every case at once; (returncode, stderr, files before, files after, folder) per case."""
+    """Run every case, PARALLEL at a time; (returncode, stderr, files before, files after, folder) each."""
     root = tmp_path_factory.mktemp("bad_inputs")
-    running = {}
-    for i, case in enumerate(CASES):
-        d = root / f"case{i:02d}"
-        d.mkdir()
-        if case.setup is not None:
-            case.setup(d)
-        before = snapshot(d)
-        args = [a.replace("{d}", str(d)) for a in case.args]
-        proc = start(args, d, root / "cache")
-        if case.pipe_closed:
-            proc.stdout.close()  # the reader went away before the first line was written
-        running[case.name] = (proc, d, before)
-    out = {}
-    for name, (proc, d, before) in running.items():
-        try:
-            _, stderr = proc.communicate(timeout=TIMEOUT_S)  # a closed stdout is left alone
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            stderr = "timed out"
-        out[name] = (proc.returncode, stderr, before, snapshot(d), d)
+    pending, running, out = list(enumerate(CASES)), {}, {}
+    while pending or running:
+        while pending and len(running) < PARALLEL:
+            i, case = pending.pop(0)
+            d = root / f"case{i:02d}"
+            d.mkdir()
+            if case.setup is not None:
+                case.setup(d)
+            before = snapshot(d)
+            proc = start([a.replace("{d}", str(d)) for a in case.args], d, root / "cache")
+            if case.pipe_closed:
+                proc.stdout.close()  # the reader went away before the first line was written
+            running[case.name] = (proc, d, before, time.monotonic())
+        time.sleep(0.02)
+        for name, (proc, d, before, t0) in list(running.items()):
+            if proc.poll() is None and time.monotonic() - t0 < TIMEOUT_S:
+                continue
+            if proc.poll() is None:
+                proc.kill()
+            _, stderr = proc.communicate()  # a closed stdout is left alone; the outputs fit the pipes
+            out[name] = (proc.returncode, stderr if proc.returncode != -9 else "timed out", before, snapshot(d), d)
+            del running[name]
     return out
 
 

@@ -24,11 +24,14 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("data", "generate"): "predroute.data.cli:generate",
     ("data", "inspect"): "predroute.data.cli:inspect",
     ("train", "forecast"): "predroute.train.cli:forecast",
+    ("train", "policy"): "predroute.train.cli:policy",
     ("study", "rq1"): "predroute.studies.rq1:main",
     ("study", "rq2"): "predroute.studies.rq2:main",
     ("audit", "credit"): "predroute.diagnostics.credit_cli:audit_credit",
     ("protocol", "sheets"): "predroute.stats.protocol_cli:sheets",
     ("protocol", "score"): "predroute.stats.protocol_cli:score",
+    ("eval", "policy"): "predroute.eval.evaluate:evaluate_policy",
+    ("eval", "curve"): "predroute.eval.curve:learning_curve",
     ("report",): "predroute.report.cli:report",
 }
 

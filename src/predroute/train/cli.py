@@ -19,6 +19,11 @@ def Preset(kind: type[T], choices: str | None = None) -> type[T | None]:  # noqa
     return Annotated[kind | None, tyro.conf.arg(metavar=choices, help_behavior_hint="(default: the preset's)")]
 
 
+Seeds = Annotated[tuple[int, ...] | None, tyro.conf.arg(metavar="INT [INT ...]",
+                                                       help_behavior_hint="(default: one run, --seed)")]
+SlurmPartition = Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: the cluster's)")]
+
+
 def forecast(
     preset: str = "cpu",
     interface: Preset(Literal["vision", "special", "aligned"], "{vision,special,aligned}") = None,
@@ -28,8 +33,7 @@ def forecast(
     untied: Preset(bool, "{True,False}") = None,
     target: Preset(str, "STR") = None,
     seed: int = 0,
-    seeds: Annotated[tuple[int, ...] | None, tyro.conf.arg(metavar="INT [INT ...]",
-                                                            help_behavior_hint="(default: one run, --seed)")] = None,
+    seeds: Seeds = None,
     horizon: Preset(int, "INT") = None,
     data: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")] = None,
     out: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")] = None,
@@ -43,8 +47,7 @@ def forecast(
     launcher: Literal["local", "slurm"] = "local",
     nproc: int = 1,
     jobs: int = 1,
-    slurm_partition: Annotated[str | None, tyro.conf.arg(metavar="STR",
-                                                         help_behavior_hint="(default: the cluster's)")] = None,
+    slurm_partition: SlurmPartition = None,
     slurm_timeout_min: int = 240,
     slurm_gpus: int = 1,
 ) -> int:
@@ -78,6 +81,9 @@ def forecast(
         slurm_gpus: GPUs per Slurm job.
     """
     from predroute.train.data import user_data_path
+
+    check_paths_and_seeds(out, seeds)  # before the presets (and torch) are imported
+    data = None if data is None else user_data_path(data)
     from predroute.train.presets import get_preset
 
     cfg = get_preset(preset)
@@ -85,16 +91,84 @@ def forecast(
                       untied=untied, target=None if target is None else resolved_target(target), horizon=horizon)
     train_over = dict(horizon=horizon, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, num_threads=num_threads,
-                      data=None if data is None else str(user_data_path(data)))
+                      data=None if data is None else str(data))
     cfg = override(cfg, model_over, train_over)
-    root = Path(out) if out is not None else default_out(preset, cfg)
-    check_out(root)
-    if seeds is not None and len(set(seeds)) != len(seeds):
-        twice = sorted({s for s in seeds if seeds.count(s) > 1})
-        raise UserError(f"--seeds {' '.join(map(str, seeds))}: seed(s) {', '.join(map(str, twice))} given "
-                        "more than once; each seed trains one run folder")
-    runs = [(dataclasses.replace(cfg, seed=s), root / f"seed_{s}") for s in seeds] if seeds else [
-        (dataclasses.replace(cfg, seed=seed), root)]
+    runs = seed_runs(cfg, seed, seeds, Path(out) if out is not None else default_out(preset, cfg))
+    for run in launch_runs(runs, launcher, nproc, jobs, slurm_partition, slurm_timeout_min, slurm_gpus):
+        print(run)
+    return 0
+
+
+def policy(
+    interface: Literal["none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled"] = "none",
+    preset: Literal["paper", "cpu", "smoke"] = "cpu",
+    seed: int = 0,
+    seeds: Seeds = None,
+    data: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")] = None,
+    out: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")] = None,
+    demos_per_task: Preset(int, "INT") = None,
+    wrist: Preset(bool, "{True,False}") = None,
+    forecast_weight: Preset(float, "FLOAT") = None,
+    time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
+    steps: Preset(int, "INT") = None,
+    batch_size: Preset(int, "INT") = None,
+    lr: Preset(float, "FLOAT") = None,
+    warmup: Preset(int, "INT") = None,
+    checkpoint_every: Preset(int, "INT") = None,
+    keep_checkpoints: Preset(int, "INT") = None,
+    device: Preset(Literal["auto", "cpu", "cuda"], "{auto,cpu,cuda}") = None,
+    num_threads: Preset(int, "INT") = None,
+    launcher: Literal["local", "slurm"] = "local",
+    nproc: int = 1,
+    jobs: int = 1,
+    slurm_partition: SlurmPartition = None,
+    slurm_timeout_min: int = 240,
+    slurm_gpus: int = 1,
+) -> int:
+    """Train the compact pi0.5-style VLA policy with a prediction interface (Section 6, Appendix D.1).
+
+    Args:
+        interface: none (action only) | special16 | special_full | anchored_full | vision | vision_shuffled.
+        preset: paper (GPU: the paper's 10,000 x 32 schedule) | cpu (one core, under an hour) | smoke (seconds).
+        seed: training seed of a single run (written to --out itself).
+        seeds: several training seeds; each trains into OUT/seed_<s>.
+        data: LIBERO-layout HDF5 file or folder; default: generate (and cache) demonstrations of the four
+            tabletop suites with main and wrist cameras.
+        out: run directory (default runs/policy-<preset>-<interface>).
+        demos_per_task: generated demonstrations per tabletop task.
+        wrist: whether the wrist camera enters the prefix (--no-wrist: main camera only).
+        forecast_weight: lambda, the weight of the forecast loss added to flow matching.
+        time_conditioning: adanorm (pi0.5) | concat (pi0).
+        steps: optimizer steps.
+        batch_size: global batch (split over --nproc ranks).
+        lr: peak learning rate.
+        warmup: warm-up steps.
+        checkpoint_every: steps between checkpoints.
+        keep_checkpoints: most recent checkpoints kept (more: a learning curve over them, see README).
+        device: auto | cpu | cuda.
+        num_threads: torch threads per process (0 = torch's default).
+        launcher: where several seeds (or --nproc > 1) run: local processes or Slurm (submitit).
+        nproc: DDP processes per run (torchrun locally, tasks per job on Slurm).
+        jobs: local runs at the same time.
+        slurm_partition: Slurm partition.
+        slurm_timeout_min: Slurm wall-clock limit per job, minutes.
+        slurm_gpus: GPUs per Slurm job.
+    """
+    from predroute.train.data import user_data_path
+
+    check_paths_and_seeds(out, seeds)
+    data = None if data is None else user_data_path(data)
+    from predroute.train.presets import get_policy_preset
+
+    cfg = get_policy_preset(preset)
+    model_over = dict(interface=interface, wrist=wrist, forecast_weight=forecast_weight,
+                      time_conditioning=time_conditioning)
+    train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
+                      checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
+                      demos_per_task=demos_per_task,
+                      data=None if data is None else str(data))
+    cfg = override(cfg, model_over, train_over)
+    runs = seed_runs(cfg, seed, seeds, Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}")
     for run in launch_runs(runs, launcher, nproc, jobs, slurm_partition, slurm_timeout_min, slurm_gpus):
         print(run)
     return 0
@@ -108,13 +182,32 @@ def override(cfg, model_over: dict, train_over: dict):
         model = dataclasses.replace(cfg.model, **model_over)
         return dataclasses.replace(cfg, model=model, **train_over)
     except (TypeError, ValueError) as err:  # an unknown field or a value the config rejects
-        raise UserError(f"train forecast: {err}") from None
+        raise UserError(f"train: {err}") from None
     except UserError as err:  # name the flag the user typed, not only the config field it sets
         given = {**model_over, **train_over}
         field = str(err).split(":", 1)[0].rsplit(".", 1)[-1]
         if field in given:
             raise UserError(f"--{field.replace('_', '-')} {given[field]}: {str(err).split(': ', 1)[-1]}") from None
         raise
+
+
+def check_paths_and_seeds(out: Path | None, seeds: tuple[int, ...] | None) -> None:
+    """Refuse, before anything starts, an --out that is a file (or lies under one) and a repeated seed
+    (two processes would train one folder)."""
+    if out is not None:
+        check_out(Path(out))
+    if seeds is not None and len(set(seeds)) != len(seeds):
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise UserError(f"--seeds {' '.join(map(str, seeds))}: seed(s) {', '.join(map(str, twice))} given "
+                        "more than once; each seed trains one run folder")
+
+
+def seed_runs(cfg, seed: int, seeds: tuple[int, ...] | None, root: Path) -> list:
+    """[(cfg, run folder)]: one run in `root`, or one per seed in root/seed_<s>."""
+    check_paths_and_seeds(root, seeds)
+    if seeds:
+        return [(dataclasses.replace(cfg, seed=s), root / f"seed_{s}") for s in seeds]
+    return [(dataclasses.replace(cfg, seed=seed), root)]
 
 
 def resolved_target(spec: str) -> str:
