@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-TIMEOUT_S = 120  # per command; they take seconds, unless the machine is heavily shared
-PARALLEL = 6  # table cases at once (each mostly imports torch: more only thrashes a small machine)
+TIMEOUT_S = 300  # per command: they take seconds, but a shared machine may give them little of its CPU
+PARALLEL = 4  # table cases at once (several import torch: more only thrashes a small machine)
 
 
 def cli_env(cache: Path) -> dict:
@@ -137,11 +137,8 @@ CASES = [
     Case("gamma nan", (*SMOKE, "--gamma", "nan", "--out", "{d}/r"), r"--gamma nan: expected a finite number"),
     Case("lr inf", (*SMOKE, "--lr", "inf", "--out", "{d}/r"), r"--lr inf: expected a finite number"),
     Case("lr negative", (*SMOKE, "--lr", "-1", "--out", "{d}/r"), r"--lr -1.0: expected a value > 0"),
-    Case("batch size 0", (*SMOKE, "--batch-size", "0", "--out", "{d}/r"), r"--batch-size 0: expected a value >= 1"),
-    Case("warmup negative", (*SMOKE, "--warmup", "-3", "--out", "{d}/r"), r"--warmup -3: expected a value >= 0"),
-    Case("horizon 0", (*SMOKE, "--horizon", "0", "--out", "{d}/r"), r"--horizon 0: expected a value >= 1"),
-    Case("unknown preset", ("train", "forecast", "--preset", "huge"), r"unknown preset 'huge'"),
-    Case("nproc 0", (*SMOKE, "--nproc", "0", "--out", "{d}/r"), r"--nproc 0 / --jobs 1: expected positive"),
+    Case("policy duplicate seeds", ("train", "policy", "--preset", "smoke", "--seeds", "1", "1"),
+         r"--seeds 1 1: seed\(s\) 1 given more than once"),
     Case("duplicate seeds", (*SMOKE, "--seeds", "0", "0", "--jobs", "2", "--out", "{d}/r"),
          r"--seeds 0 0: seed\(s\) 0 given more than once"),
     Case("missing data", (*SMOKE, "--data", "bad/missing.hdf5", "--out", "D"), r"--data bad/missing.hdf5: no such file"),
@@ -151,7 +148,6 @@ CASES = [
     Case("generate over a file", (*GEN, "--out", "{d}/afile"), r"afile: exists; choose another path, or add --force",
          some_file),
     Case("generate read-only", (*GEN, "--out", "/sys/predroute-test.hdf5"), r"/sys/predroute-test.hdf5: cannot write here"),
-    Case("generate 0 episodes", ("data", "generate", "--episodes", "0", "--out", "{d}/x.hdf5"), r"--episodes 0"),
     Case("generate bad perturbation", (*GEN, "--perturb", "position:nan", "--out", "{d}/x.hdf5"),
          r"--perturb: magnitude of 'position' must be a finite number"),
     Case("inspect missing", ("data", "inspect", "{d}/none.hdf5"), r"none.hdf5"),
@@ -162,14 +158,11 @@ CASES = [
     Case("sheets --force, other key", ("protocol", "sheets", "--policies", "base", "vision", "--blocks",
                                        "{d}/blocks.csv", "--trials", "2", "--seed", "1", "--out", "{d}/eval",
                                        "--force"), r"belongs to other policies, blocks, trials, seed", sheets_written),
-    Case("sheets trials 0", ("protocol", "sheets", "--policies", "a", "b", "--blocks", "{d}/blocks.csv", "--trials",
-                             "0", "--out", "{d}/eval"), r"--trials: expected a value >= 1", lambda d: blocks_csv(d)),
     Case("blocks not UTF-8", ("protocol", "sheets", "--policies", "a", "b", "--blocks", "{d}/blocks.csv", "--out",
                               "{d}/eval"), r"blocks.csv: not UTF-8 text \(byte \d+", latin1_blocks),
     Case("trials not UTF-8", ("protocol", "score", "{d}/trials.csv", "--key", "{d}/eval/key/key.json"),
          r"trials.csv: not UTF-8 text \(byte \d+", latin1_trials),
     Case("audit a NaN run", ("audit", "credit", "{d}/run"), r"non-finite weights .* the run diverged", nan_run),
-    Case("audit clips 0", ("audit", "credit", "--init", "--preset", "smoke", "--clips", "0"), r"--clips: expected"),
     Case("audit read-only out", ("audit", "credit", "--init", "--preset", "smoke", "--out", "/sys/predroute-test"),
          r"/sys/predroute-test/credit.json: cannot write here"),
 ]
@@ -215,6 +208,40 @@ def test_bad_input_gives_one_line_and_changes_nothing(case: Case, outcomes):
         assert re.search(case.message.replace("{d}", str(d)), line), line
     assert {k: v for k, v in after.items() if k in before} == before  # byte-identical
     assert set(after) - set(before) <= set(case.creates)
+
+
+# Further values refused by the same checks, run in this process through `predroute.cli.main` (the same
+# code path without a fresh interpreter, so that the table above stays small): (argv, error regex).
+IN_PROCESS = [
+    ((*SMOKE, "--batch-size", "0"), r"--batch-size 0: expected a value >= 1"),
+    ((*SMOKE, "--warmup", "-3"), r"--warmup -3: expected a value >= 0"),
+    ((*SMOKE, "--horizon", "0"), r"--horizon 0: expected a value >= 1"),
+    ((*SMOKE, "--steps", "0"), r"--steps 0: expected a value >= 1"),
+    ((*SMOKE, "--num-threads", "-1"), r"--num-threads -1: expected a value >= 0"),
+    ((*SMOKE, "--checkpoint-every", "0"), r"--checkpoint-every 0: expected a value >= 1"),
+    ((*SMOKE, "--interface", "aligned", "--gamma", "-0.5"), r"--gamma -0.5: expected a value >= 0"),
+    (("train", "forecast", "--preset", "huge"), r"unknown preset 'huge'"),
+    ((*SMOKE, "--nproc", "0"), r"--nproc 0 / --jobs 1: expected positive"),
+    (("train", "policy", "--preset", "smoke", "--lr", "nan"), r"--lr nan: expected a finite number"),
+    (("train", "policy", "--preset", "smoke", "--forecast-weight", "inf"), r"--forecast-weight inf: expected a finite number"),
+    (("data", "generate", "--episodes", "0", "--out", "x.hdf5"), r"--episodes 0"),
+    (("protocol", "sheets", "--policies", "a", "b", "--blocks", "blocks.csv", "--trials", "0", "--out", "e"),
+     r"--trials: expected a value >= 1"),
+    (("protocol", "score", "t.csv", "--key", "k.json", "--n-boot", "0"), r"--n-boot: expected a value >= 1"),
+    (("audit", "credit", "--init", "--preset", "smoke", "--clips", "0"), r"--clips: expected a value >= 1"),
+    (("audit", "credit", "--init", "--preset", "smoke", "--grid", "-2"), r"--grid: expected a value >= 1"),
+]
+
+
+@pytest.mark.parametrize(("argv", "message"), IN_PROCESS, ids=[" ".join(a[2:]) for a, _ in IN_PROCESS])
+def test_numbers_out_of_range_are_one_line_in_process(argv, message, tmp_path, monkeypatch, capsys):
+    from predroute.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    blocks_csv(tmp_path)
+    assert main(list(argv)) == 2
+    assert re.search(message, assert_one_line(capsys.readouterr().err))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocks.csv"]
 
 
 # ------------------------------------------------------------------------------------------ interrupts
