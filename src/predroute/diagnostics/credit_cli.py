@@ -18,18 +18,14 @@ means and counted in `undefined_clips`.
 from __future__ import annotations
 
 import dataclasses
-import json as jsonlib
 import os
 from pathlib import Path
 from typing import Annotated, Literal
 
-import torch
 import tyro
-from tqdm.auto import tqdm
 
-from predroute.diagnostics import credit
-from predroute.errors import UserError
-from predroute.io import atomic_text
+from predroute.errors import UserError, check_number
+from predroute.io import atomic_json, check_writable, strict_json
 from predroute.stats.aggregate import format_cell, seed_cell
 
 INTERFACES = ("vision", "special", "shuffled")
@@ -64,6 +60,11 @@ def init_config(preset: str, interface: str):
 
 def audit_model(model, frames_t, frames_th, grid: int, batch: int, seed: int) -> dict:
     """Per-sample credit diagnostics of `model` (its `credit_terms`) over all clips, `batch` at a time."""
+    import torch
+    from tqdm.auto import tqdm
+
+    from predroute.diagnostics import credit
+
     gen = torch.Generator().manual_seed(seed)
     shares, shuffled, ranks, routing, regions = [], [], [], 0.0, 0.0
     n = len(frames_t)
@@ -88,12 +89,14 @@ def _summary(values: list[float]) -> dict:
 
 
 def _write_outputs(out: Path, result: dict, routing, regions, grid: int, source: int, name: str) -> None:
+    from predroute.diagnostics import credit
+
     out.mkdir(parents=True, exist_ok=True)
     share = {name: result["same_region_share"]["mean"]}
     credit.plot_credit_maps({name: credit.credit_map(routing, source)}, source, grid,
                             out / "credit_map.png", share)
     credit.plot_region_matrices({name: regions}, out / "region_routing.png", share)
-    atomic_text(out / "credit.json", jsonlib.dumps(result, indent=2) + "\n")
+    atomic_json(out / "credit.json", result)
 
 
 def audit_credit(
@@ -117,7 +120,8 @@ def audit_credit(
     Args:
         run: a training run directory (loaded with predroute.train.load_run); omit with --init.
         init: audit untrained initializations of --preset/--interface, one per --seeds.
-        preset: model-shape preset for --init (smoke, cpu, paper).
+        preset: model-shape preset for --init (smoke, cpu, paper). paper by default, unlike `train`'s cpu:
+            an audit at initialization trains nothing, so Table C.1's own architecture is affordable on a CPU.
         interface: vision, special (unindexed special tokens) or shuffled (vision, shuffled route).
         seeds: initialization seeds for --init.
         clips: number of (t, t + h) clips audited.
@@ -130,14 +134,18 @@ def audit_credit(
         out: folder for credit.json, credit_map.png and region_routing.png.
         json: print the result as one JSON object.
     """
-    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
-    if clips < 1 or batch < 1 or episodes < 1:
-        raise UserError("--clips, --batch and --episodes: expected positive integers")
+    for flag, value in (("--clips", clips), ("--batch", batch), ("--episodes", episodes), ("--grid", grid)):
+        check_number(flag, value, low=1, integer=True)
     if not 0 <= source < grid * grid:
         raise UserError(f"--source {source}: expected a region index in 0..{grid * grid - 1}")
     if init == (run is not None):
         raise UserError("audit credit: give either a RUN directory or --init (not both)")
+    import torch  # here, after the flags are checked: a wrong flag answers without loading torch
+
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
     models, name, cfg = (_init_models(preset, interface, seeds) if init else _run_model(run))
+    if out is not None:
+        check_writable(Path(out) / "credit.json")  # before the audit, which may take minutes
     frames_t, frames_th = clip_batch(suite, cfg.model.image_size, cfg.horizon, clips, episodes, data_seed)
     per_seed, routing, regions = [], 0.0, 0.0
     for seed, model in models:
@@ -157,7 +165,7 @@ def audit_credit(
     if out is not None:
         _write_outputs(Path(out), result, routing, regions, grid, source, name)
     if json:
-        print(jsonlib.dumps(result))
+        print(strict_json(result))
     else:
         s, r = result["same_region_share"], result["centered_grad_rank"]
         fmt = lambda c, d: format_cell(c, digits=d, missing="n/a")

@@ -4,35 +4,50 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal, TypeVar
+
+import tyro
 
 from predroute.errors import UserError
+
+T = TypeVar("T")
+
+
+def Preset(kind: type[T], choices: str | None = None) -> type[T | None]:  # noqa: N802 - a type alias
+    """An optional flag whose unset value means "the preset's": help shows the choices and that default,
+    not a None choice (issue 18)."""
+    return Annotated[kind | None, tyro.conf.arg(metavar=choices, help_behavior_hint="(default: the preset's)")]
+
+
+Seeds = Annotated[tuple[int, ...] | None, tyro.conf.arg(metavar="INT [INT ...]",
+                                                       help_behavior_hint="(default: one run, --seed)")]
+SlurmPartition = Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: the cluster's)")]
 
 
 def forecast(
     preset: str = "cpu",
-    interface: Literal["vision", "special", "aligned"] | None = None,
-    gamma: float | None = None,
-    positions: Literal["learned", "rope"] | None = None,
-    special_index: Literal["learned", "native", "anchored"] | None = None,
-    untied: bool | None = None,
-    target: str | None = None,
+    interface: Preset(Literal["vision", "special", "aligned"], "{vision,special,aligned}") = None,
+    gamma: Preset(float, "FLOAT") = None,
+    positions: Preset(Literal["learned", "rope"], "{learned,rope}") = None,
+    special_index: Preset(Literal["learned", "native", "anchored"], "{learned,native,anchored}") = None,
+    untied: Preset(bool, "{True,False}") = None,
+    target: Preset(str, "STR") = None,
     seed: int = 0,
-    seeds: tuple[int, ...] | None = None,
-    horizon: int | None = None,
-    data: Path | None = None,
-    out: Path | None = None,
-    steps: int | None = None,
-    batch_size: int | None = None,
-    lr: float | None = None,
-    warmup: int | None = None,
-    checkpoint_every: int | None = None,
-    device: Literal["auto", "cpu", "cuda"] | None = None,
-    num_threads: int | None = None,
+    seeds: Seeds = None,
+    horizon: Preset(int, "INT") = None,
+    data: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")] = None,
+    out: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")] = None,
+    steps: Preset(int, "INT") = None,
+    batch_size: Preset(int, "INT") = None,
+    lr: Preset(float, "FLOAT") = None,
+    warmup: Preset(int, "INT") = None,
+    checkpoint_every: Preset(int, "INT") = None,
+    device: Preset(Literal["auto", "cpu", "cuda"], "{auto,cpu,cuda}") = None,
+    num_threads: Preset(int, "INT") = None,
     launcher: Literal["local", "slurm"] = "local",
     nproc: int = 1,
     jobs: int = 1,
-    slurm_partition: str | None = None,
+    slurm_partition: SlurmPartition = None,
     slurm_timeout_min: int = 240,
     slurm_gpus: int = 1,
 ) -> int:
@@ -40,7 +55,7 @@ def forecast(
 
     Args:
         preset: named preset: paper (GPU), cpu (minutes), smoke (seconds); the flags below override it.
-        interface: prediction interface: vision | special | aligned (default: the preset's).
+        interface: prediction interface: vision | special | aligned.
         gamma: aligned-path strength (interface aligned).
         positions: learned absolute positions or 1-D RoPE.
         special_index: RoPE index of special token i: learned (shared), native (cumulative) or anchored (N + i).
@@ -65,18 +80,20 @@ def forecast(
         slurm_timeout_min: Slurm wall-clock limit per job, minutes.
         slurm_gpus: GPUs per Slurm job.
     """
+    from predroute.train.data import user_data_path
+
+    check_paths_and_seeds(out, seeds)  # before the presets (and torch) are imported
+    data = None if data is None else user_data_path(data)
     from predroute.train.presets import get_preset
 
     cfg = get_preset(preset)
     model_over = dict(interface=interface, gamma=gamma, positions=positions, special_index=special_index,
-                      untied=untied, target=target, horizon=horizon)
+                      untied=untied, target=None if target is None else resolved_target(target), horizon=horizon)
     train_over = dict(horizon=horizon, steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, num_threads=num_threads,
                       data=None if data is None else str(data))
     cfg = override(cfg, model_over, train_over)
-    root = Path(out) if out is not None else default_out(preset, cfg)
-    runs = [(dataclasses.replace(cfg, seed=s), root / f"seed_{s}") for s in seeds] if seeds else [
-        (dataclasses.replace(cfg, seed=seed), root)]
+    runs = seed_runs(cfg, seed, seeds, Path(out) if out is not None else default_out(preset, cfg))
     for run in launch_runs(runs, launcher, nproc, jobs, slurm_partition, slurm_timeout_min, slurm_gpus):
         print(run)
     return 0
@@ -86,25 +103,25 @@ def policy(
     interface: Literal["none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled"] = "none",
     preset: Literal["paper", "cpu", "smoke"] = "cpu",
     seed: int = 0,
-    seeds: tuple[int, ...] | None = None,
-    data: Path | None = None,
-    out: Path | None = None,
-    demos_per_task: int | None = None,
-    wrist: bool | None = None,
-    forecast_weight: float | None = None,
-    time_conditioning: Literal["adanorm", "concat"] | None = None,
-    steps: int | None = None,
-    batch_size: int | None = None,
-    lr: float | None = None,
-    warmup: int | None = None,
-    checkpoint_every: int | None = None,
-    keep_checkpoints: int | None = None,
-    device: Literal["auto", "cpu", "cuda"] | None = None,
-    num_threads: int | None = None,
+    seeds: Seeds = None,
+    data: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")] = None,
+    out: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")] = None,
+    demos_per_task: Preset(int, "INT") = None,
+    wrist: Preset(bool, "{True,False}") = None,
+    forecast_weight: Preset(float, "FLOAT") = None,
+    time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
+    steps: Preset(int, "INT") = None,
+    batch_size: Preset(int, "INT") = None,
+    lr: Preset(float, "FLOAT") = None,
+    warmup: Preset(int, "INT") = None,
+    checkpoint_every: Preset(int, "INT") = None,
+    keep_checkpoints: Preset(int, "INT") = None,
+    device: Preset(Literal["auto", "cpu", "cuda"], "{auto,cpu,cuda}") = None,
+    num_threads: Preset(int, "INT") = None,
     launcher: Literal["local", "slurm"] = "local",
     nproc: int = 1,
     jobs: int = 1,
-    slurm_partition: str | None = None,
+    slurm_partition: SlurmPartition = None,
     slurm_timeout_min: int = 240,
     slurm_gpus: int = 1,
 ) -> int:
@@ -137,6 +154,10 @@ def policy(
         slurm_timeout_min: Slurm wall-clock limit per job, minutes.
         slurm_gpus: GPUs per Slurm job.
     """
+    from predroute.train.data import user_data_path
+
+    check_paths_and_seeds(out, seeds)
+    data = None if data is None else user_data_path(data)
     from predroute.train.presets import get_policy_preset
 
     cfg = get_policy_preset(preset)
@@ -147,9 +168,7 @@ def policy(
                       demos_per_task=demos_per_task,
                       data=None if data is None else str(data))
     cfg = override(cfg, model_over, train_over)
-    root = Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}"
-    runs = [(dataclasses.replace(cfg, seed=s), root / f"seed_{s}") for s in seeds] if seeds else [
-        (dataclasses.replace(cfg, seed=seed), root)]
+    runs = seed_runs(cfg, seed, seeds, Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}")
     for run in launch_runs(runs, launcher, nproc, jobs, slurm_partition, slurm_timeout_min, slurm_gpus):
         print(run)
     return 0
@@ -164,6 +183,49 @@ def override(cfg, model_over: dict, train_over: dict):
         return dataclasses.replace(cfg, model=model, **train_over)
     except (TypeError, ValueError) as err:  # an unknown field or a value the config rejects
         raise UserError(f"train: {err}") from None
+    except UserError as err:  # name the flag the user typed, not only the config field it sets
+        given = {**model_over, **train_over}
+        field = str(err).split(":", 1)[0].rsplit(".", 1)[-1]
+        if field in given:
+            raise UserError(f"--{field.replace('_', '-')} {given[field]}: {str(err).split(': ', 1)[-1]}") from None
+        raise
+
+
+def check_paths_and_seeds(out: Path | None, seeds: tuple[int, ...] | None) -> None:
+    """Refuse, before anything starts, an --out that is a file (or lies under one) and a repeated seed
+    (two processes would train one folder)."""
+    if out is not None:
+        check_out(Path(out))
+    if seeds is not None and len(set(seeds)) != len(seeds):
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise UserError(f"--seeds {' '.join(map(str, seeds))}: seed(s) {', '.join(map(str, twice))} given "
+                        "more than once; each seed trains one run folder")
+
+
+def seed_runs(cfg, seed: int, seeds: tuple[int, ...] | None, root: Path) -> list:
+    """[(cfg, run folder)]: one run in `root`, or one per seed in root/seed_<s>."""
+    check_paths_and_seeds(root, seeds)
+    if seeds:
+        return [(dataclasses.replace(cfg, seed=s), root / f"seed_{s}") for s in seeds]
+    return [(dataclasses.replace(cfg, seed=seed), root)]
+
+
+def resolved_target(spec: str) -> str:
+    """frozen-run:DIR / frozen-encoder:PATH with the path made absolute, so that the same teacher
+    named from two folders is the same config (issue 18); "ema" as it is."""
+    kind, sep, where = spec.partition(":")
+    if sep and where and kind in ("frozen-run", "frozen-encoder"):
+        return f"{kind}:{Path(where).expanduser().resolve()}"
+    return spec
+
+
+def check_out(root: Path) -> None:
+    """--out must be a folder (or not exist yet): refuse a file before anything is computed."""
+    for path in (root, *root.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise UserError(f"--out {root}: {path} is a file; expected a run folder (or a path that does not exist)")
+            return
 
 
 def default_out(preset: str, cfg) -> Path:
