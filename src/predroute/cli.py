@@ -18,6 +18,8 @@ import sys
 COMMANDS: dict[tuple[str, ...], str] = {
     ("data", "generate"): "predroute.data.cli:generate",
     ("data", "inspect"): "predroute.data.cli:inspect",
+    ("data", "collect-libero"): "predroute.data.libero_cli:collect_libero",
+    ("data", "annotate-libero"): "predroute.data.libero_cli:annotate_libero",
     ("train", "forecast"): "predroute.train.cli:forecast",
     ("study", "rq1"): "predroute.studies.rq1:main",
     ("study", "rq2"): "predroute.studies.rq2:main",

@@ -9,6 +9,8 @@ One file holds `data/demo_<i>/` groups, as LIBERO's `scripts/create_dataset.py` 
     data/demo_<i>/obs/eye_in_hand_rgb  (T, H, W, 3) uint8 wrist camera (optional here)
     data/demo_<i>/obs/ee_pos (T, 3), ee_ori (T, 3), ee_states (T, 6), gripper_states (T, 2)
     data/demo_<i>/actions (T, 7), states (T, S), robot_states (T, R), rewards (T,), dones (T,)
+        (`states`: the simulator's flattened states when the episode has them, Episode.sim_states;
+        for the embedded tabletop, eef, finger and object positions from the ground truth)
     data/demo_<i>.attrs: num_samples
 
 Ground truth that official files lack lives in an extra group `data/demo_<i>/gt/` with one dataset per
@@ -371,12 +373,16 @@ def _write_demo(g: h5py.Group, ep: Episode, convention: str, compression: str) -
         put(g, "robot_states", np.asarray(ep.state, np.float32))
     gt = ep.gt
     if gt is not None:
-        _write_libero_obs(g, obs, gt, _orientation(ep), put)
+        _write_libero_obs(g, obs, gt, _orientation(ep), put, write_states=ep.sim_states is None)
         _write_gt(g.create_group("gt"), gt, flip, ep.agentview.shape[1],
                   ep.wrist.shape[1] if ep.wrist is not None else ep.agentview.shape[1], put)
     done = np.zeros(T, np.uint8)
     done[-1] = 1
     success = gt.success if gt is not None and gt.success is not None else done
+    if ep.sim_states is not None:
+        if len(ep.sim_states) != T:
+            raise UserError(f"episode {g.name}: sim_states have {len(ep.sim_states)} rows; expected T={T}")
+        put(g, "states", np.asarray(ep.sim_states, np.float64))
     put(g, "rewards", np.asarray(success, np.uint8))
     put(g, "dones", done)
     g.attrs.update({"num_samples": T, "task_id": int(ep.task_id), "suite": ep.suite,
@@ -392,8 +398,10 @@ def _orientation(ep: Episode) -> np.ndarray:
     return np.zeros((len(ep), 3), np.float32)
 
 
-def _write_libero_obs(g: h5py.Group, obs: h5py.Group, gt: GroundTruth, ori: np.ndarray, put) -> None:
-    """LIBERO's proprioceptive obs keys and flattened `states`, from the ground truth we have."""
+def _write_libero_obs(g: h5py.Group, obs: h5py.Group, gt: GroundTruth, ori: np.ndarray, put,
+                      write_states: bool = True) -> None:
+    """LIBERO's proprioceptive obs keys and, unless the episode carries real simulator states, a
+    flattened `states` from the ground truth we have."""
     T, parts = len(ori), []
     if gt.eef_pos is not None:
         eef = np.asarray(gt.eef_pos, np.float32)
@@ -407,7 +415,7 @@ def _write_libero_obs(g: h5py.Group, obs: h5py.Group, gt: GroundTruth, ori: np.n
         parts.append(half)
     if gt.object_pos is not None:
         parts.append(np.asarray(gt.object_pos, np.float32).reshape(T, -1))
-    if parts:
+    if parts and write_states:
         put(g, "states", np.concatenate(parts, axis=1))
 
 

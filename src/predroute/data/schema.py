@@ -41,6 +41,7 @@ class Episode:
     wrist: np.ndarray | None = None  # (T, H, W, 3) uint8 eye-in-hand camera, upright
     state: np.ndarray | None = None  # (T, S) float32 proprioception (eef xyz, gripper, ...)
     gt: GroundTruth | None = None
+    sim_states: np.ndarray | None = None  # (T, S) float64 flattened simulator states (LIBERO's `states`), to replay
     meta: dict = field(default_factory=dict)  # source file, demo key, seed, perturbation, ...
 
     def __len__(self) -> int:
