@@ -147,11 +147,13 @@ def test_official_files_without_gt_read_and_gt_features_say_so(tmp_path):
     folder = tmp_path / "libero_object"
     folder.mkdir()
     write_official(folder / "pick_up_the_milk_and_place_it_in_the_basket_demo.hdf5", "pick up the milk", 11)
-    upright = write_official(folder / "pick_up_the_alphabet_soup_demo.hdf5", "pick up the alphabet soup", 2)
+    upright = write_official(folder / "pick_up_the_alphabet_soup_and_place_it_in_the_basket_demo.hdf5",
+                             "pick up the alphabet soup", 2)
     episodes = read_episodes(folder)
     assert len(episodes) == 13 and all(e.gt is None for e in episodes)
     assert episodes[0].instruction == "pick up the alphabet soup" and episodes[0].task_id == 0
-    assert episodes[2].instruction == "pick up the milk" and episodes[2].task_id == 1
+    # the benchmark's order, not the sorted folder's: milk is task 7 of libero_object (issue 16, item 5)
+    assert episodes[2].instruction == "pick up the milk" and episodes[2].task_id == 7
     assert episodes[0].suite == "libero_object" and episodes[0].actions.dtype == np.float32
     np.testing.assert_array_equal(episodes[1].agentview, upright[1])  # upright again
     assert [e.meta["demo"] for e in episodes[2:]][-2:] == ["demo_9", "demo_10"]  # numeric order
@@ -245,3 +247,33 @@ def test_describe_reads_no_frames_but_knows_the_demos(tmp_path):
     (info,) = describe(path)
     assert (info.length, info.task_id, info.has_gt, info.has_wrist, info.image_shape) == (5, 3, True, False,
                                                                                          (16, 16, 3))
+
+
+def test_official_task_ids_fall_back_to_folder_position_outside_libero_suites(tmp_path):
+    folder = tmp_path / "my_demos"
+    folder.mkdir()
+    for name in ("b_demo.hdf5", "a_demo.hdf5", "pick_up_the_milk_and_place_it_in_the_basket_demo.hdf5"):
+        write_official(folder / name, name, 1)
+    assert [i.task_id for i in describe(folder)] == [0, 1, 2]  # not a LIBERO folder: sorted position
+
+
+def test_sim_states_are_stored_as_libero_states_and_gt_can_be_added_later(tmp_path):
+    from predroute.data.hdf5 import add_ground_truth
+
+    ep = make_episode(0, T=6)
+    ep.sim_states = np.arange(6 * 5, dtype=np.float64).reshape(6, 5) / 7
+    path = write_episodes(tmp_path / "s.hdf5", [ep], image_convention="opengl")
+    with h5py.File(path, "r") as f:
+        states = f["data/demo_0/states"][()]
+        del_ok = "gt" in f["data/demo_0"]
+    assert states.dtype == np.float64 and del_ok
+    np.testing.assert_array_equal(states, ep.sim_states)  # the simulator's, not the gt-derived ones
+    moved = make_episode(1, T=6).gt  # another ground truth, same shapes
+    add_ground_truth(path, {"demo_0": moved})
+    back = read_episodes(path)[0]
+    np.testing.assert_allclose(back.gt.object_centers_px, moved.object_centers_px)  # rows flipped twice
+    np.testing.assert_array_equal(back.agentview, ep.agentview)  # the rest is untouched
+    with pytest.raises(UserError, match="sim_states"):
+        bad = make_episode(2, T=6)
+        bad.sim_states = np.zeros((5, 3))
+        write_episodes(tmp_path / "bad.hdf5", [bad])

@@ -17,7 +17,8 @@ Ground truth that official files lack lives in an extra group `data/demo_<i>/gt/
 `GroundTruth` field; pixel coordinates there are (row, col) in the STORED image orientation.
 Files this module writes also carry per-demo attrs `task_id`, `suite`, `language_instruction` and
 `meta` (JSON), since one of our files may hold several tasks; an official file holds one task, its
-instruction in `problem_info`, and its task id is its position in the sorted folder.
+instruction in `problem_info`, and its task id is its task's place in the benchmark's order
+(`libero_tasks.TASK_ORDER`) when its folder names a LIBERO suite, else its position in the sorted folder.
 
 The reader honours `macros_image_convention`: it hands frames upright to everything downstream and
 converts ground-truth rows to match. Pixel coordinates follow the array convention: integer values
@@ -169,11 +170,20 @@ def _describe_file(f: h5py.File, path: Path, file_task_id: int) -> list[DemoInfo
             raise UserError(f"{path}: key 'data/{key}/obs/agentview_rgb' has dtype {frames.dtype}; expected uint8")
         infos.append(DemoInfo(
             file=path, demo=key, length=int(frames.shape[0]), image_shape=tuple(frames.shape[1:]),
-            task_id=int(demo.attrs.get("task_id", file_task_id)),
+            task_id=int(demo.attrs.get("task_id", _official_id(suite, path, file_task_id))),
             suite=_attr_str(demo.attrs, "suite", suite),
             instruction=_attr_str(demo.attrs, "language_instruction", instruction),
             convention=convention, has_gt="gt" in demo, has_wrist="eye_in_hand_rgb" in demo["obs"]))
     return infos
+
+
+def _official_id(suite: str, path: Path, file_task_id: int) -> int:
+    """An official file's task id: its task's place in the benchmark's order when the suite is a
+    LIBERO one (issue 16, item 5), else its position in the sorted folder."""
+    from predroute.data.libero_tasks import official_task_id
+
+    found = official_task_id(suite, path.name) if suite else None
+    return file_task_id if found is None else found
 
 
 # ------------------------------------------------------------------------------------------ images
@@ -449,3 +459,30 @@ def _json_default(value):
     if isinstance(value, np.ndarray):
         return value.tolist()
     return str(value)  # paths, enums: kept readable rather than failing the write
+
+
+# ----------------------------------------------------------------------------------- add gt/ later
+def add_ground_truth(path: str | os.PathLike, gts: dict[str, GroundTruth]) -> Path:
+    """Write (or replace) the `gt/` group of the named demos of an existing file, atomically.
+
+    gts: demo key ("demo_<i>") -> GroundTruth in the upright convention of the schema; rows are
+    flipped to the file's `macros_image_convention` as `write_episodes` does. The file is copied to
+    a temporary name beside it, changed there and renamed, so a failure leaves it as it was.
+    """
+    import shutil
+
+    path = Path(path)
+    with atomic_path(path, suffix=".hdf5") as tmp:
+        shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "r+") as f:
+            data = f["data"]
+            flip = _attr_str(data.attrs, "macros_image_convention", "opengl") == "opengl"
+            for key, gt in gts.items():
+                demo = data[key]
+                if "gt" in demo:
+                    del demo["gt"]
+                height = demo["obs"]["agentview_rgb"].shape[1]
+                wrist_h = demo["obs"]["eye_in_hand_rgb"].shape[1] if "eye_in_hand_rgb" in demo["obs"] else height
+                _write_gt(demo.create_group("gt"), gt, flip, height, wrist_h,
+                          lambda group, k, v: _put(group, k, v, "lzf"))
+    return path

@@ -25,11 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
+from predroute.data import libero_tasks
 from predroute.data.schema import Episode, GroundTruth
 from predroute.errors import UserError
 
 STATE_FIELDS = ("eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_opening")  # as the tabletop's
-BASE_SUITES = ("libero_object", "libero_spatial", "libero_goal", "libero_10")
+BASE_SUITES = tuple(libero_tasks.TASK_ORDER)
 CAMERA = "agentview"
 WRIST_CAMERA = "robot0_eye_in_hand"
 SETTLE_STEPS = 10  # no-op steps after restoring an initial state, as LIBERO's evaluation waits for objects to fall
@@ -51,11 +52,11 @@ def require_libero():
 # ------------------------------------------------------------------------------------------- tasks
 def base_suite(suite: str) -> str:
     """The unperturbed suite a LIBERO-PRO suite derives from ('libero_object_temp_x0.1' -> 'libero_object')."""
-    for base in sorted(BASE_SUITES, key=len, reverse=True):
-        if suite == base or suite.startswith(base + "_"):
-            return base
-    raise UserError(f"suite {suite!r}: not a LIBERO suite; expected one of {BASE_SUITES} or a LIBERO-PRO "
-                    f"variant of one (e.g. libero_object_lan, libero_object_temp_x0.1)")
+    base = libero_tasks.base_suite(suite)
+    if base is None:
+        raise UserError(f"suite {suite!r}: not a LIBERO suite; expected one of {BASE_SUITES} or a LIBERO-PRO "
+                        f"variant of one (e.g. libero_object_lan, libero_object_temp_x0.1)")
+    return base
 
 
 def task_names(suite: str) -> list[str]:
@@ -77,11 +78,8 @@ def task_names(suite: str) -> list[str]:
 
 def task_id_of(suite: str, name: str) -> int:
     """The benchmark's id of a task name, or of an official file name `<task>_demo.hdf5`."""
-    stem = Path(name).name
-    for suffix in (".hdf5", ".h5"):
-        stem = stem.removesuffix(suffix)
-    stem = stem.removesuffix("_demo")
     names = task_names(suite)
+    stem = libero_tasks.task_stem(name)
     if stem not in names:
         raise UserError(f"{name}: not a task of suite {suite!r}; expected a file named <task>_demo.hdf5 "
                         f"with <task> one of {names[0]}, ...")

@@ -235,3 +235,91 @@ def _report(results: dict, out: Path, suite: str, seconds: float) -> int:
                "rollout_seconds": sim_s}
     atomic_text(out / "collect_summary.json", json.dumps(summary, indent=1))
     return 0
+
+
+# -------------------------------------------------------------------------------------- annotate
+DRIFT_TOLERANCE = 0.03  # mean |stored - replayed| over a frame, intensities in [0, 1] (about 8 of 255)
+
+
+def file_task(path: Path, suite: str | None) -> tuple[str, int]:
+    """(suite, benchmark task id) of a LIBERO-layout file: the suite from --suite, the file's `suite`
+    or `bddl_file_name` attribute or its folder's name; the task from its name (item 5 of issue 16)."""
+    from predroute.data import libero
+
+    with h5py.File(path, "r") as f:
+        attrs = f["data"].attrs
+        raw = attrs.get("suite", "") or ""
+        bddl = attrs.get("bddl_file_name", "") or ""
+    raw, bddl = (v.decode() if isinstance(v, bytes) else str(v) for v in (raw, bddl))
+    candidates = [suite, raw, Path(bddl).parent.name if bddl else "", path.parent.name]
+    chosen = next((c for c in candidates if c and c.startswith("libero_")), None)
+    if chosen is None:
+        raise UserError(f"{path}: cannot tell its LIBERO suite (no 'suite' or 'bddl_file_name' attribute, folder "
+                        f"{path.parent.name!r}); pass --suite, e.g. --suite libero_object")
+    name = Path(bddl).stem if bddl else path.name
+    return chosen, libero.task_id_of(chosen, name)
+
+
+def replay_demo(scene, states: np.ndarray, stored: np.ndarray) -> tuple[list[dict], np.ndarray]:
+    """Replay (T, S) simulator states: per-frame ground truth and (T,) drift, the mean absolute
+    difference of each replayed agentview frame from the stored one (both upright, in [0, 1])."""
+    gts, drift = [], np.empty(len(states), np.float64)
+    for t, state in enumerate(states):
+        obs = scene.set_state(state)
+        gts.append(scene.ground_truth())
+        diff = np.abs(obs["agentview"].astype(np.int16) - stored[t].astype(np.int16))
+        drift[t] = diff.mean() / 255.0
+    return gts, drift
+
+
+def _annotate_file(path: Path, suite: str | None, tolerance: float) -> list[str]:
+    from predroute.data import libero
+    from predroute.data.hdf5 import add_ground_truth, describe
+
+    suite, task_id = file_task(path, suite)
+    infos = describe(path)
+    scene = libero.LiberoScene(suite, task_id, size=infos[0].image_shape[0])
+    lines, gts = [], {}
+    try:
+        with h5py.File(path, "r") as f:
+            for info in infos:
+                demo = f["data"][info.demo]
+                if "states" not in demo:
+                    raise UserError(f"{path}: missing key 'data/{info.demo}/states'; expected (T, S) simulator states")
+                stored = demo["obs"]["agentview_rgb"][()]
+                stored = stored[:, ::-1] if info.convention == "opengl" else stored
+                frames, drift = replay_demo(scene, demo["states"][()], stored)
+                worst = int(np.argmax(drift))
+                if drift[worst] > tolerance:
+                    raise UserError(f"{path}: {info.demo} replay drifts from the stored frames (mean abs difference "
+                                    f"{drift[worst]:.4f} at frame {worst} > tolerance {tolerance}); no gt written")
+                gts[info.demo] = libero.gt_from_frames(frames, scene)
+                lines.append(f"{path.name} {info.demo}: {info.length} frames, drift max {drift.max():.4f} "
+                             f"mean {drift.mean():.4f}")
+    finally:
+        scene.close()
+    add_ground_truth(path, gts)
+    return lines
+
+
+def annotate_libero(path: Annotated[Path, tyro.conf.Positional], suite: str | None = None,
+                    tolerance: float = DRIFT_TOLERANCE) -> int:
+    """Add the gt/ group to LIBERO-layout files by replaying their simulator states (official files too).
+
+    Each demo's `states` are restored frame by frame in the simulator; the ground truth of the
+    collector (visual-centre pixels, identities, target, end effector, success) is computed from
+    them. A demo whose replayed frames differ from the stored ones by more than `tolerance` (mean
+    absolute difference of a frame, intensities in [0, 1]) stops the command, naming the demo, and
+    leaves its file unchanged. Files are rewritten atomically, in place.
+
+    Args:
+        path: one .hdf5 file or a folder of per-task files (official: <task>_demo.hdf5).
+        suite: the LIBERO suite, when neither the file's attributes nor its folder name say it.
+        tolerance: the largest mean absolute frame difference accepted, in [0, 1].
+    """
+    from predroute.data.hdf5 import hdf5_files
+
+    for file in hdf5_files(path):
+        for line in _annotate_file(file, suite, tolerance):
+            print(line, flush=True)
+    return 0

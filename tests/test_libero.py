@@ -1,0 +1,79 @@
+"""Real LIBERO scenes (issue 16): task order, ground truth on the rendered objects, collection with
+resume, annotation by replay. Runs only with the `predroute[libero]` extra installed (README, "Real
+LIBERO scenes"); otherwise every test here is skipped with the reason shown by `pytest -rs`.
+About two minutes on one core: each rollout steps the real simulator and renders at 64 x 64.
+"""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+pytest.importorskip("libero.libero", reason="needs the predroute[libero] extra: pip install -e '.[libero]'")
+
+from predroute.cli import main  # noqa: E402
+from predroute.data import libero  # noqa: E402
+from predroute.data.hdf5 import describe, read_episodes  # noqa: E402
+from predroute.data.libero_cli import annotate_libero  # noqa: E402
+from predroute.data.libero_tasks import TASK_ORDER  # noqa: E402
+from predroute.errors import UserError  # noqa: E402
+
+
+def test_task_order_is_the_benchmarks_and_pro_variants_keep_it():
+    for suite, names in TASK_ORDER.items():
+        assert libero.task_names(suite) == list(names)
+    assert libero.task_names("libero_object_lan") == list(TASK_ORDER["libero_object"])
+    assert libero.task_names("libero_object_temp_x0.3") == list(TASK_ORDER["libero_object"])
+    assert libero.task_id_of("libero_object", "x/pick_up_the_milk_and_place_it_in_the_basket_demo.hdf5") == 7
+    with pytest.raises(UserError, match="not a task"):
+        libero.task_id_of("libero_object", "pick_up_the_milk_demo.hdf5")
+    with pytest.raises(UserError, match="not a LIBERO suite"):
+        libero.task_names("object")
+
+
+def test_ground_truth_centres_land_on_their_objects_in_the_upright_frame():
+    scene = libero.LiberoScene("libero_object", 1, size=128)
+    try:
+        scene.reset(0)
+        seg = scene.env.sim.render(camera_name=libero.CAMERA, height=128, width=128, segmentation=True)
+        seg = seg[::-1, :, 1]  # geom ids, upright like the observation
+        px = np.rint(scene.ground_truth()["object_centers_px"]).astype(int)
+        hits = [seg[r, c] in set(g.geoms.tolist()) for (r, c), g in zip(px, scene.objects, strict=True)]
+        flipped = [seg[127 - r, c] in set(g.geoms.tolist()) for (r, c), g in zip(px, scene.objects, strict=True)]
+        assert sum(hits) >= len(hits) - 1 > sum(flipped)  # at most one occluded; upside down misses
+        assert scene.object_names[scene.target] == "cream_cheese" and scene.object_names[scene.receptacle] == "basket"
+    finally:
+        scene.close()
+
+
+def test_collect_writes_official_layout_resumes_and_annotation_replays_it(tmp_path, capsys):
+    out = tmp_path / "libero_object"
+    args = ["data", "collect-libero", "--out", str(out), "--episodes", "1", "--size", "64", "--max-steps", "300"]
+    assert main(args) == 0
+    file = out / "pick_up_the_alphabet_soup_and_place_it_in_the_basket_demo.hdf5"
+    [info] = describe(out)
+    assert (info.file, info.task_id, info.suite, info.convention, info.has_gt) == (file, 0, "libero_object",
+                                                                                  "opengl", True)
+    assert main(args) == 0  # resume: the quota is met, no new attempt
+    assert "all      1        1" in capsys.readouterr().out
+    [ep] = read_episodes(out)
+    assert ep.gt.success[-1] and not ep.gt.success[0]
+    with h5py.File(file, "r") as f:
+        stored = f["data/demo_0/obs/agentview_rgb"][()]
+        assert f["data/demo_0/states"].shape[0] == len(ep)
+    np.testing.assert_array_equal(stored[:, ::-1], ep.agentview)  # stored upside down, read upright
+    collected = ep.gt.object_centers_px.copy()
+
+    assert main(["data", "annotate-libero", str(file)]) == 0
+    [again] = read_episodes(out)
+    # the replay is the rollout: positions after a step lag the stored state by one physics substep,
+    # which moves a carried object by under a quarter pixel at 64 x 64
+    np.testing.assert_allclose(again.gt.object_centers_px, collected, atol=0.25)
+
+    with h5py.File(file, "r+") as f:  # a demo whose frames are not what its states render
+        f["data/demo_0/obs/agentview_rgb"][5] = 255 - f["data/demo_0/obs/agentview_rgb"][5]
+    before = file.read_bytes()
+    with pytest.raises(UserError, match="demo_0 replay drifts"):
+        annotate_libero(file)
+    assert file.read_bytes() == before  # refused: the file is left as it was
