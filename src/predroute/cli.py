@@ -21,11 +21,13 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("data", "collect-libero"): "predroute.data.libero_cli:collect_libero",
     ("data", "annotate-libero"): "predroute.data.libero_cli:annotate_libero",
     ("train", "forecast"): "predroute.train.cli:forecast",
+    ("train", "policy"): "predroute.train.cli:policy",
     ("study", "rq1"): "predroute.studies.rq1:main",
     ("study", "rq2"): "predroute.studies.rq2:main",
     ("audit", "credit"): "predroute.diagnostics.credit_cli:audit_credit",
     ("protocol", "sheets"): "predroute.stats.protocol_cli:sheets",
     ("protocol", "score"): "predroute.stats.protocol_cli:score",
+    ("eval", "policy"): "predroute.eval.evaluate:evaluate_policy",
     ("report",): "predroute.report.cli:report",
 }
 
