@@ -77,3 +77,35 @@ def test_collect_writes_official_layout_resumes_and_annotation_replays_it(tmp_pa
     with pytest.raises(UserError, match="demo_0 replay drifts"):
         annotate_libero(file)
     assert file.read_bytes() == before  # refused: the file is left as it was
+
+
+def test_conditions_map_to_the_packages_pro_suites_and_environment_is_refused():
+    from predroute.eval.libero import BACKEND, canonical_condition, variant
+
+    want = {"none": "libero_object", "language": "libero_object_lan", "position": "libero_object_temp_x0.1",
+            "position:y0.5": "libero_object_temp_y0.5", "object": "libero_object_object",
+            "task": "libero_object_task", "swap": "libero_object_swap"}
+    for spec, suite in want.items():
+        assert variant("libero_object", canonical_condition(spec)) == suite
+        assert libero.task_names(suite) == list(TASK_ORDER["libero_object"])  # shipped, same task order
+    assert canonical_condition("position:x0.1") == "position"
+    for bad in ("environment", "position:0.7", "blur:2"):
+        with pytest.raises(UserError, match="--conditions"):
+            canonical_condition(bad)
+    assert BACKEND.n_tasks("libero_object") == 10 and BACKEND.max_steps("libero_object") == 280
+
+
+def test_expert_on_the_batch_env_succeeds_and_perturbed_instructions_reach_the_policy():
+    from predroute.eval.libero import BACKEND
+    from predroute.eval.runner import rollout
+
+    outcomes = {}
+    for condition in ("none", "task"):
+        env = BACKEND.make("libero_object", condition, 64, False)
+        records, reels = rollout(env, BACKEND.expert(env), [1, 6], [0, 0], [11, 12], film=[0])
+        outcomes[condition] = {r["task"]: r for r in records}
+        assert reels[0].shape[1:] == (64, 64, 3) and len(reels[0]) == outcomes[condition][1]["steps"] + 1
+    assert all(r["success"] for r in outcomes["none"].values())
+    assert outcomes["none"][1]["instruction"] == "pick the cream cheese and place it in the basket"
+    # LIBERO-PRO's task family changes the goal: the instruction and the expert's target follow the BDDL
+    assert outcomes["task"][1]["instruction"] != outcomes["none"][1]["instruction"]

@@ -163,17 +163,20 @@ class LiberoScene:
     "instruction" str (the perturbed one in LIBERO-PRO suites).
     """
 
-    def __init__(self, suite: str, task_id: int, size: int = 128, wrist: bool = False):
+    def __init__(self, suite: str, task_id: int, size: int = 128, wrist: bool = False, camera_obs: bool = True):
+        """camera_obs=False: steps render nothing and `render()` draws the cameras on demand (the
+        evaluator's privileged expert needs no frames; about 10x faster on the CPU)."""
         _, _, OffScreenRenderEnv = require_libero()
         names = task_names(suite)
         if not 0 <= int(task_id) < len(names):
             raise UserError(f"task_id {task_id}: out of range for suite {suite!r} (0..{len(names) - 1})")
         self.suite, self.task_id, self.size, self.wrist = suite, int(task_id), int(size), bool(wrist)
+        self.camera_obs = bool(camera_obs)
         self.task_name = names[self.task_id]
         bddl, _ = _paths(suite, task_id)
         cameras = [CAMERA, WRIST_CAMERA] if wrist else [CAMERA]
         self.env = OffScreenRenderEnv(bddl_file_name=str(bddl), camera_heights=self.size,
-                                      camera_widths=self.size, camera_names=cameras)
+                                      camera_widths=self.size, camera_names=cameras, use_camera_obs=self.camera_obs)
         self.init_states = init_states(suite, task_id)
         self.instruction = str(self.env.language_instruction)
         inner = self.env.env
@@ -235,12 +238,21 @@ class LiberoScene:
         q = np.asarray(raw["robot0_gripper_qpos"], np.float64)
         state = np.concatenate([raw["robot0_eef_pos"], quat2axisangle(np.asarray(raw["robot0_eef_quat"])),
                                 [np.clip((q[0] - q[1]) / (2 * _FINGER_TRAVEL_M), 0.0, 1.0)]]).astype(np.float32)
-        obs = {"agentview": np.ascontiguousarray(raw[f"{CAMERA}_image"][::-1]), "state": state,
-               "instruction": self.instruction}
-        if self.wrist:
-            obs["wrist"] = np.ascontiguousarray(raw[f"{WRIST_CAMERA}_image"][::-1])
+        obs = {"state": state, "instruction": self.instruction}
+        if self.camera_obs:
+            obs["agentview"] = np.ascontiguousarray(raw[f"{CAMERA}_image"][::-1])
+            if self.wrist:
+                obs["wrist"] = np.ascontiguousarray(raw[f"{WRIST_CAMERA}_image"][::-1])
         self._last = obs
         return obs
+
+    def render(self) -> dict:
+        """The cameras of the current state, upright: {"agentview": (S, S, 3) uint8[, "wrist"]}."""
+        if self.camera_obs:
+            return {k: v for k, v in self._last.items() if k in ("agentview", "wrist")}
+        names = [("agentview", CAMERA)] + ([("wrist", WRIST_CAMERA)] if self.wrist else [])
+        return {key: np.ascontiguousarray(self.env.sim.render(camera_name=cam, height=self.size,
+                                                              width=self.size)[::-1]) for key, cam in names}
 
     # ------------------------------------------------------------------------------ privileged
     def eef_pos(self) -> np.ndarray:
