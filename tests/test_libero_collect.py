@@ -49,3 +49,14 @@ def test_parts_resume_and_assemble_appends_without_duplicates(tmp_path):
     with h5py.File(final, "r") as f:
         assert f["data"].attrs["num_demos"] == 3 and f["data"].attrs["total"] == 16
         assert f["data"].attrs["bddl_file_name"] == "libero_object/task.bddl"
+
+
+def test_the_base_install_never_imports_the_simulator():
+    import subprocess
+    import sys
+
+    code = ("import sys; from predroute.cli import _usage; _usage(); import predroute.data.libero_cli, "
+            "predroute.data.hdf5, predroute.eval.protocol; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('libero', 'robosuite', 'mujoco')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
