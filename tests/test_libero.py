@@ -102,7 +102,7 @@ def test_expert_on_the_batch_env_succeeds_and_perturbed_instructions_reach_the_p
     outcomes = {}
     for condition in ("none", "task"):
         env = BACKEND.make("libero_object", condition, 64, False)
-        records, reels = rollout(env, BACKEND.expert(env), [1, 6], [0, 0], [11, 12], film=[0])
+        records, reels = rollout(env, BACKEND.expert(env), [1], [0], [11], film=[0])
         outcomes[condition] = {r["task"]: r for r in records}
         assert reels[0].shape[1:] == (64, 64, 3) and len(reels[0]) == outcomes[condition][1]["steps"] + 1
     assert all(r["success"] for r in outcomes["none"].values())

@@ -158,7 +158,8 @@ def project(world_to_px: np.ndarray, points: np.ndarray) -> np.ndarray:
 class LiberoScene:
     """One LIBERO / LIBERO-PRO task in the simulator, with privileged state for the expert and gt.
 
-    reset(init_index) -> obs; step(action) -> (obs, success); obs as the evaluator's protocol:
+    reset(init_index) -> obs; step(action) -> (obs, success); `observation` is the latest obs and
+    `steps` the steps since the reset. obs as the evaluator's protocol:
     "agentview" (S, S, 3) uint8 upright, "wrist" when asked, "state" (7,) float32 STATE_FIELDS,
     "instruction" str (the perturbed one in LIBERO-PRO suites).
     """
@@ -203,6 +204,7 @@ class LiberoScene:
         for _ in range(SETTLE_STEPS):
             raw, *_ = self.env.step(_NOOP)
         self._world_to_px = self._camera_matrix()
+        self.steps = 0
         return self._observe(raw)
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
@@ -210,6 +212,7 @@ class LiberoScene:
         if action.shape != (7,) or not np.isfinite(action).all():
             raise UserError(f"action: expected 7 finite numbers (LIBERO delta end-effector), got shape {action.shape}")
         raw, *_ = self.env.step(np.clip(action, -1.0, 1.0))
+        self.steps += 1
         return self._observe(raw), self.success()
 
     def set_state(self, state: np.ndarray) -> dict:
@@ -243,20 +246,20 @@ class LiberoScene:
             obs["agentview"] = np.ascontiguousarray(raw[f"{CAMERA}_image"][::-1])
             if self.wrist:
                 obs["wrist"] = np.ascontiguousarray(raw[f"{WRIST_CAMERA}_image"][::-1])
-        self._last = obs
+        self.observation = obs
         return obs
 
     def render(self) -> dict:
         """The cameras of the current state, upright: {"agentview": (S, S, 3) uint8[, "wrist"]}."""
         if self.camera_obs:
-            return {k: v for k, v in self._last.items() if k in ("agentview", "wrist")}
+            return {k: v for k, v in self.observation.items() if k in ("agentview", "wrist")}
         names = [("agentview", CAMERA)] + ([("wrist", WRIST_CAMERA)] if self.wrist else [])
         return {key: np.ascontiguousarray(self.env.sim.render(camera_name=cam, height=self.size,
                                                               width=self.size)[::-1]) for key, cam in names}
 
     # ------------------------------------------------------------------------------ privileged
     def eef_pos(self) -> np.ndarray:
-        return np.asarray(self._last["state"][:3], np.float64)
+        return np.asarray(self.observation["state"][:3], np.float64)
 
     def eef_quat(self) -> np.ndarray:
         """(4,) xyzw end-effector orientation (robosuite convention)."""
@@ -276,7 +279,7 @@ class LiberoScene:
         eef = self.eef_pos()
         return {"object_centers_px": project(self._world_to_px, centres),
                 "eef_px": project(self._world_to_px, eef), "eef_pos": eef.astype(np.float32),
-                "object_pos": centres.astype(np.float32), "gripper": np.float32(self._last["state"][6]),
+                "object_pos": centres.astype(np.float32), "gripper": np.float32(self.observation["state"][6]),
                 "success": self.success()}
 
 

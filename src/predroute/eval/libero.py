@@ -27,7 +27,8 @@ import re
 import numpy as np
 
 from predroute.errors import UserError
-from predroute.eval.protocol import ACTION_DIM, DEFAULT_IMAGE_SIZE
+from predroute.eval.batch import EpisodeBatch
+from predroute.eval.protocol import DEFAULT_IMAGE_SIZE
 
 EPISODE_LIMITS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
 CONDITIONS = ("none", "language", "position", "object", "task")  # the families the package ships
@@ -64,8 +65,9 @@ def variant(suite: str, condition: str) -> str:
     return suite + SUFFIX[condition]
 
 
-class LiberoBatchEnv:
-    """`BatchEnv` (protocol docstring) over B LIBERO episodes of one suite under one condition."""
+class LiberoBatchEnv(EpisodeBatch):
+    """`BatchEnv` (protocol docstring) over B LIBERO episodes of one suite under one condition; each
+    episode is a `LiberoScene`, closed as soon as it ends."""
 
     def __init__(self, suite: str, condition: str, size: int = DEFAULT_IMAGE_SIZE, wrist: bool = False,
                  max_steps: int | None = None):
@@ -73,77 +75,36 @@ class LiberoBatchEnv:
         self.variant = variant(suite, self.condition)
         self.size, self.wrist = int(size), bool(wrist)
         self.max_steps = int(max_steps or EPISODE_LIMITS[suite])
-        self.scenes: list = []
-        self._cache: dict[int, dict] = {}
+        self.episodes: list = []
         self.reset(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
 
-    def reset(self, tasks: np.ndarray, trials: np.ndarray, seeds: np.ndarray) -> None:
+    def _open(self, tasks: np.ndarray, trials: np.ndarray, seeds: np.ndarray) -> list:
         from predroute.data.libero import LiberoScene
 
-        self.close()
-        tasks, trials = np.asarray(tasks, np.int64), np.asarray(trials, np.int64)
-        self.scenes = [LiberoScene(self.variant, int(t), self.size, self.wrist, camera_obs=False) for t in tasks]
-        self._obs = [scene.reset(int(k)) for scene, k in zip(self.scenes, trials, strict=True)]
-        b = len(self.scenes)
-        self.tasks, self.trials, self.seeds = tasks, trials, np.asarray(seeds, np.int64)
-        self.live, self.success = np.ones(b, bool), np.zeros(b, bool)
-        self.steps, self.first_success = np.zeros(b, np.int64), np.full(b, -1, np.int64)
-        self._cache = {}
-
-    def observe(self, images: bool = True) -> dict:
-        idx = np.flatnonzero(self.live)
-        obs = {"index": idx.astype(np.int64), "seed": self.seeds[idx], "t": self.steps[idx].copy(),
-               "instruction": [self.scenes[i].instruction for i in idx],
-               "state": np.array([self._obs[i]["state"] for i in idx], np.float32).reshape(len(idx), 7)}
-        if images:
-            shots = [self._rendered(int(i)) for i in idx]
-            s = self.size
-            obs["agentview"] = np.array([o["agentview"] for o in shots], np.uint8).reshape(len(idx), s, s, 3)
-            if self.wrist:
-                obs["wrist"] = np.array([o["wrist"] for o in shots], np.uint8).reshape(len(idx), s, s, 3)
-        return obs
-
-    def _rendered(self, i: int) -> dict:
-        if i not in self._cache:
-            self._cache[i] = self.scenes[i].render()
-        return self._cache[i]
-
-    def step(self, actions: np.ndarray) -> np.ndarray:
-        idx = np.flatnonzero(self.live)
-        actions = np.asarray(actions)
-        if actions.shape != (len(idx), ACTION_DIM):
-            raise UserError(f"actions: expected shape ({len(idx)}, {ACTION_DIM}) for the live episodes, "
-                            f"got {actions.shape}")
-        done = np.zeros(len(idx), bool)
-        for j, i in enumerate(idx):
-            self._obs[i], ok = self.scenes[i].step(actions[j])
-            self._cache.pop(int(i), None)
-            self.steps[i] += 1
-            if ok:
-                self.success[i], self.first_success[i] = True, self.steps[i]
-            done[j] = ok or self.steps[i] >= self.max_steps
-        self.live[idx[done]] = False
-        for i in idx[done]:  # keep the last frame (videos), then free the simulator and its GL context
-            self._rendered(int(i))
-            self.scenes[i].close()
-        return done
-
-    def frames(self, index: np.ndarray) -> np.ndarray:
-        s = self.size
-        return np.array([self._rendered(int(i))["agentview"] for i in np.asarray(index).reshape(-1)],
-                        np.uint8).reshape(-1, s, s, 3)
-
-    def instructions(self) -> list[str]:
-        return [scene.instruction for scene in self.scenes]
-
-    def privileged(self) -> list:
-        return self.scenes
-
-    def close(self) -> None:
-        for i, scene in enumerate(self.scenes):
+        for i, scene in enumerate(self.episodes):  # a batch reset before the last one ended
             if self.live[i]:
                 scene.close()
-        self.scenes = []
+        scenes = [LiberoScene(self.variant, int(t), self.size, self.wrist, camera_obs=False) for t in tasks]
+        for scene, k in zip(scenes, trials, strict=True):
+            scene.reset(int(k))  # trial k starts from initial state k (LIBERO's protocol)
+        return scenes
+
+    def _state(self, scene) -> np.ndarray:
+        return scene.observation["state"]
+
+    def _instruction(self, scene) -> str:
+        return scene.instruction
+
+    def _render(self, scene) -> dict:
+        return scene.render()
+
+    def _advance(self, scene, action: np.ndarray) -> tuple[bool, bool]:
+        _, ok = scene.step(action)
+        return ok, int(scene.steps) >= self.max_steps
+
+    def _finished(self, i: int) -> None:
+        self._rendered(i)  # its last frame stays available for videos
+        self.episodes[i].close()
 
 
 class LiberoExpertPolicy:

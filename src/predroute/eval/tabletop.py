@@ -14,7 +14,8 @@ import numpy as np
 
 from predroute.data.tabletop import SUITES, ScriptedExpert, TabletopEnv, parse_perturbation
 from predroute.errors import UserError
-from predroute.eval.protocol import ACTION_DIM, DEFAULT_IMAGE_SIZE
+from predroute.eval.batch import EpisodeBatch
+from predroute.eval.protocol import DEFAULT_IMAGE_SIZE
 
 # The scripted expert's longest successful episode per suite over 1,440 episodes (10 tasks x 24 seeds x
 # the six conditions, seeds 50,000+; `python benchmarks/rollout.py --lengths 24`, where it succeeds in
@@ -42,7 +43,7 @@ class _Episode(TabletopEnv):
         return TabletopEnv._observe(self)
 
 
-class TabletopBatchEnv:
+class TabletopBatchEnv(EpisodeBatch):
     """`BatchEnv` over B tabletop episodes of one suite under one condition (protocol docstring)."""
 
     def __init__(self, suite: str, condition: str, size: int = DEFAULT_IMAGE_SIZE, wrist: bool = False,
@@ -50,71 +51,28 @@ class TabletopBatchEnv:
         self.suite, self.condition = suite, canonical_condition(condition)
         self.size, self.wrist = int(size), bool(wrist)
         self.max_steps = int(max_steps or EPISODE_LIMITS[suite])
-        self.episodes: list[_Episode] = []
-        self._cache: dict[int, dict] = {}  # batch index -> rendered obs of the current step
         self.reset(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))  # an empty batch
 
-    def reset(self, tasks: np.ndarray, trials: np.ndarray, seeds: np.ndarray) -> None:
-        tasks, seeds = np.asarray(tasks, np.int64), np.asarray(seeds, np.int64)
+    def _open(self, tasks: np.ndarray, trials: np.ndarray, seeds: np.ndarray) -> list[_Episode]:
         perturb = None if self.condition == "none" else self.condition
-        self.episodes = [_Episode(self.suite, int(t), self.size, self.wrist, perturb, max_steps=self.max_steps)
-                         for t in tasks]
-        for env, seed in zip(self.episodes, seeds, strict=True):
+        episodes = [_Episode(self.suite, int(t), self.size, self.wrist, perturb, max_steps=self.max_steps)
+                    for t in tasks]
+        for env, seed in zip(episodes, seeds, strict=True):
             env.reset(int(seed))
-        b = len(self.episodes)
-        self.tasks, self.trials, self.seeds = tasks, np.asarray(trials, np.int64), seeds
-        self.live = np.ones(b, bool)
-        self.success = np.zeros(b, bool)
-        self.steps = np.zeros(b, np.int64)
-        self.first_success = np.full(b, -1, np.int64)
-        self._cache = {}
+        return episodes
 
-    def _rendered(self, i: int) -> dict:
-        if i not in self._cache:
-            self._cache[i] = self.episodes[i].render()
-        return self._cache[i]
+    def _state(self, episode: _Episode) -> np.ndarray:
+        return _state(episode)
 
-    def observe(self, images: bool = True) -> dict:
-        idx = np.flatnonzero(self.live)
-        eps = [self.episodes[i] for i in idx]
-        obs = {"index": idx.astype(np.int64), "seed": self.seeds[idx], "t": self.steps[idx].copy(),
-               "instruction": [e.scene.instruction for e in eps],
-               "state": np.array([_state(e) for e in eps], np.float32).reshape(len(eps), 7)}
-        if images:
-            shots = [self._rendered(int(i)) for i in idx]
-            s = self.size
-            obs["agentview"] = np.array([o["agentview"] for o in shots], np.uint8).reshape(len(idx), s, s, 3)
-            if self.wrist:
-                obs["wrist"] = np.array([o["wrist"] for o in shots], np.uint8).reshape(len(idx), s, s, 3)
-        return obs
+    def _instruction(self, episode: _Episode) -> str:
+        return episode.scene.instruction
 
-    def step(self, actions: np.ndarray) -> np.ndarray:
-        idx = np.flatnonzero(self.live)
-        actions = np.asarray(actions)
-        if actions.shape != (len(idx), ACTION_DIM):
-            raise UserError(f"actions: expected shape ({len(idx)}, {ACTION_DIM}) for the live episodes, "
-                            f"got {actions.shape}")
-        done = np.zeros(len(idx), bool)
-        for j, i in enumerate(idx):
-            _, _, terminated, truncated, _ = self.episodes[i].step(actions[j])
-            self._cache.pop(int(i), None)
-            self.steps[i] += 1
-            if terminated:
-                self.success[i], self.first_success[i] = True, self.steps[i]
-            done[j] = terminated or truncated
-        self.live[idx[done]] = False
-        return done
+    def _render(self, episode: _Episode) -> dict:
+        return episode.render()
 
-    def frames(self, index: np.ndarray) -> np.ndarray:
-        s = self.size
-        return np.array([self._rendered(int(i))["agentview"] for i in np.asarray(index).reshape(-1)],
-                        np.uint8).reshape(-1, s, s, 3)
-
-    def instructions(self) -> list[str]:
-        return [e.scene.instruction for e in self.episodes]
-
-    def privileged(self) -> list[_Episode]:
-        return self.episodes
+    def _advance(self, episode: _Episode, action: np.ndarray) -> tuple[bool, bool]:
+        _, _, terminated, truncated, _ = episode.step(action)
+        return bool(terminated), bool(truncated)
 
 
 def _state(env: TabletopEnv) -> np.ndarray:
