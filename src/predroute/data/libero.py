@@ -357,8 +357,10 @@ class LiberoExpert:
     def _hold_orientation(self) -> np.ndarray:
         from robosuite.utils.transform_utils import quat2axisangle, quat_inverse, quat_multiply
 
-        err = quat2axisangle(quat_multiply(self.quat0, quat_inverse(self.scene.eef_quat())))
-        return np.clip(err / 0.5, -1.0, 1.0)
+        q = quat_multiply(self.quat0, quat_inverse(self.scene.eef_quat()))
+        if q[3] < 0:  # q and -q are one rotation: take the short way (else a sign flip commands ~2 pi)
+            q = -q
+        return np.clip(quat2axisangle(q) / 0.5, -1.0, 1.0)
 
 
 # ----------------------------------------------------------------------------------------- episodes

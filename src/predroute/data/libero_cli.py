@@ -156,7 +156,7 @@ def _assemble(parts: list[Path], final: Path, suite: str, name: str) -> None:
 
 # --------------------------------------------------------------------------------------- collect
 def collect_libero(out: Path, suite: str = "libero_object", episodes: int = 500, workers: int = 1, seed: int = 0,
-                   size: int = 128, wrist: bool = False, max_steps: int = 400, compression: str = "lzf") -> int:
+                   size: int = 128, wrist: bool = False, max_steps: int = 300, compression: str = "lzf") -> int:
     """Collect scripted-expert demonstrations on real LIBERO scenes, one LIBERO-layout file per task.
 
     Args:

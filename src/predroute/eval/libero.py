@@ -17,7 +17,9 @@ init state k), so trials are paired across conditions; the episode seed drives o
 expert's jitter. The perturbed instruction is the variant's BDDL language; the expert's target is
 the variant's parsed goal. Episode limits are LIBERO's (openpi's LIBERO client): 280 / 220 / 300 / 520
 steps, about 2x the scripted expert's longest LIBERO-Object episode (155 steps in collection).
-Each episode is its own simulator; steps render nothing and cameras are drawn when observed.
+Each episode is its own simulator (about 0.7 GB resident: 30 at once, a whole cell, were killed for
+memory on a 23 GB machine), so a batch holds at most `MAX_BATCH` episodes: pass `--batch`. Steps
+render nothing and cameras are drawn when observed.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from predroute.eval.protocol import DEFAULT_IMAGE_SIZE
 EPISODE_LIMITS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
 CONDITIONS = ("none", "language", "position", "object", "task")  # the families the package ships
 SUFFIX = {"none": "", "language": "_lan", "object": "_object", "task": "_task", "swap": "_swap"}
+MAX_BATCH = 8  # episodes stepped together: each holds a simulator and renderer, about 0.7 GB (measured)
 DEFAULT_SHIFT = "x0.1"  # `position` alone: LIBERO-PRO's smallest x shift (a stated choice)
 _SHIFT = re.compile(r"^([xy])?(0\.[1-5])$")
 
@@ -80,6 +83,10 @@ class LiberoBatchEnv(EpisodeBatch):
 
     def _open(self, tasks: np.ndarray, trials: np.ndarray, seeds: np.ndarray) -> list:
         from predroute.data.libero import LiberoScene
+
+        if len(tasks) > MAX_BATCH:
+            raise UserError(f"--batch: {len(tasks)} LIBERO episodes at once would hold about {0.7 * len(tasks):.0f} GB "
+                            f"(one simulator and renderer each, about 0.7 GB); pass --batch {MAX_BATCH} or fewer")
 
         for i, scene in enumerate(self.episodes):  # a batch reset before the last one ended
             if self.live[i]:
