@@ -300,9 +300,10 @@ class LiberoExpert:
     """Scripted pick-and-place on privileged poses with LIBERO's OSC_POSE controller (Appendix B.1).
 
     Move above the target's visual centre, descend, close, lift to 0.30 m (tall objects clear the
-    basket), move above the receptacle, lower, release, retreat. A P-controller on position (gain
-    and grasp offsets jittered by `seed`, so retries from the same initial state differ) and on the
-    initial gripper orientation; each phase ends on reaching its waypoint or after a step cap.
+    basket), move above the receptacle, lower, release, retreat. A P-controller on position and on
+    the initial gripper orientation; `seed` draws the speed, the grasp and drop points (within 8 and
+    10 mm) and the lift height (0.28-0.32 m), so that demonstrations from LIBERO-Object's nearly equal
+    initial states still differ and retries differ. Each phase ends at its waypoint or a step cap.
     """
 
     def __init__(self, scene: LiberoScene, seed: int):
@@ -311,8 +312,10 @@ class LiberoExpert:
                             f"not a pick-and-place; the scripted expert covers 'in'/'on' OBJECT REGION goals")
         rng = np.random.default_rng(seed)
         self.scene = scene
-        self.gain = float(rng.uniform(0.8, 1.2))
-        self.jitter = rng.uniform(-0.004, 0.004, size=2)
+        self.gain = float(rng.uniform(0.7, 1.3))  # speed
+        self.jitter = rng.uniform(-0.008, 0.008, size=2)  # grasp point (m): the fingers open 8 cm
+        self.lift_z = float(rng.uniform(_LIFT_Z - 0.02, _LIFT_Z + 0.02))
+        self.drop_jitter = rng.uniform(-0.01, 0.01, size=2)  # over the basket (about 12 cm wide)
         self.phase, self.count = 0, 0
         self.quat0 = scene.eef_quat()
         self._plan()
@@ -326,7 +329,7 @@ class LiberoExpert:
         self.grasp = np.array([centre[0] + self.jitter[0], centre[1] + self.jitter[1], grasp_z])
         self.hang = grasp_z - lo[2]  # fingertips above the object's bottom
         rlo, rhi = boxes[self.scene.receptacle]
-        self.drop_xy = (rlo[:2] + rhi[:2]) / 2
+        self.drop_xy = (rlo[:2] + rhi[:2]) / 2 + self.drop_jitter
         self.drop_z = rhi[2] + self.hang + 0.02  # the held object's bottom 2 cm above the rim
 
     def act(self) -> np.ndarray:
@@ -340,13 +343,13 @@ class LiberoExpert:
 
     def _waypoint(self, name: str) -> tuple[np.ndarray, float, bool]:
         eef = self.scene.eef_pos()
-        above = np.array([self.grasp[0], self.grasp[1], max(self.grasp[2] + 0.10, _LIFT_Z - 0.05)])
-        carry = np.array([self.drop_xy[0], self.drop_xy[1], _LIFT_Z])
+        above = np.array([self.grasp[0], self.grasp[1], max(self.grasp[2] + 0.10, self.lift_z - 0.05)])
+        carry = np.array([self.drop_xy[0], self.drop_xy[1], self.lift_z])
         waypoints = {
             "above": (above, -1.0, 0.01), "descend": (self.grasp, -1.0, 0.006), "close": (self.grasp, 1.0, None),
-            "lift": (np.array([self.grasp[0], self.grasp[1], _LIFT_Z]), 1.0, 0.02),
+            "lift": (np.array([self.grasp[0], self.grasp[1], self.lift_z]), 1.0, 0.02),
             "carry": (carry, 1.0, 0.015), "lower": (np.array([*self.drop_xy, self.drop_z]), 1.0, 0.01),
-            "release": (eef, -1.0, None), "retreat": (np.array([*self.drop_xy, _LIFT_Z]), -1.0, 0.02)}
+            "release": (eef, -1.0, None), "retreat": (np.array([*self.drop_xy, self.lift_z]), -1.0, 0.02)}
         target, grip, tol = waypoints[name]
         reached = tol is not None and float(np.linalg.norm(target - eef)) < tol
         return target, grip, reached
