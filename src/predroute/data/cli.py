@@ -98,12 +98,13 @@ def _keys(file: Path, demo: str) -> list[str]:
 
 
 def _summary(infos: list[DemoInfo]) -> list[str]:
-    lines = [f"{'suite':<8s} {'task':>4s} {'episodes':>8s} {'length min/mean/max':>20s}  instruction"]
+    width = max([8] + [len(i.suite) for i in infos])  # LIBERO suite names are longer than the tabletop's
+    lines = [f"{'suite':<{width}s} {'task':>4s} {'episodes':>8s} {'length min/mean/max':>20s}  instruction"]
     tasks = dict.fromkeys((i.suite, i.task_id, i.instruction) for i in infos)
     for suite, task, instruction in sorted(tasks, key=lambda k: (k[0], k[1])):
         lengths = [i.length for i in infos if (i.suite, i.task_id, i.instruction) == (suite, task, instruction)]
         stats = f"{min(lengths)}/{np.mean(lengths):.1f}/{max(lengths)}"
-        lines.append(f"{suite or '-':<8s} {task:>4d} {len(lengths):>8d} {stats:>20s}  {instruction}")
+        lines.append(f"{suite or '-':<{width}s} {task:>4d} {len(lengths):>8d} {stats:>20s}  {instruction}")
     return lines
 
 
