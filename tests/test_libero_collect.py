@@ -60,3 +60,16 @@ def test_the_base_install_never_imports_the_simulator():
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('libero', 'robosuite', 'mujoco')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_without_the_extra_the_commands_say_how_to_install_it(tmp_path, capsys):
+    import importlib.util
+
+    import pytest
+
+    from predroute.cli import main
+
+    if importlib.util.find_spec("libero") is not None:
+        pytest.skip("the predroute[libero] extra is installed here")
+    assert main(["data", "collect-libero", "--out", str(tmp_path), "--episodes", "1"]) == 2
+    assert "pip install 'predroute[libero]'" in capsys.readouterr().err
