@@ -286,6 +286,10 @@ def _annotate_file(path: Path, suite: str | None, tolerance: float) -> list[str]
                 demo = f["data"][info.demo]
                 if "states" not in demo:
                     raise UserError(f"{path}: missing key 'data/{info.demo}/states'; expected (T, S) simulator states")
+                width = len(scene.sim_state())
+                if demo["states"].ndim != 2 or demo["states"].shape[1] != width:
+                    raise UserError(f"{path}: key 'data/{info.demo}/states' has shape {demo['states'].shape}; "
+                                    f"expected (T, {width}), the flattened state of {suite} task {task_id}")
                 stored = demo["obs"]["agentview_rgb"][()]
                 stored = stored[:, ::-1] if info.convention == "opengl" else stored
                 frames, drift = replay_demo(scene, demo["states"][()], stored)
