@@ -9,13 +9,16 @@ One file holds `data/demo_<i>/` groups, as LIBERO's `scripts/create_dataset.py` 
     data/demo_<i>/obs/eye_in_hand_rgb  (T, H, W, 3) uint8 wrist camera (optional here)
     data/demo_<i>/obs/ee_pos (T, 3), ee_ori (T, 3), ee_states (T, 6), gripper_states (T, 2)
     data/demo_<i>/actions (T, 7), states (T, S), robot_states (T, R), rewards (T,), dones (T,)
+        (`states`: the simulator's flattened states when the episode has them, Episode.sim_states;
+        for the embedded tabletop, eef, finger and object positions from the ground truth)
     data/demo_<i>.attrs: num_samples
 
 Ground truth that official files lack lives in an extra group `data/demo_<i>/gt/` with one dataset per
 `GroundTruth` field; pixel coordinates there are (row, col) in the STORED image orientation.
 Files this module writes also carry per-demo attrs `task_id`, `suite`, `language_instruction` and
 `meta` (JSON), since one of our files may hold several tasks; an official file holds one task, its
-instruction in `problem_info`, and its task id is its position in the sorted folder.
+instruction in `problem_info`, and its task id is its task's place in the benchmark's order
+(`libero_tasks.TASK_ORDER`) when its folder names a LIBERO suite, else its position in the sorted folder.
 
 The reader honours `macros_image_convention`: it hands frames upright to everything downstream and
 converts ground-truth rows to match. Pixel coordinates follow the array convention: integer values
@@ -167,11 +170,20 @@ def _describe_file(f: h5py.File, path: Path, file_task_id: int) -> list[DemoInfo
             raise UserError(f"{path}: key 'data/{key}/obs/agentview_rgb' has dtype {frames.dtype}; expected uint8")
         infos.append(DemoInfo(
             file=path, demo=key, length=int(frames.shape[0]), image_shape=tuple(frames.shape[1:]),
-            task_id=int(demo.attrs.get("task_id", file_task_id)),
+            task_id=int(demo.attrs.get("task_id", _official_id(suite, path, file_task_id))),
             suite=_attr_str(demo.attrs, "suite", suite),
             instruction=_attr_str(demo.attrs, "language_instruction", instruction),
             convention=convention, has_gt="gt" in demo, has_wrist="eye_in_hand_rgb" in demo["obs"]))
     return infos
+
+
+def _official_id(suite: str, path: Path, file_task_id: int) -> int:
+    """An official file's task id: its task's place in the benchmark's order when the suite is a
+    LIBERO one (issue 16, item 5), else its position in the sorted folder."""
+    from predroute.data.libero_tasks import official_task_id
+
+    found = official_task_id(suite, path.name) if suite else None
+    return file_task_id if found is None else found
 
 
 # ------------------------------------------------------------------------------------------ images
@@ -371,12 +383,16 @@ def _write_demo(g: h5py.Group, ep: Episode, convention: str, compression: str) -
         put(g, "robot_states", np.asarray(ep.state, np.float32))
     gt = ep.gt
     if gt is not None:
-        _write_libero_obs(g, obs, gt, _orientation(ep), put)
+        _write_libero_obs(g, obs, gt, _orientation(ep), put, write_states=ep.sim_states is None)
         _write_gt(g.create_group("gt"), gt, flip, ep.agentview.shape[1],
                   ep.wrist.shape[1] if ep.wrist is not None else ep.agentview.shape[1], put)
     done = np.zeros(T, np.uint8)
     done[-1] = 1
     success = gt.success if gt is not None and gt.success is not None else done
+    if ep.sim_states is not None:
+        if len(ep.sim_states) != T:
+            raise UserError(f"episode {g.name}: sim_states have {len(ep.sim_states)} rows; expected T={T}")
+        put(g, "states", np.asarray(ep.sim_states, np.float64))
     put(g, "rewards", np.asarray(success, np.uint8))
     put(g, "dones", done)
     g.attrs.update({"num_samples": T, "task_id": int(ep.task_id), "suite": ep.suite,
@@ -392,8 +408,10 @@ def _orientation(ep: Episode) -> np.ndarray:
     return np.zeros((len(ep), 3), np.float32)
 
 
-def _write_libero_obs(g: h5py.Group, obs: h5py.Group, gt: GroundTruth, ori: np.ndarray, put) -> None:
-    """LIBERO's proprioceptive obs keys and flattened `states`, from the ground truth we have."""
+def _write_libero_obs(g: h5py.Group, obs: h5py.Group, gt: GroundTruth, ori: np.ndarray, put,
+                      write_states: bool = True) -> None:
+    """LIBERO's proprioceptive obs keys and, unless the episode carries real simulator states, a
+    flattened `states` from the ground truth we have."""
     T, parts = len(ori), []
     if gt.eef_pos is not None:
         eef = np.asarray(gt.eef_pos, np.float32)
@@ -407,7 +425,7 @@ def _write_libero_obs(g: h5py.Group, obs: h5py.Group, gt: GroundTruth, ori: np.n
         parts.append(half)
     if gt.object_pos is not None:
         parts.append(np.asarray(gt.object_pos, np.float32).reshape(T, -1))
-    if parts:
+    if parts and write_states:
         put(g, "states", np.concatenate(parts, axis=1))
 
 
@@ -441,3 +459,30 @@ def _json_default(value):
     if isinstance(value, np.ndarray):
         return value.tolist()
     return str(value)  # paths, enums: kept readable rather than failing the write
+
+
+# ----------------------------------------------------------------------------------- add gt/ later
+def add_ground_truth(path: str | os.PathLike, gts: dict[str, GroundTruth]) -> Path:
+    """Write (or replace) the `gt/` group of the named demos of an existing file, atomically.
+
+    gts: demo key ("demo_<i>") -> GroundTruth in the upright convention of the schema; rows are
+    flipped to the file's `macros_image_convention` as `write_episodes` does. The file is copied to
+    a temporary name beside it, changed there and renamed, so a failure leaves it as it was.
+    """
+    import shutil
+
+    path = Path(path)
+    with atomic_path(path, suffix=".hdf5") as tmp:
+        shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "r+") as f:
+            data = f["data"]
+            flip = _attr_str(data.attrs, "macros_image_convention", "opengl") == "opengl"
+            for key, gt in gts.items():
+                demo = data[key]
+                if "gt" in demo:
+                    del demo["gt"]
+                height = demo["obs"]["agentview_rgb"].shape[1]
+                wrist_h = demo["obs"]["eye_in_hand_rgb"].shape[1] if "eye_in_hand_rgb" in demo["obs"] else height
+                _write_gt(demo.create_group("gt"), gt, flip, height, wrist_h,
+                          lambda group, k, v: _put(group, k, v, "lzf"))
+    return path
