@@ -284,7 +284,7 @@ def test_learning_curve_has_one_paired_point_per_kept_checkpoint(tmp_path, cache
     run = train(smoke_cfg(interface="none", steps=4, checkpoint_every=2, keep_checkpoints=5), tmp_path / "run")
     curve = learning_curve(run, trials=1, suites=("object",), out=tmp_path / "curve")
     assert [p["step"] for p in curve["points"]] == [2, 4]  # the step-2 checkpoint and the final weights
-    assert all(0.0 <= p["mean"] <= 1.0 and p["minutes"] is not None for p in curve["points"])
+    assert all(0.0 <= p["mean"] <= 100.0 and p["minutes"] is not None for p in curve["points"])  # percent
     for name in ("curve.json", "curve.md", "curve.png"):
         assert (tmp_path / "curve" / name).is_file()
     seeds = [[json.loads(line)["seed"] for line in sorted((tmp_path / "curve" / d / "records").glob("*.jsonl"))[0]

@@ -74,7 +74,7 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
     for step, where in checkpoints(run, every):
         cfg = make_config(str(where), None, suites, ("none",), trials, seed, replan, "tabletop", 0, 0)
         result = evaluate(cfg, root / f"step_{step:07d}", jobs)
-        per_suite = {s: result["success"][s]["none"] for s in result["success"]}
+        per_suite = {s: result["success"][s]["none"] for s in result["success"]}  # percent
         points.append({"step": step, "minutes": minutes.get(step), "per_suite": per_suite,
                        "mean": sum(per_suite.values()) / len(per_suite)})
     summary = {"run": str(run), "trials": trials, "seed": seed, "suites": list(suites), "points": points}
@@ -88,7 +88,7 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
 def _table(points: list[dict], suites, trials: int) -> str:
     head = "| step | train min | " + " | ".join(suites) + " | mean |\n|---:|---:|" + "---:|" * (len(suites) + 1)
     rows = [f"| {p['step']} | {_minutes(p)} | "
-            + " | ".join(f"{100 * p['per_suite'][s]:.0f}" for s in suites) + f" | {100 * p['mean']:.1f} |"
+            + " | ".join(f"{p['per_suite'][s]:.0f}" for s in suites) + f" | {p['mean']:.1f} |"
             for p in points]
     return (f"Unperturbed closed-loop success (%), {trials} trials per task, the same episodes at every "
             "checkpoint.\n\n" + head + "\n" + "\n".join(rows) + "\n")
@@ -107,8 +107,8 @@ def _plot(points: list[dict], suites, path: Path, name: str) -> None:
     x = [p["minutes"] if p["minutes"] is not None else p["step"] for p in points]
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for s in suites:
-        ax.plot(x, [100 * p["per_suite"][s] for p in points], marker=".", alpha=0.6, label=s)
-    ax.plot(x, [100 * p["mean"] for p in points], marker="o", color="k", lw=2, label="mean")
+        ax.plot(x, [p["per_suite"][s] for p in points], marker=".", alpha=0.6, label=s)
+    ax.plot(x, [p["mean"] for p in points], marker="o", color="k", lw=2, label="mean")
     ax.set_xlabel("training minutes" if all(p["minutes"] is not None for p in points) else "step")
     ax.set_ylabel("success (%)")
     ax.set_ylim(-2, 102)
