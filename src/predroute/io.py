@@ -195,6 +195,21 @@ def read_text(path: str | os.PathLike, what: str = "file") -> str:
                         f"save the {what} as UTF-8") from None
 
 
+def read_json(path: str | os.PathLike, what: str = "JSON file", missing: str = "") -> dict:
+    """The JSON object in `path`; a missing file (`missing` says where one comes from), non-UTF-8 text,
+    invalid JSON or a value that is not an object is a UserError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: {what} not found{f' ({missing})' if missing else ''}")
+    try:
+        data = json.loads(read_text(path, what))
+    except json.JSONDecodeError as err:
+        raise UserError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object (a {what})")
+    return data
+
+
 def atomic_npz(path: str | os.PathLike, arrays: dict) -> None:
     """np.savez of `arrays` to `path` atomically."""
     with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as f:

@@ -8,13 +8,12 @@ importing the forecasting model, which itself imports the targets.
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from predroute.errors import UserError, check_number
-from predroute.io import read_text
+from predroute.io import read_json
 from predroute.names import READOUT_SITES, ROUTES, SPECIAL_INDEX
 
 if TYPE_CHECKING:  # torch only where a model is built, so that configs (and flag checks) stay light
@@ -133,13 +132,5 @@ def load_visual_stream(run_dir: str | Path) -> VisionTransformer:
 
 def read_run_model_config(run_dir: str | Path) -> dict:
     """The model section of a run's `config.json` (the resolved TrainConfig, or a bare model config)."""
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise UserError(f"frozen-run: {path} not found (expected a predroute run directory)")
-    try:
-        data = json.loads(read_text(path, "run config"))
-    except json.JSONDecodeError as err:
-        raise UserError(f"frozen-run: {path}: not valid JSON ({err.msg} at line {err.lineno})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"frozen-run: {path}: expected a JSON object (a run's config.json)")
+    data = read_json(Path(run_dir) / "config.json", "run config", "frozen-run: expected a predroute run directory")
     return data.get("model", data)

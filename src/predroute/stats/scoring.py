@@ -16,7 +16,6 @@ TRIALS.csv columns (header row required, one row per run):
 from __future__ import annotations
 
 import io
-import json
 from dataclasses import dataclass, field
 from itertools import combinations
 from pathlib import Path
@@ -24,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
-from predroute.io import read_text
+from predroute.io import read_json, read_text
 from predroute.stats.bootstrap import block_bootstrap_ci
 from predroute.stats.protocol import KEY_FORMAT, checked_csv, row_cells
 from predroute.stats.significance import sign_test
@@ -44,13 +43,8 @@ class ScoredTrials:
 
 def read_key(path: Path) -> dict:
     path = Path(path)
-    if not path.exists():
-        raise UserError(f"{path}: key file not found (written by `predroute protocol sheets` under DIR/key/)")
-    try:
-        key = json.loads(read_text(path, "key file"))
-    except json.JSONDecodeError as err:
-        raise UserError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
-    if not isinstance(key, dict) or key.get("format") != KEY_FORMAT:
+    key = read_json(path, "key file", "written by `predroute protocol sheets` under DIR/key/")
+    if key.get("format") != KEY_FORMAT:
         raise UserError(f"{path}: key 'format': expected {KEY_FORMAT!r}; is this a `protocol sheets` key file?")
     for name in ("policies", "trials", "blocks"):
         if name not in key:

@@ -21,6 +21,8 @@ def Preset(kind: type[T], choices: str | None = None) -> type[T | None]:  # noqa
 
 Seeds = Annotated[tuple[int, ...] | None, tyro.conf.arg(metavar="INT [INT ...]",
                                                        help_behavior_hint="(default: one run, --seed)")]
+DataPath = Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")]
+OutPath = Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")]
 SlurmPartition = Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: the cluster's)")]
 
 
@@ -35,8 +37,8 @@ def forecast(
     seed: int = 0,
     seeds: Seeds = None,
     horizon: Preset(int, "INT") = None,
-    data: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")] = None,
-    out: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")] = None,
+    data: DataPath = None,
+    out: OutPath = None,
     steps: Preset(int, "INT") = None,
     batch_size: Preset(int, "INT") = None,
     lr: Preset(float, "FLOAT") = None,
@@ -104,8 +106,8 @@ def policy(
     preset: Literal["paper", "cpu", "smoke"] = "cpu",
     seed: int = 0,
     seeds: Seeds = None,
-    data: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")] = None,
-    out: Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")] = None,
+    data: DataPath = None,
+    out: OutPath = None,
     demos_per_task: Preset(int, "INT") = None,
     wrist: Preset(bool, "{True,False}") = None,
     forecast_weight: Preset(float, "FLOAT") = None,

@@ -20,14 +20,13 @@ the data, and the bookkeeping (checkpoints, logs, threads). Presets are named en
 from __future__ import annotations
 
 import dataclasses
-import json
 import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
 
 from predroute.errors import UserError, check_number
-from predroute.io import atomic_json, read_text
+from predroute.io import atomic_json, read_json
 from predroute.models.config import MODEL_PRESETS, ForecastModelConfig
 from predroute.policies.model import PolicyConfig
 
@@ -193,13 +192,6 @@ def save_config(cfg: TrainConfig, path: Path) -> None:
 def load_config(path: Path) -> TrainConfig:
     """Read a config.json written by `save_config`."""
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: no such config file (expected a run directory's config.json)")
-    try:
-        data = json.loads(read_text(path, "run config"))
-    except json.JSONDecodeError as err:
-        raise UserError(f"{path}: not valid JSON ({err})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: expected a JSON object (a run directory's config.json)")
+    data = read_json(path, "run config", "expected a run directory's config.json")
     cls = PolicyTrainConfig if data.get("kind") == "policy" else TrainConfig
     return config_from_dict(data, cls, where=str(path))
