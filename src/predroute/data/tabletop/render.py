@@ -1,8 +1,8 @@
 """Rendering: pinhole cameras, ray-cast primitives, the table, shadows, the gripper, full renders.
 
 `render_full(camera, ...)` ray-casts a whole scene (inside each body's projected pixel box): the
-wrist camera, which moves every step, and the reference the tests compare the fast path against.
-The fixed main camera's fast path lives in `agentview.py` and casts its sprites with these functions.
+reference the tests compare the fast paths against. The fixed main camera's fast path lives in
+`agentview.py`, the wrist camera's in `wrist.py`; both cast with these functions.
 
 Pixel convention: (row, col) of pixel centres in the upright image, row 0 at the top.
 Id masks: 0 = table or background, k + 1 = body k, GRIPPER_ID = the gripper.
@@ -106,36 +106,69 @@ def wrist_camera(eef: np.ndarray, size: int) -> Camera:
 
 
 # --- ray casting ------------------------------------------------------------------------------------
+def part_frame(part: Part, base) -> tuple[float, float, float, float]:
+    """(centre x, centre y, bottom z, top z) of a primitive placed at a body's base."""
+    return base[0] + part.dx, base[1] + part.dy, base[2] + part.z0, base[2] + part.z1
+
+
+def part_bounds(part: Part, base) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) corners (3,) of a box primitive placed at a body's base."""
+    cx, cy, z0, z1 = part_frame(part, base)
+    return np.array([cx - part.hx, cy - part.hy, z0]), np.array([cx + part.hx, cy + part.hy, z1])
+
+
 def _hit_part(o, d, part: Part, base) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast one primitive. o (3,), d (n, 3) -> t (n,) (inf = miss), normal (n, 3), u, v (n,)."""
-    cx, cy, bz = base[0] + part.dx, base[1] + part.dy, base[2]
-    z0, z1 = bz + part.z0, bz + part.z1
     if part.kind == "box":
-        return _hit_box(o, d, np.array([cx - part.hx, cy - part.hy, z0]), np.array([cx + part.hx, cy + part.hy, z1]))
+        return _hit_box(o, d, *part_bounds(part, base))
+    cx, cy, z0, z1 = part_frame(part, base)
     return _hit_cyl(o, d, cx, cy, z0, z1, part.hx)
 
 
-def _hit_box(o, d, lo, hi):
-    t1, t2 = (lo - o) / d, (hi - o) / d
-    tn, tf = np.minimum(t1, t2), np.maximum(t1, t2)
-    tmin, tmax = tn.max(1), tf.min(1)
+def _box_slabs(o, dx, dy, dz, lo, hi):
+    """Slab test along rays given by components that broadcast together ((n,) each, or a column
+    (1, w) and rows (h, 1) for a separable grid): -> t (inf = miss), entry parameter tmin and the
+    entry parameters (tnx, tny, tnz)."""
+    tn, tf = [], []
+    for a, da in enumerate((dx, dy, dz)):
+        t1, t2 = (lo[a] - o[a]) / da, (hi[a] - o[a]) / da
+        tn.append(np.minimum(t1, t2))
+        tf.append(np.maximum(t1, t2))
+    tmax = np.minimum(tf[0], np.minimum(tf[1], tf[2]))  # y, z first: per row on a separable grid
+    tmin = np.maximum(tn[0], np.maximum(tn[1], tn[2]))
     hit = (tmax >= tmin) & (tmin > 1e-6)
-    axis = tn.argmax(1)
-    t = np.where(hit, tmin, np.inf)
+    return np.where(hit, tmin, np.inf), tmin, tn
+
+
+def _hit_box(o, d, lo, hi):
+    t, tmin, tn = _box_slabs(o, d[:, 0], d[:, 1], d[:, 2], lo, hi)
+    hit = np.isfinite(t)
+    axis = box_axis(*tn)
     n = np.zeros_like(d)
     rows = np.arange(len(d))
     n[rows, axis] = -np.sign(d[rows, axis])
     p = o + np.where(hit, tmin, 0.0)[:, None] * d
-    rel = (p - lo) / (hi - lo)
+    return (t, n, *box_uv(p[:, 0], p[:, 1], p[:, 2], axis, lo, hi))
+
+
+def box_axis(tnx, tny, tnz) -> np.ndarray:
+    """Axis (0, 1, 2) of the face a ray enters a box through: the first largest entry parameter."""
+    return np.where(tnx >= np.maximum(tny, tnz), 0, np.where(tny >= tnz, 1, 2))
+
+
+def box_uv(px, py, pz, axis: np.ndarray, lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    """Surface coordinates (u, v) (n,) of hit points (px, py, pz) (n,) on the faces `axis` of box lo..hi."""
+    rx, ry, rz = ((c - lo[a]) / (hi[a] - lo[a]) for a, c in enumerate((px, py, pz)))
     top = axis == 2
-    u = np.where(top, rel[:, 0], np.where(axis == 0, rel[:, 1], rel[:, 0]))
-    v = np.where(top, rel[:, 1], rel[:, 2])
-    return t, n, u, np.where(top, -1.0 - np.maximum(np.abs(rel[:, 0] - 0.5), np.abs(rel[:, 1] - 0.5)) * 2, v)
+    u = np.where(top, rx, np.where(axis == 0, ry, rx))
+    v = np.where(top, ry, rz)
+    return u, np.where(top, -1.0 - np.maximum(np.abs(rx - 0.5), np.abs(ry - 0.5)) * 2, v)
 
 
-def _hit_cyl(o, d, cx, cy, z0, z1, r):
+def _cyl_depth(o, dx, dy, dz, cx, cy, z0, z1, r):
+    """Vertical cylinder along rays by components (as `_box_slabs`): -> t (inf = miss), the side's
+    parameter ts, whether the top disc is hit, its radial fraction squared rad2, the side hit height zs."""
     ox, oy = o[0] - cx, o[1] - cy
-    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
     a = dx * dx + dy * dy
     b = ox * dx + oy * dy
     c = ox * ox + oy * oy - r * r
@@ -149,17 +182,43 @@ def _hit_cyl(o, d, cx, cy, z0, z1, r):
     top = (tt > 1e-6) & (rad2 <= 1.0)
     t = np.where(side, ts, np.inf)
     use_top = top & (tt < t)
-    t = np.where(use_top, tt, t)
+    return np.where(use_top, tt, t), ts, use_top, rad2, zs
+
+
+def _hit_cyl(o, d, cx, cy, z0, z1, r):
+    dx, dy = d[:, 0], d[:, 1]
+    t, ts, use_top, rad2, zs = _cyl_depth(o, dx, dy, d[:, 2], cx, cy, z0, z1, r)
+    ox, oy = o[0] - cx, o[1] - cy
     sx, sy = ox + ts * dx, oy + ts * dy
     n = np.stack([sx / r, sy / r, np.zeros_like(sx)], 1)
     n[use_top] = (0.0, 0.0, 1.0)
-    u = np.arctan2(sy, sx) / (2 * np.pi) + 0.5
-    v = np.where(use_top, -1.0 - np.sqrt(rad2), (zs - z0) / (z1 - z0))
-    return t, n, u, v
+    return t, n, cyl_u(sx, sy), cyl_v(use_top, rad2, zs, z0, z1)
+
+
+def cyl_u(sx, sy) -> np.ndarray:
+    """Surface coordinate u (angle / 2 pi) of side hit points (sx, sy) relative to a cylinder's axis."""
+    return np.arctan2(sy, sx) / (2 * np.pi) + 0.5
+
+
+def cyl_v(use_top, rad2, zs, z0, z1) -> np.ndarray:
+    """Surface coordinate v of cylinder hits from `_cyl_depth`'s terms (top: -1 - radial fraction)."""
+    return np.where(use_top, -1.0 - np.sqrt(rad2), (zs - z0) / (z1 - z0))
+
+
+PATTERNS_WITH_U = ("vstripes", "checker", "dots", "woven")  # the others read only v (and "plain" only v < 0)
 
 
 def _pattern(part: Part, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(n, 3) surface colour. v >= 0 on sides (height fraction); v = -1 - radial fraction on tops."""
+    top, alt = v < 0, pattern_alt(part, u, v)
+    col = np.where(alt[:, None], np.asarray(part.color2), np.asarray(part.color))
+    if part.top is not None:
+        col = np.where(top[:, None], np.asarray(part.top), col)
+    return col
+
+
+def pattern_alt(part: Part, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(n,) bool: where the surface shows the pattern colour `color2` (see `_pattern`)."""
     top, rad = v < 0, -1.0 - v
     p = part.pattern
     if p == "band":
@@ -182,10 +241,7 @@ def _pattern(part: Part, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         alt = (np.floor(u * 12) + np.floor(np.where(top, rad, v) * 6)) % 2 == 1
     else:
         alt = np.zeros(u.shape, bool)
-    col = np.where(alt[:, None], np.asarray(part.color2), np.asarray(part.color))
-    if part.top is not None:
-        col = np.where(top[:, None], np.asarray(part.top), col)
-    return col
+    return alt
 
 
 @lru_cache(maxsize=256)
@@ -203,6 +259,11 @@ def _spot(style: Style, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return style.light * (1.08 - 0.5 * np.minimum(r2 / 0.8, 1.0))
 
 
+def surface_light(style: Style, nrm: np.ndarray) -> np.ndarray:
+    """nrm (n, 3) -> (n,) ambient plus Lambert factor of a body's surface (before the lamp falloff)."""
+    return 0.42 + 0.62 * np.maximum(0.0, -(nrm @ light_direction(style)))
+
+
 def cast_body(o, d, body: Body, base, style: Style) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast a body: d (n, 3) -> depth (n,) (inf = miss), shaded colour (n, 3) in [0, 1]."""
     best = np.full(len(d), np.inf)
@@ -217,10 +278,14 @@ def cast_body(o, d, body: Body, base, style: Style) -> tuple[np.ndarray, np.ndar
         col[closer] = _pattern(part, u[closer], v[closer])
         nrm[closer] = n[closer]
     hit = np.isfinite(best)
-    lam = np.maximum(0.0, -(nrm @ light_direction(style)))
     p = o + np.where(hit, best, 0.0)[:, None] * d
-    shade = (0.42 + 0.62 * lam) * _spot(style, p[:, 0], p[:, 1])
+    shade = surface_light(style, nrm) * _spot(style, p[:, 0], p[:, 1])
     return best, col * shade[:, None] * np.asarray(style.tint)
+
+
+def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    g = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
+    return lo + g * (hi - lo)
 
 
 @lru_cache(maxsize=4096)
@@ -230,22 +295,34 @@ def body_extent(body: Body) -> np.ndarray:
                    min(p.z0 for p in body.parts)])
     hi = np.array([max(p.dx + p.hx for p in body.parts), max(p.dy + p.hy for p in body.parts),
                    max(p.z1 for p in body.parts)])
-    g = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
-    return lo + g * (hi - lo)
+    return _box_corners(lo, hi)
+
+
+@lru_cache(maxsize=4096)
+def part_extents(body: Body) -> np.ndarray:
+    """(P, 8, 3) corners of each primitive's bounding box relative to the body's base."""
+    return np.stack([_box_corners(*part_bounds(p, np.zeros(3))) for p in body.parts])
+
+
+def pixel_boxes(cam: Camera, pts: np.ndarray, margin: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel boxes of N point sets at once: pts (N, M, 3) -> (N, 4) int (r0, r1, c0, c1) clipped to
+    the image, and (N,) bool: the box is not empty. A set with a point at or behind the camera plane
+    covers the whole image (none if all are)."""
+    n, m = pts.shape[:2]
+    rc, z = cam.project(pts.reshape(-1, 3))
+    rc, near = rc.reshape(n, m, 2), (z <= 1e-3).reshape(n, m)
+    lo = np.maximum(np.floor(rc.min(1)).astype(np.int64) - margin, 0)  # (N, 2) row, col
+    hi = np.minimum(np.ceil(rc.max(1)).astype(np.int64) + margin + 1, cam.size)
+    partly = near.any(1)
+    lo[partly], hi[partly] = 0, cam.size
+    boxes = np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]], 1)
+    return boxes, ~near.all(1) & (lo < hi).all(1)
 
 
 def pixel_box(cam: Camera, pts: np.ndarray, margin: int = 1) -> tuple[int, int, int, int] | None:
     """Pixel box (r0, r1, c0, c1) covering projected points, clipped to the image; None if empty."""
-    rc, z = cam.project(pts)
-    if (z <= 1e-3).all():
-        return None
-    if (z <= 1e-3).any():
-        return 0, cam.size, 0, cam.size
-    r0 = max(0, int(np.floor(rc[:, 0].min())) - margin)
-    r1 = min(cam.size, int(np.ceil(rc[:, 0].max())) + margin + 1)
-    c0 = max(0, int(np.floor(rc[:, 1].min())) - margin)
-    c1 = min(cam.size, int(np.ceil(rc[:, 1].max())) + margin + 1)
-    return None if r0 >= r1 or c0 >= c1 else (r0, r1, c0, c1)
+    boxes, ok = pixel_boxes(cam, np.asarray(pts, np.float64)[None], margin)
+    return tuple(int(v) for v in boxes[0]) if ok[0] else None
 
 
 # --- table, background, shadows -------------------------------------------------------------------
@@ -264,6 +341,12 @@ def _table_texture(style: Style, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return base * k[..., None]
 
 
+def lit_table(style: Style, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Table-top colour (..., 3) at table points (x, y), lit and before the tint."""
+    lam = -light_direction(style)[2] * 0.62 + 0.42
+    return _table_texture(style, x, y) * (lam * _spot(style, x, y))[..., None]
+
+
 @dataclass
 class TableImage:
     """The empty scene seen from one camera: colour, depth and the table point under each pixel."""
@@ -280,8 +363,7 @@ def table_image(cam: Camera, style: Style) -> TableImage:
     t = -o[2] / np.minimum(d[..., 2], -1e-9)
     x, y = o[0] + t * d[..., 0], o[1] + t * d[..., 1]
     on = (d[..., 2] < 0) & (x >= TABLE_X[0]) & (x <= TABLE_X[1]) & (y >= TABLE_Y[0]) & (y <= TABLE_Y[1])
-    lam = -light_direction(style)[2] * 0.62 + 0.42
-    rgb = _table_texture(style, x, y) * (lam * _spot(style, x, y))[..., None]
+    rgb = lit_table(style, x, y)
     # the table's front edge, then the wall and floor behind and below it
     te = (TABLE_Y[0] - o[1]) / d[..., 1]
     ze, xe = o[2] + te * d[..., 2], o[0] + te * d[..., 0]
@@ -298,13 +380,18 @@ def table_image(cam: Camera, style: Style) -> TableImage:
                       np.stack([x, y], -1).astype(np.float32), on)
 
 
-def shadow_box(cam: Camera, style: Style, x: float, y: float, z0: float, z1: float, r: float):
+def shadow_segment(style: Style, x: float, y: float, z0: float, z1: float, r: float):
     """Where the shadow of an upright column (footprint radius r, heights z0..z1) falls on the table:
-    the segment a->b of shadow centres and the pixel box around it."""
+    the segment a -> b (2,) of shadow centres and the world box lo, hi (2,) outside which it is 1."""
     ld = light_direction(style)
     s = ld[:2] / -ld[2]
     a, b = np.array([x, y]) + s * z0, np.array([x, y]) + s * z1
-    lo, hi = np.minimum(a, b) - r - 0.01, np.maximum(a, b) + r + 0.01
+    return a, b, np.minimum(a, b) - r - 0.01, np.maximum(a, b) + r + 0.01
+
+
+def shadow_box(cam: Camera, style: Style, x: float, y: float, z0: float, z1: float, r: float):
+    """The shadow segment a -> b of a column and the pixel box around its world box."""
+    a, b, lo, hi = shadow_segment(style, x, y, z0, z1, r)
     corners = np.array([[lo[0], lo[1], 0], [lo[0], hi[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0]])
     return a, b, pixel_box(cam, corners, 0)
 
