@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
-from predroute.io import atomic_npz, atomic_text, json_safe, save_figure
+from predroute.io import atomic_json, atomic_npz, atomic_text, json_safe, save_figure
 from predroute.stats.aggregate import format_cell
 from predroute.stats.aggregate import seed_cell as seed_stats
 
@@ -349,7 +349,7 @@ def write_outputs(root: Path, results: dict, per_run: dict) -> None:
     from predroute.diagnostics.decoder import plot_decoded_forecasts
 
     root.mkdir(parents=True, exist_ok=True)
-    atomic_text(root / "results.json", json.dumps(results, indent=1) + "\n")
+    atomic_json(root / "results.json", results, indent=1)  # strict: a NaN cell becomes null
     atomic_text(root / "table_b2.md", table_b2(results))
     atomic_text(root / "table_b3.md", table_b3(results))
     seed = results["study"]["seeds"][0]
