@@ -63,7 +63,7 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         replan: actions of each chunk executed before the policy is asked again (default: the policy's).
         every: evaluate only the checkpoints whose step is a multiple of this (and the final weights).
     """
-    from predroute.eval.evaluate import evaluate, make_config
+    from predroute.eval.evaluate import evaluate, git_commit, make_config
 
     run = Path(run)
     if every < 1:
@@ -77,7 +77,7 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         per_suite = {s: result["success"][s]["none"] for s in result["success"]}  # percent
         points.append({"step": step, "minutes": minutes.get(step), "per_suite": per_suite,
                        "mean": sum(per_suite.values()) / len(per_suite)})
-    summary = {"run": str(run), "trials": trials, "seed": seed, "suites": list(suites), "points": points}
+    summary = {"run": str(run), "commit": git_commit(), "trials": trials, "seed": seed, "suites": list(suites), "points": points}
     atomic_text(root / "curve.json", json.dumps(json_safe(summary), indent=1, allow_nan=False) + "\n")
     atomic_text(root / "curve.md", _table(points, suites, trials))
     _plot(points, suites, root / "curve.png", run.name)
