@@ -39,7 +39,6 @@ z(o_{t+h}) - z(o_t) of the main camera, the motion-weighted l2 of `predroute.obj
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -52,76 +51,8 @@ from predroute.models.images import to_model_input
 from predroute.models.rope import apply_rope, rope_angles
 from predroute.models.vit import Block, Linear, VisionTransformer, init_weights
 from predroute.objective import forecast_loss
+from predroute.policies.config import INTERFACES, TIME_CONDITIONING, PolicyConfig  # noqa: F401  (re-exported)
 from predroute.targets import EMATarget, region_pool, residual_target
-
-INTERFACES = ("none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled")
-TIME_CONDITIONING = ("adanorm", "concat")
-
-
-@dataclass(frozen=True)
-class PolicyConfig:
-    """Shape, interface and losses of one policy (Appendix D.1; `paper` / `cpu` / `smoke` presets)."""
-
-    image_size: int = 64  # camera side S fed to the vision tower (frames are area-resized to it)
-    patch_size: int = 8  # vision-tower patch side; N = (S / p)^2 main-camera tokens
-    vision_depth: int = 4  # vision-tower blocks
-    vision_width: int = 96  # vision-tower width; also the forecast target dimension
-    vision_heads: int = 2  # vision-tower heads
-    width: int = 128  # prefix transformer ("VLM") width
-    depth: int = 4  # prefix transformer blocks; the action expert has the same depth
-    heads: int = 4  # attention heads of prefix and expert (they share head size for joint attention)
-    expert_width: int = 96  # action-expert width
-    mlp_ratio: float = 4.0  # MLP hidden width / width, every transformer
-    rope_base: float = 10000.0  # RoPE frequency base of the prefix / suffix positions
-    vocab_size: int = 512  # word vocabulary capacity (PAD, UNK and training words; more words map to UNK)
-    max_lang: int = 24  # language tokens per instruction (padded; longer instructions are cut)
-    wrist: bool = True  # the eye-in-hand camera enters the prefix
-    state_dim: int = 7  # proprioceptive state (eef xyz, axis-angle, gripper opening)
-    action_dim: int = 7  # LIBERO delta end-effector actions
-    action_horizon: int = 16  # H: actions per chunk
-    time_conditioning: str = "adanorm"  # "adanorm" (pi0.5) | "concat" (pi0)
-    num_steps: int = 10  # Euler steps of the flow at inference
-    interface: str = "none"  # prediction interface, one of INTERFACES
-    horizon: int = 16  # h: frames between the current and the forecast main-camera frame
-    forecast_weight: float = 0.1  # lambda: weight of L_fut added to the flow-matching loss
-    head_hidden: int = 256  # hidden width of the token-shared MLP prediction head (2048 at paper scale)
-    regions: int = 16  # region-pooled targets of special16 (4 x 4)
-    ema_momentum: float = 0.996  # m of the EMA target vision tower
-    loss_eps: float = 1e-6  # eps of the motion weights (predroute.objective)
-
-    def __post_init__(self) -> None:
-        if self.interface not in INTERFACES:
-            raise UserError(f"PolicyConfig.interface: got {self.interface!r}, expected one of {', '.join(INTERFACES)}")
-        if self.time_conditioning not in TIME_CONDITIONING:
-            raise UserError(f"PolicyConfig.time_conditioning: got {self.time_conditioning!r}, "
-                            f"expected one of {', '.join(TIME_CONDITIONING)}")
-        if self.image_size % self.patch_size:
-            raise UserError(f"PolicyConfig: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
-        if self.width % self.heads or (self.width // self.heads) % 2:
-            raise UserError(f"PolicyConfig: width {self.width} must split into {self.heads} heads of even size (RoPE)")
-        if self.vision_width % self.vision_heads:
-            raise UserError(f"PolicyConfig: vision_width {self.vision_width} must split into {self.vision_heads} heads")
-        if not math.isfinite(self.forecast_weight) or self.forecast_weight < 0:
-            raise UserError(f"PolicyConfig.forecast_weight: expected a finite number >= 0, got {self.forecast_weight}")
-        if not 0.0 <= self.ema_momentum <= 1.0:
-            raise UserError(f"PolicyConfig.ema_momentum: expected a value in [0, 1], got {self.ema_momentum}")
-        for name in ("action_horizon", "num_steps", "horizon", "max_lang", "depth", "vision_depth"):
-            if getattr(self, name) < 1:
-                raise UserError(f"PolicyConfig.{name}: expected a positive integer, got {getattr(self, name)}")
-
-    @property
-    def num_patches(self) -> int:
-        return (self.image_size // self.patch_size) ** 2
-
-    @property
-    def forecasts(self) -> bool:
-        return self.interface != "none"
-
-    @property
-    def n_special(self) -> int:
-        """M: 16 region tokens, N patch tokens, or none (vision and none interfaces)."""
-        return {"special16": self.regions, "special_full": self.num_patches,
-                "anchored_full": self.num_patches}.get(self.interface, 0)
 
 
 def build_policy(cfg: PolicyConfig, seed: int | None = None) -> VLAPolicy:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
-from predroute.io import atomic_text, json_safe
+from predroute.io import atomic_json
 
 FILE = "norm_stats.json"
 EPS = 1e-6
@@ -52,7 +52,7 @@ def compute_norm_stats(episodes) -> dict:
 
 
 def save_norm_stats(stats: dict, run_dir: str | Path) -> None:
-    atomic_text(Path(run_dir) / FILE, json.dumps(json_safe(stats), indent=1) + "\n")
+    atomic_json(Path(run_dir) / FILE, stats, indent=1)
 
 
 def load_norm_stats(run_dir: str | Path) -> dict:

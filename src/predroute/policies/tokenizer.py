@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from predroute.errors import UserError
-from predroute.io import atomic_text
+from predroute.io import atomic_json
 
 PAD, UNK = 0, 1
 WORD = re.compile(r"[a-z0-9]+")
@@ -63,7 +63,7 @@ class WordTokenizer:
         return out
 
     def save(self, run_dir: str | Path) -> None:
-        atomic_text(Path(run_dir) / FILE, json.dumps({"vocab": self.vocab, "max_len": self.max_len}, indent=1) + "\n")
+        atomic_json(Path(run_dir) / FILE, {"vocab": self.vocab, "max_len": self.max_len}, indent=1)
 
     @classmethod
     def load(cls, run_dir: str | Path) -> WordTokenizer:

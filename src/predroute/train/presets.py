@@ -28,7 +28,7 @@ from pathlib import Path
 from predroute.errors import UserError, check_number
 from predroute.io import atomic_json, read_json
 from predroute.models.config import MODEL_PRESETS, ForecastModelConfig
-from predroute.policies.model import PolicyConfig
+from predroute.policies.config import PolicyConfig
 
 
 @dataclass(frozen=True)
