@@ -318,3 +318,12 @@ def test_tables_over_training_seeds(tmp_path):
     (tmp_path / "multi" / "seed_10" / "config.json").write_text("{}")
     assert [d.name for d in seed_runs(str(tmp_path / "multi"))] == ["seed_2", "seed_10"]
     assert seed_runs(str(tmp_path / "multi" / "seed_2")) is None
+
+
+def test_suites_and_conditions_default_to_the_backends():
+    from predroute.eval.evaluate import make_config
+    from predroute.eval.tabletop import CONDITIONS
+
+    cfg = make_config(None, "random", None, None, 1, 0, None, "tabletop", 0, 0)
+    assert cfg.suites == ("object", "spatial", "goal", "long") and cfg.conditions == CONDITIONS
+    assert make_config(None, "random", ("goal",), ("position",), 1, 0, None, "tabletop", 0, 0).conditions == ("position",)

@@ -56,8 +56,8 @@ class EvalConfig:
 
 
 def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, policy: str | None = None,
-                    suites: tuple[str, ...] = ("object", "spatial", "goal", "long"),
-                    conditions: tuple[str, ...] = ("none", "language", "position", "object", "task", "environment"),
+                    suites: tuple[str, ...] | None = None,
+                    conditions: tuple[str, ...] | None = None,
                     trials: int = 10, seed: int = 0, out: str = "runs/eval", jobs: int = 1,
                     replan: int | None = None, backend: str = "tabletop", batch: int = 0,
                     videos: int = 2, device: str = "cpu", launcher: str = "local",
@@ -68,8 +68,10 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
         run: a trained policy's run directory, or a multi-seed training folder (its seed_<s> runs are each
             evaluated into OUT/seed_<s> and Table 1 is written over seeds); or give --policy.
         policy: expert (the scripted expert, the ceiling) or random (uniform actions, the floor).
-        suites: suites to evaluate (comma or space separated).
-        conditions: none and perturbation specs the tabletop parses (language, position:0.5, blur:2, ...).
+        suites: suites to evaluate (comma or space separated); default: the backend's (tabletop: object spatial
+            goal long).
+        conditions: none and perturbation specs the backend parses (language, position:0.5, blur:2, ...);
+            default: the backend's (tabletop: none and the five LIBERO-PRO families).
         trials: episodes per task in every cell (the paper: 10).
         seed: evaluation seed; trial k of task t gets the same episode under every condition.
         out: output folder; an evaluation there is resumed (finished episodes are never rerun).
@@ -151,6 +153,7 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
     if replan is not None and replan < 1:
         raise UserError(f"--replan: expected a positive number of actions per chunk, got {replan}")
     env_backend = load_backend(backend)
+    suites, conditions = suites or env_backend.suites, conditions or env_backend.default_conditions
     suites_, conds = _split(suites), [env_backend.condition(c) for c in _split(conditions)]
     if not suites_ or not conds:
         raise UserError("--suites / --conditions: expected at least one of each")
