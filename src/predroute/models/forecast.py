@@ -34,18 +34,14 @@ from predroute.models.config import (  # noqa: F401 - the config and presets are
     visual_stream,
 )
 from predroute.models.images import as_float_images, resize_images
-from predroute.models.vit import TwoStreamEncoder
+from predroute.models.vit import TwoStreamEncoder, seeded_init
 from predroute.objective import forecast_loss
 from predroute.targets import build_target, residual_target
 
 
 def build_model(cfg: ForecastModelConfig, seed: int | None = None) -> ForecastModel:
     """ForecastModel for cfg; with `seed`, the initialization is drawn from it (global RNG untouched)."""
-    if seed is None:
-        return ForecastModel(cfg)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return ForecastModel(cfg)
+    return seeded_init(lambda: ForecastModel(cfg), seed)
 
 
 class ForecastModel(nn.Module):

@@ -126,6 +126,15 @@ class Block(nn.Module):
         return self.attn_out(x, attend(*self.attn_in(x, rope))[0])
 
 
+def seeded_init(factory, seed: int | None):
+    """`factory()`, its parameters drawn from `seed` when given (the global RNG is left as it was)."""
+    if seed is None:
+        return factory()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return factory()
+
+
 def init_weights(module: nn.Module) -> None:
     """ViT initialization: truncated-normal(0.02) weights, zero biases, unit LayerNorms."""
     for m in module.modules():

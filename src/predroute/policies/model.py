@@ -49,7 +49,7 @@ from predroute.errors import UserError
 from predroute.interfaces import PredictionInterface, special_positions
 from predroute.models.images import to_model_input
 from predroute.models.rope import apply_rope, rope_angles
-from predroute.models.vit import Block, Linear, VisionTransformer, init_weights
+from predroute.models.vit import Block, Linear, VisionTransformer, init_weights, seeded_init
 from predroute.objective import forecast_loss
 from predroute.policies.config import INTERFACES, TIME_CONDITIONING, PolicyConfig  # noqa: F401  (re-exported)
 from predroute.targets import EMATarget, region_pool, residual_target
@@ -57,11 +57,7 @@ from predroute.targets import EMATarget, region_pool, residual_target
 
 def build_policy(cfg: PolicyConfig, seed: int | None = None) -> VLAPolicy:
     """VLAPolicy for cfg; with `seed`, the initialization is drawn from it (global RNG untouched)."""
-    if seed is None:
-        return VLAPolicy(cfg)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return VLAPolicy(cfg)
+    return seeded_init(lambda: VLAPolicy(cfg), seed)
 
 
 def time_embedding(t: Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> Tensor:
