@@ -26,6 +26,12 @@ def test_smoke_study_writes_results_tables_and_figures_and_reuses_runs(tmp_path,
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     # the output says how many tokens the effective rank used
     assert "tokens" in json.dumps(agg["rank"])
+    # results.json names the commit and the full config of every run, the decoder and the probes
+    prov = results["provenance"]
+    assert "commit" in prov and set(prov["configs"]) >= {"decoder", "probes", "scale", "runs"}
+    assert set(prov["configs"]["runs"]) == {p.name for p in (out / "runs").iterdir()}
+    assert prov["configs"]["runs"]["vision_learned_ema_seed0"]["model"]["interface"] == "vision"
+    assert results["skipped"] == {}
     # a second call reuses the finished runs and the cached diagnostics: no weights are rewritten
     weights = sorted((out / "runs").glob("*/final/model.safetensors"))
     assert len(weights) == 2
@@ -51,3 +57,21 @@ def test_parallel_training_and_diagnostics_equal_one_process(tmp_path):
     one = rq1.main(preset="smoke", seeds=(0,), out=str(tmp_path / "one"), jobs=1)
     two = rq1.main(preset="smoke", seeds=(0,), out=str(tmp_path / "two"), jobs=2)
     assert json.dumps(one["aggregate"], sort_keys=True) == json.dumps(two["aggregate"], sort_keys=True)
+
+
+def test_small_real_set_runs_and_states_what_it_could_not_compute(tmp_path):
+    """Ten episodes hold out one (every tenth): the decoder and the probes cannot be fit and scored on
+    disjoint held-out episodes, so the study says so and still trains and ranks both models."""
+    data = tmp_path / "ten.hdf5"
+    assert cli(["data", "generate", "--suite", "object", "--episodes", "10", "--size", "64", "--out", str(data)]) == 0
+    out = tmp_path / "rq1"
+    assert cli(["study", "rq1", "--preset", "smoke", "--seeds", "0", "--data", str(data), "--jobs", "1",
+                "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["skipped"]) == {"decoder", "probes"}
+    assert "holds out 1" in results["skipped"]["decoder"]
+    assert results["aggregate"]["decoder"]["vision"] is None
+    assert results["aggregate"]["rank"]["vision/visual"]["mean"] > 0
+    assert "not computed" in (out / "table_b2.md").read_text()
+    assert "Probes: not computed" in (out / "table_b3.md").read_text()
+    assert not (out / "decoded_forecasts.png").exists()

@@ -45,7 +45,10 @@ def test_credit_part_writes_table_c1_and_credit_maps(tmp_path, capsys):
     assert rows["Special-token"]["share"]["mean"] < g[0] < g[1] < g[2]
     table = (tmp_path / "table_credit.md").read_text()
     assert "| Vision-token |" in table and "0.673 ± 0.041" in table
-    assert json.loads((tmp_path / "results_credit.json").read_text())["study"]["part"] == "credit"
+    written = json.loads((tmp_path / "results_credit.json").read_text())
+    assert written["study"]["part"] == "credit"
+    assert "commit" in written["provenance"]  # and every audited config, by condition and seed
+    assert len(written["provenance"]["configs"]["runs"]) == len(rows) * len(written["study"]["seeds"])
     for name in ("credit_maps.png", "region_routing.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
     # off a terminal the progress bar is off: one line per audited model instead

@@ -63,7 +63,8 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         replan: actions of each chunk executed before the policy is asked again (default: the policy's).
         every: evaluate only the checkpoints whose step is a multiple of this (and the final weights).
     """
-    from predroute.eval.evaluate import evaluate, git_commit, make_config
+    from predroute.eval.evaluate import evaluate, make_config
+    from predroute.provenance import git_commit
 
     run = Path(run)
     if every < 1:

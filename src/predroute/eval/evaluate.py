@@ -16,7 +16,6 @@ rollouts/*.gif (the first `videos` tasks' trial 0 in every cell).
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import threading
 import time
@@ -32,6 +31,7 @@ from predroute.errors import UserError
 from predroute.eval import records as rec
 from predroute.eval.protocol import DEFAULT_IMAGE_SIZE, episode_seed, load_backend
 from predroute.io import atomic_text, json_safe
+from predroute.provenance import git_commit
 
 IDENTITY = ("policy", "backend", "seed", "replan", "image_size", "wrist", "limits")  # must match to resume
 
@@ -323,19 +323,6 @@ def run_slurm(tasks: dict, root: Path, options) -> dict:
     jobs = executor.map_array(run_cell, *zip(*(tasks[k] for k in keys), strict=True))
     print(f"eval: {len(jobs)} Slurm jobs ({jobs[0].job_id if jobs else '-'} ...); logs in {root}/slurm", flush=True)
     return {k: job.result() for k, job in zip(keys, jobs, strict=True)}
-
-
-def git_commit() -> str | None:
-    """The source tree's commit (with '+dirty' when it has uncommitted changes), None outside git."""
-    here = Path(__file__).resolve().parent
-    try:
-        head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return head + ("+dirty" if dirty else "")
 
 
 def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: int) -> dict:

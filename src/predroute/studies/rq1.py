@@ -36,6 +36,7 @@ from predroute.stats.aggregate import format_cell
 from predroute.stats.aggregate import seed_cell as seed_stats
 
 INTERFACES = ("vision", "special")
+MIN_DECODER_EPISODES = 2  # held-out episodes the decoded-forecast evaluation needs (fit and score sets)
 COLUMNS = (("vision", "visual", "Vision-token visual"), ("special", "visual", "Special-token visual"),
            ("special", "special", "Special-token stream"))
 PROBE_ROWS = (("position", "Position"), ("identity", "Identity"), ("displacement", "Future displacement"),
@@ -109,10 +110,25 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
     per_run = diagnose_runs(runs, SCALES[preset], root, resolve_device(device), jobs)
     results = summarize_study(per_run, dict(preset=preset, seeds=list(seeds), data=data, target=target,
                                             positions=positions, steps=steps or runs[(INTERFACES[0], seeds[0])][1].steps))
+    results["provenance"] = study_provenance(runs, SCALES[preset])
     write_outputs(root, results, per_run)
     print(f"RQ1 study written to {root}: results.json, table_b2.md, table_b3.md, figures")
     print((root / "table_b2.md").read_text() + "\n" + (root / "table_b3.md").read_text())
     return results
+
+
+def study_provenance(runs: dict, scale: DiagnosticScale) -> dict:
+    """The commit and every config behind results.json: each run's TrainConfig, the diagnostic scale,
+    the decoder's and the probes' configs."""
+    from predroute.diagnostics.decoder import get_decoder_preset
+    from predroute.diagnostics.probes import ProbeConfig
+    from predroute.io import json_safe
+    from predroute.provenance import provenance
+
+    horizon = next(iter(runs.values()))[1].horizon
+    return json_safe(provenance(scale=scale, decoder=dataclasses.replace(get_decoder_preset(scale.decoder), horizon=horizon),
+                                probes=ProbeConfig(horizon=horizon, n_clips=scale.probe_clips),
+                                runs={Path(run_dir).name: dataclasses.asdict(cfg) for run_dir, cfg in runs.values()}))
 
 
 def check_study_args(preset: str, seeds) -> None:
@@ -220,9 +236,18 @@ def diagnose_run(run_dir: Path, cfg, data, scale: DiagnosticScale, device: str, 
     model = load_run(run_dir).to(device)
     dec_cfg = dataclasses.replace(get_decoder_preset(scale.decoder), horizon=cfg.horizon)
     frozen = cfg.model.target != "ema"
-    dec = run_decoder(model, episodes, val_ids, near, dec_cfg, decoder=shared.get(seed) if frozen else None,
-                      device=device)
-    if frozen:
+    skipped = {}
+    if len(val_ids) < MIN_DECODER_EPISODES:
+        skipped["decoder"] = (f"not computed: the decoder fits on held-out episodes and is scored on others "
+                              f"(at least {MIN_DECODER_EPISODES}), and this set of {len(episodes)} episodes holds out "
+                              f"{len(val_ids)} (every tenth, Appendix B.1)")
+        dec = {"metrics": None, "samples": {}, "examples": {}}
+        skipped["probes"] = (f"not computed: a probe is fit on some held-out episodes and scored on others, and "
+                             f"this set holds out {len(val_ids)}")
+    else:
+        dec = run_decoder(model, episodes, val_ids, near, dec_cfg, decoder=shared.get(seed) if frozen else None,
+                          device=device)
+    if frozen and "decoder" in dec:
         shared[seed] = dec["decoder"]
     probes = run_probes(model, episodes, val_ids, near, ProbeConfig(horizon=cfg.horizon, n_clips=scale.probe_clips))
     starts = clip_starts(episodes, cfg.horizon, val_ids)
@@ -230,7 +255,7 @@ def diagnose_run(run_dir: Path, cfg, data, scale: DiagnosticScale, device: str, 
     rank = {s: dataclasses.asdict(encoder_rank(model, episodes, starts, s, n_clips=scale.rank_clips))
             for s in streams}
     return {"decoder": dec["metrics"], "probes": probes, "rank": rank, "samples": dec["samples"],
-            "examples": dec["examples"]}
+            "examples": dec["examples"], "skipped": skipped}
 
 
 def _cache_key(run_dir: Path, scale: DiagnosticScale) -> dict:
@@ -275,9 +300,14 @@ def summarize_study(per_run: dict, study: dict) -> dict:
 
     seeds = study["seeds"]
     agg: dict = {"decoder": {}, "probes": {}, "rank": {}}
+    skipped = {}
+    for (interface, seed), record in per_run.items():
+        for what, reason in record.get("skipped", {}).items():
+            skipped.setdefault(what, reason)
     for interface in INTERFACES:
         runs = [per_run[(interface, s)] for s in seeds]
-        agg["decoder"][interface] = aggregate_seeds([{"metrics": r["decoder"], "samples": r["samples"]} for r in runs])
+        agg["decoder"][interface] = (None if any(r["decoder"] is None for r in runs) else
+                                     aggregate_seeds([{"metrics": r["decoder"], "samples": r["samples"]} for r in runs]))
     for interface, stream, _ in COLUMNS:
         runs = [per_run[(interface, s)] for s in seeds]
         col = f"{interface}/{stream}"
@@ -287,7 +317,7 @@ def summarize_study(per_run: dict, study: dict) -> dict:
                             "n_tokens": runs[0]["rank"][stream]["n_tokens"]}
     per_seed = {f"{i}/seed{s}": {"decoder": per_run[(i, s)]["decoder"], "probes": per_run[(i, s)]["probes"],
                                  "rank": per_run[(i, s)]["rank"]} for i in INTERFACES for s in seeds}
-    return json_safe({"study": study, "aggregate": agg, "runs": per_seed})
+    return json_safe({"study": study, "skipped": skipped, "aggregate": agg, "runs": per_seed})
 
 
 # ----------------------------------------------------------------------------- tables
@@ -300,6 +330,9 @@ def _pm(cell: dict, scale: float = 1.0, digits: int = 3) -> str:
 def table_b2(results: dict) -> str:
     """Table B.2's layout: gap closure (percent) by split, then the forecast diagnostics."""
     dec = results["aggregate"]["decoder"]
+    if any(dec[i] is None for i in INTERFACES):
+        reason = results.get("skipped", {}).get("decoder", "not computed")
+        return f"**Decoded-forecast results** (Table B.2 layout): {reason}.\n"
     lines = ["**Decoded-forecast results** (Table B.2 layout). Gap closure in percent; mean ± std over "
              f"{len(results['study']['seeds'])} seed(s); change-map correlation: pooled median [range of seed medians].",
              "", "| Split | All pixels: Vision | All pixels: Special | Moving pixels: Vision | Moving pixels: Special |",
@@ -338,6 +371,8 @@ def table_b3(results: dict) -> str:
     lines.append("| Effective rank | | " + " | ".join(_pm(rank[c], digits=1) for c in cols) + " |")
     lines += ["", f"Effective rank on {', '.join(map(str, sorted(n_tokens)))} tokens per model "
               "(ranks from different sample sizes are not comparable)."]
+    if "probes" in results.get("skipped", {}):
+        lines.append(f"Probes: {results['skipped']['probes']}.")
     return "\n".join(lines) + "\n"
 
 

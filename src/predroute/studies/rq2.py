@@ -196,7 +196,7 @@ def credit_part(conds: list[Condition], preset: str, seeds, root: Path, jobs: in
     credit.plot_credit_maps(maps, 5, 4, root / "credit_maps.png", shares)
     credit.plot_region_matrices(mats, root / "region_routing.png", shares)
     return {"study": dict(part="credit", preset=preset, seeds=list(seeds), clips=CREDIT_CLIPS[preset]),
-            "rows": rows}
+            "rows": rows, "provenance": _provenance({f"{name}_seed{s}": c for (name, s), c in tasks.items()})}
 
 
 # ----------------------------------------------------------------------------- trained parts
@@ -242,7 +242,16 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
         row_key = f"{cond.group}: {cond.name}" if cond.group else cond.name  # row names repeat across groups
         rows[row_key] = {"name": cond.name, "group": cond.group,
                          **{k: seed_stats([p.get(k) for p in per]) for k in METRICS}}
-    return {"study": dict(part=part, preset=preset, seeds=list(seeds), steps=steps), "rows": rows}
+    return {"study": dict(part=part, preset=preset, seeds=list(seeds), steps=steps), "rows": rows,
+            "provenance": _provenance({run_dir.name: cfg for *_, run_dir, cfg in planned}, scale)}
+
+
+def _provenance(cfgs: dict, scale=None) -> dict:
+    """The commit and every run's full TrainConfig (and the diagnostic scale) behind results_<part>.json."""
+    from predroute.provenance import provenance
+
+    extra = {} if scale is None else {"scale": scale}
+    return provenance(runs={name: dataclasses.asdict(cfg) for name, cfg in cfgs.items()}, **extra)
 
 
 def run_condition(part: str, preset: str, cond: Condition, seed: int, run_dir: Path, cfg, cache: Path, key: dict,
