@@ -327,3 +327,26 @@ def test_suites_and_conditions_default_to_the_backends():
     cfg = make_config(None, "random", None, None, 1, 0, None, "tabletop", 0, 0)
     assert cfg.suites == ("object", "spatial", "goal", "long") and cfg.conditions == CONDITIONS
     assert make_config(None, "random", ("goal",), ("position",), 1, 0, None, "tabletop", 0, 0).conditions == ("position",)
+
+
+def test_table_1_over_the_families_a_backend_has():
+    """Real LIBERO-PRO ships no environment family: Table 1 then averages the four it has, equal to
+    aggregate_suites over those four, and its note says that it is not the paper's five-family mean."""
+    from predroute.eval import tables
+
+    fams = ("language", "position", "object", "task")
+    rng = np.random.default_rng(0)
+    recs = [{"suite": s, "task": t, "trial": k, "condition": c, "success": bool(rng.random() < p)}
+            for s in ("libero_object", "libero_goal") for t in range(3) for k in range(4)
+            for c, p in zip(("none", *fams), (0.9, 0.7, 0.4, 0.6, 0.5), strict=True)]
+    assert tables.table1_columns(recs) is None  # the five families are not all there
+    cols = tables.table1_columns(recs, n_boot=200, families=fams)
+    want = aggregate_suites(tables.cell_success(recs), families=fams)
+    assert set(cols) == {"none", *fams, "pro_mean", "retention"}
+    for k, v in want.items():
+        assert cols[k].estimate == pytest.approx(v)
+    assert want["pro_mean"] == pytest.approx(np.mean([want[c] for c in fams]))
+    text = tables.table_1("expert", cols, "note", fams)
+    assert "environment, which this backend does not offer" in text and "Env." not in text
+    with pytest.raises(UserError, match="families"):
+        aggregate_suites(tables.cell_success(recs), families=("weather",))

@@ -333,13 +333,14 @@ def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: 
     # in a fixed order, so that intervals do not depend on the order episodes finished in
     records = sorted((r for r in rec.read_all(root) if (r["suite"], r["condition"]) in wanted), key=rec.episode_key)
     name = Path(cfg.policy).name if cfg.policy not in ("expert", "random") else cfg.policy
-    columns = tables.table1_columns(records, seed=cfg.seed)
+    families = tuple(c for c in load_backend(cfg.backend).default_conditions if c != "none")
+    columns = tables.table1_columns(records, seed=cfg.seed, families=families)
     cells = tables.cell_intervals(records, seed=cfg.seed)
     note = (f"Success (%) with 95% episode-bootstrap intervals ({tables.N_BOOT} resamples; Table 1 resamples "
             f"paired (task, trial) units within each suite); {cfg.trials} trials per task, evaluation seed {cfg.seed}, "
             f"backend {cfg.backend}, replan {cfg.replan or 'policy default'}; episode limits (steps): "
             + ", ".join(f"{s} {n}" for s, n in cfg.limits.items()) + ". Retention is a fraction.")
-    atomic_text(root / "table_1.md", tables.table_1(name, columns, note))
+    atomic_text(root / "table_1.md", tables.table_1(name, columns, note, families))
     atomic_text(root / "table_d1.md", tables.table_d1(name, cells, cfg.conditions, note))
     tables.plot_summary(name, cells, cfg.conditions, root / "summary.png")
     results = {

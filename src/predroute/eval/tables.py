@@ -43,25 +43,28 @@ def cell_success(records: Sequence[dict]) -> dict[str, dict[str, float]]:
     return {s: {c: 100.0 * float(np.mean(v)) for c, v in conds.items()} for s, conds in cells.items()}
 
 
-def table1_conditions(records: Sequence[dict]) -> list[str] | None:
-    """Table 1's conditions if every suite has none and the five families (plus blur if any has it)."""
+def table1_conditions(records: Sequence[dict], families: Sequence[str] = PERTURBATIONS) -> list[str] | None:
+    """Table 1's conditions if every suite has none and the families (default the five; plus blur if
+    every suite has it)."""
     have: dict[str, set] = {}
     for r in records:
         have.setdefault(r["suite"], set()).add(r["condition"])
     if not have:
         return None
-    wanted = [UNPERTURBED, *PERTURBATIONS]
-    wanted += [c for c in OPTIONAL_PERTURBATIONS if all(c in h for h in have.values())]
+    wanted = [UNPERTURBED, *families]
+    wanted += [c for c in OPTIONAL_PERTURBATIONS if c not in wanted and all(c in h for h in have.values())]
     return wanted if all(set(wanted) <= h for h in have.values()) else None
 
 
-def table1_columns(records: Sequence[dict], n_boot: int = N_BOOT, seed: int = 0) -> dict[str, Interval] | None:
+def table1_columns(records: Sequence[dict], n_boot: int = N_BOOT, seed: int = 0,
+                   families: Sequence[str] = PERTURBATIONS) -> dict[str, Interval] | None:
     """{column: Interval(estimate, low, high)} of Table 1 (percent; retention a fraction), or None when
     the records lack Table 1's conditions. The estimate is `aggregate_suites` of the per-cell
     successes; the interval is the percentile interval of the same over paired, suite-stratified
     resamples (module docstring), NaN where some resample leaves it undefined (retention of a suite
-    whose resampled unperturbed success is 0)."""
-    conds = table1_conditions(records)
+    whose resampled unperturbed success is 0). families: the perturbation families aggregated (a backend
+    without some family, like real LIBERO-PRO without environment, passes the ones it has)."""
+    conds = table1_conditions(records, families)
     if conds is None:
         return None
     suites = sorted({r["suite"] for r in records})
@@ -70,9 +73,11 @@ def table1_columns(records: Sequence[dict], n_boot: int = N_BOOT, seed: int = 0)
         matrix = _unit_matrix([r for r in records if r["suite"] == suite], conds)
         draws.append(100.0 * _nanmean(matrix[resample_indices(len(matrix), n_boot, seed + i)], axis=1))
     draws = np.stack(draws, 1)  # (n_boot, S, C)
+    fams = [c for c in conds if c != UNPERTURBED]
     point = _aggregate({s: {c: v for c, v in cells.items() if c in conds}
-                        for s, cells in cell_success(records).items() if s in suites})
-    boots = [_aggregate({s: dict(zip(conds, draw[k], strict=True)) for k, s in enumerate(suites)}) for draw in draws]
+                        for s, cells in cell_success(records).items() if s in suites}, fams)
+    boots = [_aggregate({s: dict(zip(conds, draw[k], strict=True)) for k, s in enumerate(suites)}, fams)
+             for draw in draws]
     out = {}
     for column in [*conds, "pro_mean", "retention"]:
         values = np.array([b.get(column, np.nan) for b in boots])
@@ -97,15 +102,15 @@ def _nanmean(x: np.ndarray, axis: int) -> np.ndarray:
         return np.nansum(x, axis) / np.isfinite(x).sum(axis)
 
 
-def _aggregate(per_suite: dict[str, dict[str, float]]) -> dict[str, float]:
+def _aggregate(per_suite: dict[str, dict[str, float]], families: Sequence[str]) -> dict[str, float]:
     """aggregate_suites of {suite: {condition: success %}}; {} if a cell is undefined (NaN); retention
     left out where a suite's unperturbed success is 0 (undefined)."""
     if not all(np.isfinite(v) for cells in per_suite.values() for v in cells.values()):
         return {}
     if min(cells[UNPERTURBED] for cells in per_suite.values()) > 0:
-        return aggregate_suites(per_suite)
+        return aggregate_suites(per_suite, families)
     safe = {s: {**cells, UNPERTURBED: 1.0} for s, cells in per_suite.items()}  # everything but retention
-    out = aggregate_suites(safe)
+    out = aggregate_suites(safe, families)
     out[UNPERTURBED] = float(np.mean([cells[UNPERTURBED] for cells in per_suite.values()]))
     del out["retention"]
     return out
@@ -129,11 +134,18 @@ def fmt(iv: Interval | None, digits: int = 1) -> str:
     return f"{iv.estimate:.{digits}f} [{iv.low:.{digits}f}, {iv.high:.{digits}f}]"
 
 
-def table_1(name: str, columns: dict[str, Interval] | None, note: str) -> str:
-    """Table 1's layout (Section 6): LIBERO mean, the PRO families, PRO mean, retention; one row."""
+def table_1(name: str, columns: dict[str, Interval] | None, note: str,
+            families: Sequence[str] = PERTURBATIONS) -> str:
+    """Table 1's layout (Section 6): LIBERO mean, the PRO families, PRO mean, retention; one row.
+    With fewer families than the paper's five, the note says which the PRO mean and retention average."""
     if columns is None:
-        return (f"# Table 1 ({name})\n\nTable 1 needs the conditions none, {', '.join(PERTURBATIONS)} in every "
+        return (f"# Table 1 ({name})\n\nTable 1 needs the conditions none, {', '.join(families)} in every "
                 "suite; this evaluation does not have them all (see table_d1.md).\n")
+    missing = [c for c in PERTURBATIONS if c not in families]
+    if missing:
+        note = (f"PRO mean and retention average the families this backend has ({', '.join(families)}); the "
+                f"paper's also average {', '.join(missing)}, which this backend does not offer, so they are not "
+                f"the paper's five-family figures. " + note)
     keys = [k for k in columns if k != "retention"] + ["retention"]
     head = "| Variant | " + " | ".join(T1_LABELS.get(k, k) for k in keys) + " |"
     rule = "|---|" + "---:|" * len(keys)

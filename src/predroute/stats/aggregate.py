@@ -31,26 +31,33 @@ def _check_percent(value: object, where: str) -> float:
     return value
 
 
-def _conditions(per_suite: Mapping[str, Mapping[str, float]]) -> list[str]:
-    """The perturbation conditions every suite must carry: the five LIBERO-PRO families plus any
-    optional one (blur) that the first suite has."""
+def _conditions(per_suite: Mapping[str, Mapping[str, float]], families: Sequence[str] | None = None) -> list[str]:
+    """The perturbation conditions every suite must carry: `families` (default the five LIBERO-PRO
+    families) plus any optional one (blur) that the first suite has."""
     if not isinstance(per_suite, Mapping) or not per_suite:
         raise UserError("per_suite: expected a non-empty dict suite -> condition -> success %")
     first = next(iter(per_suite.values()))
     if not isinstance(first, Mapping):
         raise UserError("per_suite: expected a dict suite -> condition -> success %")
-    return list(PERTURBATIONS) + [c for c in OPTIONAL_PERTURBATIONS if c in first]
+    families = list(PERTURBATIONS if families is None else families)
+    unknown = [c for c in families if c not in PERTURBATIONS]
+    if unknown or not families:
+        raise UserError(f"families {families}: expected a non-empty subset of {list(PERTURBATIONS)}")
+    return families + [c for c in OPTIONAL_PERTURBATIONS if c in first and c not in families]
 
 
-def aggregate_suites(per_suite: Mapping[str, Mapping[str, float]]) -> dict[str, float]:
+def aggregate_suites(per_suite: Mapping[str, Mapping[str, float]],
+                     families: Sequence[str] | None = None) -> dict[str, float]:
     """Table 1 columns from per-suite success rates (Appendix D.2, Tables 1 and D.2).
 
     per_suite: {suite: {condition: success %}} with conditions `none`, `language`, `position`,
       `object`, `task`, `environment` and optionally `blur` (then in every suite).
+    families: the perturbation families to aggregate (default all five); a backend that lacks one
+      (real LIBERO-PRO has no environment suites) aggregates the ones it has, and says so.
     Returns {condition: mean % over suites, ..., "pro_mean": mean % over the perturbation
       conditions, "retention": per-suite (mean perturbed / unperturbed) averaged over suites}.
     """
-    perturbed = _conditions(per_suite)
+    perturbed = _conditions(per_suite, families)
     wanted = [UNPERTURBED, *perturbed]
     table = {}
     for suite, cells in per_suite.items():
