@@ -260,9 +260,11 @@ class Progress:
     def _line(self) -> str:
         elapsed = time.perf_counter() - self.start
         new = self.done - self.base
-        left = (self.total - self.done) * elapsed / new if new else float("nan")
+        remaining = self.total - self.done
+        left = ("0 s left" if remaining <= 0 else f"~{remaining * elapsed / new:.0f} s left" if new
+                else "time left unknown")
         return (f"eval: {self.done}/{self.total} episodes, success {100 * self.wins / max(self.done, 1):.1f}%, "
-                f"{elapsed:.0f} s elapsed, ~{left:.0f} s left")
+                f"{elapsed:.0f} s elapsed, {left}")
 
     def _loop(self) -> None:
         last = time.perf_counter()
