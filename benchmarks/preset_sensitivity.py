@@ -1,0 +1,108 @@
+"""Which of steps, batch, warm-up share and data size the RQ1 outcome is sensitive to at CPU scale
+(issue 17 item 3; Appendix B.1's schedule at CPU scale).
+
+For each variant of the `cpu` preset it trains the vision-token and the special-token model on the
+same data and seed (reusing finished runs, resuming killed ones), then measures the effective rank of
+each visual stream on the validation clips (Appendix B.3; 128 clips x 64 tokens), the statistic whose
+ordering the paper reports (36.0 vs 6.3) and whose collapse for the special-token model is a training
+dynamic. It prints one table, variant by variant, and writes `sensitivity.json` and
+`sensitivity.md` into --out.
+
+    OMP_NUM_THREADS=1 python benchmarks/preset_sensitivity.py --data DIR --out runs/sens --jobs 1 \
+        --variants base warmup5 steps2000 batch32
+
+A variant is `name` from VARIANTS; `base` is the `cpu` preset itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+VARIANTS = {  # name -> TrainConfig fields changed from the cpu preset
+    "base": {},
+    "warmup5": {"warmup": 50},  # the paper's 5% warm-up share (200 of 4,000) instead of 20%
+    "steps2000": {"steps": 2000, "warmup": 100},  # twice the steps, 5% warm-up
+    "steps4000": {"steps": 4000, "warmup": 200},  # the paper's step count and warm-up
+    "batch32": {"batch_size": 32},  # half the batch, same steps
+    "batch128": {"batch_size": 128},  # the paper's batch
+}
+
+
+def variant_config(name: str, interface: str, seed: int, data: str | None, preset: str = "cpu"):
+    from predroute.studies.rq1 import run_config
+
+    cfg = run_config(preset, interface, seed, data, "ema", "learned")
+    return dataclasses.replace(cfg, **VARIANTS[name])
+
+
+def train_and_rank(name: str, interface: str, seed: int, data: str | None, root: str, preset: str = "cpu") -> dict:
+    """Train one variant run (or find it finished) and return its visual-stream effective rank."""
+    import torch
+
+    from predroute.data.clips import clip_starts
+    from predroute.diagnostics.rank import encoder_rank
+    from predroute.studies.rq1 import load_study_data
+    from predroute.train import load_run, train
+
+    torch.set_num_threads(1)
+    cfg = variant_config(name, interface, seed, data, preset)
+    run_dir = Path(root) / "runs" / f"{name}_{interface}_seed{seed}"
+    t0 = time.process_time()
+    train(cfg, run_dir)
+    train_cpu_s = time.process_time() - t0
+    episodes, val_ids, _ = load_study_data(cfg)
+    model = load_run(run_dir).eval()
+    starts = clip_starts(episodes, cfg.horizon, val_ids)
+    rank = encoder_rank(model, episodes, starts, "visual", n_clips=min(128, len(starts)))
+    log = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    return {"variant": name, "interface": interface, "seed": seed, "rank": rank.rank, "n_tokens": rank.n_tokens,
+            "steps": cfg.steps, "batch": cfg.batch_size, "warmup": cfg.warmup, "lr": cfg.lr,
+            "final_loss": log[-1].get("loss") if log else None, "train_cpu_s_this_call": train_cpu_s}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", default=None, help="LIBERO-layout file or folder (default: the tabletop cache)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--variants", nargs="+", default=["base", "warmup5", "steps2000", "batch32"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--preset", default="cpu", help="the preset the variants change (smoke: a quick check)")
+    args = ap.parse_args()
+    from predroute.errors import UserError
+    from predroute.io import atomic_json, atomic_text
+    from predroute.provenance import provenance
+    from predroute.studies.workers import run_tasks
+
+    unknown = [v for v in args.variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"--variants: unknown {unknown}; expected some of {sorted(VARIANTS)}")
+    tasks = {(v, i, s): (v, i, s, args.data, args.out, args.preset) for v in args.variants for i in ("vision", "special")
+             for s in args.seeds}
+    try:
+        rows = run_tasks(train_and_rank, tasks, args.jobs, label="variant runs", name=lambda k: f"{k[0]} {k[1]} seed {k[2]}")
+    except UserError as err:
+        raise SystemExit(f"preset_sensitivity: {err}") from err
+    lines = ["| Variant | steps | batch | warm-up | seed | rank vision | rank special | ratio |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for v in args.variants:
+        for s in args.seeds:
+            a, b = rows[(v, "vision", s)], rows[(v, "special", s)]
+            lines.append(f"| {v} | {a['steps']} | {a['batch']} | {a['warmup']} | {s} | {a['rank']:.1f} | "
+                         f"{b['rank']:.1f} | {a['rank'] / max(b['rank'], 1e-9):.2f} |")
+    table = "\n".join(lines)
+    print(table)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_json(out / "sensitivity.json", {"data": args.data, "rows": [rows[k] for k in tasks],
+                                           "provenance": provenance(variants={v: VARIANTS[v] for v in args.variants})},
+                indent=1)
+    atomic_text(out / "sensitivity.md", f"Effective rank of the visual stream (128 validation clips x 64 tokens), "
+                f"cpu preset variants, data {args.data or 'tabletop object (cache)'}.\n\n{table}\n")
+
+
+if __name__ == "__main__":
+    main()
