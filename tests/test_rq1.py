@@ -5,6 +5,7 @@ import json
 import pytest
 
 from predroute.cli import main as cli
+from predroute.errors import UserError
 from predroute.studies import rq1
 
 
@@ -75,3 +76,33 @@ def test_small_real_set_runs_and_states_what_it_could_not_compute(tmp_path):
     assert "not computed" in (out / "table_b2.md").read_text()
     assert "Probes: not computed" in (out / "table_b3.md").read_text()
     assert not (out / "decoded_forecasts.png").exists()
+
+
+def _fake_results(rank_v, rank_s, gap_v=None, gap_s=None, seeds=(0, 1)):
+    stat = lambda m: {"mean": m, "std": 0.0, "seeds": [m] * len(seeds)}
+    dec = lambda g: None if g is None else {"all": {k: stat(g) for k in ("gap_closure", "gap_closure_moving",
+                                                                         "decoded_change_slope", "oracle_change_slope")}}
+    probes = {c: {p: {"near": stat(0.5), "tail": stat(None)} for p in ("position", "identity", "displacement", "action", "geometry")}
+              for c in ("vision/visual", "special/visual", "special/special")}
+    return {"study": {"seeds": list(seeds), "data": None},
+            "aggregate": {"rank": {"vision/visual": stat(rank_v), "special/visual": stat(rank_s), "special/special": stat(1.0)},
+                          "decoder": {"vision": dec(gap_v), "special": dec(gap_s)}, "probes": probes}}
+
+
+def test_sources_side_by_side_states_orderings_and_agreement(tmp_path):
+    from predroute.studies import rq1_sources
+
+    for name, res in {"tab": _fake_results(12.0, 22.0, 0.1, 0.2), "lib": _fake_results(17.0, 4.0)}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(res))
+    data = rq1_sources.main((f"tabletop={tmp_path / 'tab'}", f"libero={tmp_path / 'lib'}"), out=str(tmp_path / "out"))
+    rank = data["orderings"]["rank (vision/visual vs special/visual)"]
+    assert rank == {"tabletop": "<", "libero": ">", "paper": ">", "sources_agree": "no"}
+    gap = data["orderings"]["gap_closure (vision vs special)"]
+    assert gap["tabletop"] == "<" and gap["libero"] is None and gap["sources_agree"] == "n/a"
+    assert data["orderings"]["position (vision/visual vs special/visual)"]["tabletop"] == "="
+    text = (tmp_path / "out" / "side_by_side.md").read_text()
+    assert "| Effective rank, vision-token visual | 12.0 ± 0.0 | 17.0 ± 0.0 | 36.0 ± 0.5 |" in text
+    assert "10.0 ± 0.0" in text  # gap closure shown in percent
+    with pytest.raises(UserError, match="LABEL=DIR"):
+        rq1_sources.main(("no-label",))
