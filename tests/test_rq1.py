@@ -106,3 +106,22 @@ def test_sources_side_by_side_states_orderings_and_agreement(tmp_path):
     assert "10.0 ± 0.0" in text  # gap closure shown in percent
     with pytest.raises(UserError, match="LABEL=DIR"):
         rq1_sources.main(("no-label",))
+
+
+def test_recalibrated_decoder_preset_recomputes_cached_diagnostics(tmp_path, monkeypatch):
+    """The cache key holds the decoder's config, not only its preset name."""
+    import dataclasses
+
+    from predroute.diagnostics import decoder
+
+    out = tmp_path / "rq1"
+    args = ["study", "rq1", "--preset", "smoke", "--seeds", "0", "--jobs", "1", "--out", str(out)]
+    assert cli(args) == 0
+    record = out / "diagnostics" / "vision_learned_ema_seed0" / "diagnostics.json"
+    first = record.stat().st_mtime_ns
+    assert cli(args) == 0
+    assert record.stat().st_mtime_ns == first  # same decoder: reused
+    monkeypatch.setitem(decoder.PRESETS, "smoke", dataclasses.replace(decoder.PRESETS["smoke"], steps=9))
+    assert cli(args) == 0
+    assert record.stat().st_mtime_ns != first  # recalibrated: recomputed
+    assert json.loads(record.read_text())["cache_key"]["decoder"]["steps"] == 9

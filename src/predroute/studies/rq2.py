@@ -214,7 +214,11 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
     planned = [(cond, seed, run_dir_of(root, part, cond, seed, steps), run_config(preset, cond, seed, steps))
                for cond in conds for seed in seeds]
     cache_of = lambda run_dir: root / "diagnostics" / part / f"{run_dir.name}.json"
-    key = {"scale": dataclasses.asdict(scale), "version": RECORD_VERSION}
+    from predroute.diagnostics.decoder import get_decoder_preset
+
+    key = {"scale": dataclasses.asdict(scale), "version": RECORD_VERSION,
+           "decoder": dataclasses.asdict(get_decoder_preset(scale.decoder))}  # a recalibrated preset keeps its name
+    key = json.loads(json.dumps(json_safe(key)))  # as it reads back from the cached record
     copy_equal_runs([(run_dir, cfg) for _, _, run_dir, cfg in planned], reuse_from)
     records = {}  # run_dir -> cached record, or None while it has none
     for cond, _, run_dir, cfg in planned:
