@@ -134,6 +134,11 @@ def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
     for name in ("table_1.md", "table_d1.md"):
         assert (tmp_path / "full" / name).read_text() == (tmp_path / "part" / name).read_text()
     assert full["table_1"] == resumed["table_1"]
+    # results.json's timing sums every finished invocation, not only the last (a killed one is not timed)
+    assert resumed["timing"]["invocations"] == 1 and resumed["timing"]["episodes_run"] == full["episodes"] - len(done)
+    again = evaluate(cfg, tmp_path / "part", make_policy=chunked)  # nothing left: the totals stay
+    assert again["timing"]["invocations"] == 1 and again["timing"]["env_steps"] == resumed["timing"]["env_steps"]
+    assert again["timing"]["this_invocation"]["cells_run"] == 0
 
 
 def test_resume_refuses_another_policy(tmp_path):

@@ -327,6 +327,20 @@ def run_slurm(tasks: dict, root: Path, options) -> dict:
     return {k: job.result() for k, job in zip(keys, jobs, strict=True)}
 
 
+def timing_over_invocations(root: Path, this: dict) -> dict:
+    """The timing of every invocation that ran episodes into `root` (a resumed evaluation has several),
+    appended to `root/timing.jsonl`, and their totals: results.json's times cover the whole evaluation,
+    not only its last (perhaps empty) resume. An invocation killed before its end is not timed (its
+    finished episodes are in the records; `episodes_run` then falls short of `episodes`)."""
+    log = root / "timing.jsonl"
+    runs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.is_file() else []
+    if this["cells_run"]:
+        runs.append(this)
+        atomic_text(log, "".join(json.dumps(json_safe(r)) + "\n" for r in runs))
+    total = {k: sum(r.get(k, 0) for r in runs) for k in ("wall_s", "episodes_run", "env_s", "policy_s", "env_steps")}
+    return {**total, "invocations": len(runs), "this_invocation": this}
+
+
 def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: int) -> dict:
     """results.json, table_1.md, table_d1.md and summary.png from every record of the configured cells."""
     from predroute.eval import tables
@@ -351,10 +365,12 @@ def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: 
         "cells": {s: {c: iv._asdict() for c, iv in conds.items()} for s, conds in cells.items()},
         "table_1": None if columns is None else {k: iv._asdict() for k, iv in columns.items()},
         "n_boot": tables.N_BOOT,
-        "timing": {"wall_s": wall, "jobs": jobs, "cells_run": len(timing),
-                   "env_s": sum(t["env_s"] for t in timing.values()),
-                   "policy_s": sum(t["policy_s"] for t in timing.values()),
-                   "env_steps": sum(t["steps"] for t in timing.values())},
+        "timing": timing_over_invocations(root, {
+            "wall_s": wall, "jobs": jobs, "cells_run": len(timing),
+            "episodes_run": sum(t.get("episodes", 0) for t in timing.values()),
+            "env_s": sum(t["env_s"] for t in timing.values()),
+            "policy_s": sum(t["policy_s"] for t in timing.values()),
+            "env_steps": sum(t["steps"] for t in timing.values())}),
     }
     results = json_safe(results)
     atomic_text(root / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
