@@ -109,3 +109,20 @@ def test_expert_on_the_batch_env_succeeds_and_perturbed_instructions_reach_the_p
     assert outcomes["none"][1]["instruction"] == "pick the cream cheese and place it in the basket"
     # LIBERO-PRO's task family changes the goal: the instruction and the expert's target follow the BDDL
     assert outcomes["task"][1]["instruction"] != outcomes["none"][1]["instruction"]
+
+
+def test_frames_stay_valid_after_other_episodes_of_the_batch_end():
+    """Episodes of one batch end at different steps; the ones still running must keep rendering real
+    frames (closing a finished scene's simulator used to blank the others' on-demand renders)."""
+    from predroute.eval.libero import BACKEND
+    from predroute.eval.runner import rollout
+
+    env = BACKEND.make("libero_object", "none", 64, False)
+    records, reels = rollout(env, BACKEND.expert(env), [1, 1, 1], [0, 1, 2], [5, 6, 7], film=[0, 1, 2])
+    steps = sorted(r["steps"] for r in records)
+    assert steps[0] < steps[-1]  # some episode outlived another
+    longest = max(range(3), key=lambda i: len(reels[i]))
+    means = reels[longest].reshape(len(reels[longest]), -1).mean(1)
+    jumps = np.abs(np.diff(means))
+    assert jumps.max() < 20, f"frame mean jumped by {jumps.max():.1f} at step {int(jumps.argmax())}"
+    assert all(scene.closed for scene in env.episodes)  # all closed once the batch ended

@@ -229,6 +229,7 @@ class LiberoScene:
 
     def close(self) -> None:
         self.env.close()
+        self.closed = True
 
     def _camera_matrix(self) -> np.ndarray:
         from robosuite.utils.camera_utils import get_camera_transform_matrix

@@ -88,9 +88,7 @@ class LiberoBatchEnv(EpisodeBatch):
             raise UserError(f"--batch: {len(tasks)} LIBERO episodes at once would hold about {0.7 * len(tasks):.0f} GB "
                             f"(one simulator and renderer each, about 0.7 GB); pass --batch {MAX_BATCH} or fewer")
 
-        for i, scene in enumerate(self.episodes):  # a batch reset before the last one ended
-            if self.live[i]:
-                scene.close()
+        self._close_all()  # a batch reset before the last one ended
         scenes = [LiberoScene(self.variant, int(t), self.size, self.wrist, camera_obs=False) for t in tasks]
         for scene, k in zip(scenes, trials, strict=True):
             scene.reset(int(k))  # trial k starts from initial state k (LIBERO's protocol)
@@ -110,8 +108,18 @@ class LiberoBatchEnv(EpisodeBatch):
         return ok, int(scene.steps) >= self.max_steps
 
     def _finished(self, i: int) -> None:
-        self._rendered(i)  # its last frame stays available for videos
-        self.episodes[i].close()
+        """Keep its last frame for videos; close the batch's scenes only once all have ended. Closing
+        one scene's simulator frees an EGL context that the others' on-demand renders still use: their
+        frames then come out blank (measured: a frame mean of 106 jumped to 221, white, the step after
+        two of three episodes closed; the GIFs of session 6 turned black the same way)."""
+        self._rendered(i)
+        if not self.live.any() and all(j in self._cache for j in range(len(self.episodes))):
+            self._close_all()  # every episode's last frame is kept (several can end on one step)
+
+    def _close_all(self) -> None:
+        for scene in self.episodes:
+            if not getattr(scene, "closed", False):
+                scene.close()
 
 
 class LiberoExpertPolicy:
