@@ -23,6 +23,7 @@ import sys
 COMMANDS: dict[tuple[str, ...], str] = {
     ("data", "generate"): "predroute.data.cli:generate",
     ("data", "inspect"): "predroute.data.cli:inspect",
+    ("data", "compare"): "predroute.data.cli:compare",
     ("data", "collect-libero"): "predroute.data.libero_cli:collect_libero",
     ("data", "annotate-libero"): "predroute.data.libero_cli:annotate_libero",
     ("train", "forecast"): "predroute.train.cli:forecast",

@@ -170,3 +170,25 @@ def inspect(path: Annotated[Path, tyro.conf.Positional], out: Path | None = None
     print(f"contact sheet ({len(chosen)} episodes x {frames} frames, markers: ring = object, "
           f"red square = target, yellow x = end effector): {sheet}")
     return 0
+
+
+# ------------------------------------------------------------------------------------------ compare
+def compare(sources: Annotated[list[Path], tyro.conf.Positional], size: int = 64, clips: int = 2000,
+            seed: int = 0, out: Path | None = None, names: list[str] | None = None) -> int:
+    """Print the image statistics of two or more sources side by side (issue 17; Appendix B.1-B.3).
+
+    Args:
+        sources: LIBERO-layout .hdf5 files or folders (or the stats.json of an earlier compare);
+            the last one is the reference of the tolerance check.
+        size: frames are area-resized to size x size before measuring.
+        clips: clips (o_t, o_t+24) drawn per source for the moving-pixel fraction.
+        seed: seed of the clip and frame draws.
+        out: folder for stats.json, compare.md and compare.png.
+        names: a column name per source (default: the file or folder name).
+    """
+    from predroute.data.compare import compare_sources
+
+    if size < 8 or clips < 1:
+        raise UserError(f"--size {size} --clips {clips}: expected a size of at least 8 and at least 1 clip")
+    compare_sources(list(sources), size, clips, seed, out, names)
+    return 0
