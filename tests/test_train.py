@@ -297,3 +297,12 @@ def test_resume_restores_the_shuffled_route_draws(tmp_path, cache):
     train(cfg, run)
     a, b = final_weights(ref), final_weights(run)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_tabletop_cache_is_keyed_by_the_scene_version(monkeypatch):
+    """A cache written by older scenes (issue 17) is another file, never reused."""
+    import predroute.data.tabletop.version as version
+
+    now = tabletop_cache_path("object", 3, 32, 1)
+    monkeypatch.setattr(version, "SCENE_VERSION", version.SCENE_VERSION - 1)
+    assert tabletop_cache_path("object", 3, 32, 1) != now

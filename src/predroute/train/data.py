@@ -3,8 +3,8 @@
 Without `TrainConfig.data` the run generates the embedded tabletop suite (`object` by default,
 LIBERO-Object's counterpart: 500 episodes in the paper preset, Table B.1) once and caches it as one
 HDF5 file under `$PREDROUTE_CACHE` (default `~/.cache/predroute/`), keyed by suite, episode count,
-frame size and data seed. The file is written atomically (`write_episodes`), so concurrent runs
-of several seeds may race to generate it but never read a half-written file.
+frame size, data seed and the scenes' version (`predroute.data.tabletop.version`). The file is
+written atomically (`write_episodes`), so concurrent runs of several seeds may race to generate it but never read a half-written file.
 """
 
 from __future__ import annotations
@@ -26,7 +26,12 @@ def cache_root() -> Path:
 
 
 def tabletop_cache_path(suite: str, episodes: int, size: int, seed: int, wrist: bool = False) -> Path:
-    return cache_root() / "tabletop" / f"{suite}_n{episodes}_s{size}_seed{seed}{'_wrist' if wrist else ''}.hdf5"
+    """The cache file of these episodes; keyed by the scene version too, so that a cache written by
+    older scenes (another `SCENE_VERSION`) is never reused."""
+    from predroute.data.tabletop.version import SCENE_VERSION
+
+    name = f"{suite}_n{episodes}_s{size}_seed{seed}{'_wrist' if wrist else ''}_v{SCENE_VERSION}.hdf5"
+    return cache_root() / "tabletop" / name
 
 
 def generate_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False) -> Iterator[Episode]:

@@ -26,13 +26,14 @@ from predroute.data.tabletop.render import (
     body_shadow,
     cast_body,
     gripper_body,
+    gripper_shadow,
     light_direction,
     pixel_box,
     shadow_box,
     shadow_factor,
     table_image,
 )
-from predroute.data.tabletop.world import FINGER_BELOW, Body
+from predroute.data.tabletop.world import Body
 
 
 @dataclass
@@ -74,17 +75,29 @@ _GRIPPER_SPRITES: dict = {}
 
 
 def _gripper_sprite(size: int, style: Style, level: int, dbin: int) -> Sprite | None:
-    """The gripper ray-cast at opening level/10 and depth dbin * 0.02, on the optical axis.
+    """The gripper and forearm ray-cast at opening level/10 and depth dbin * 0.02, on the optical axis,
+    by the camera padded by `size` pixels on every side (same focal length), so that the forearm is not
+    cut at the image's edge where it was cast and reaches the edge wherever it is placed.
     Cached: rendering depends only on the key, so the cache never changes an episode's bytes."""
     key = (size, level, dbin)
     if style != DEFAULT_STYLE or key not in _GRIPPER_SPRITES:
-        cam = agentview_camera(size)
+        cam = padded_camera(size)
         p = cam.pos + cam.f * (dbin * 0.02)
         sprite = render_sprite(cam, gripper_body(level / 10), p, style, p)
+        if sprite is not None:
+            sprite.r0, sprite.c0, sprite.anchor = sprite.r0 - size, sprite.c0 - size, sprite.anchor - size
         if style != DEFAULT_STYLE:  # perturbed styles are per episode: only the renderer keeps them
             return sprite
         _GRIPPER_SPRITES[key] = sprite
     return _GRIPPER_SPRITES[key]
+
+
+@lru_cache(maxsize=8)
+def padded_camera(size: int) -> Camera:
+    """`agentview_camera(size)` widened to 3 * size pixels with the same focal length and centre."""
+    cam = agentview_camera(size)
+    fov = 2 * np.degrees(np.arctan((1.5 * size) / cam.fpx))
+    return Camera(cam.pos, cam.f, cam.u, fov, 3 * size)
 
 
 def _scaled(sprite: Sprite, b: int):
@@ -229,7 +242,7 @@ class MainRenderer:
             self._version = world.version
             self._shadows = {-1: self._shadows[-1]} if -1 in self._shadows else {}
         cols = [self._column(k, bodies[k], base[k]) for k in moving]
-        cols.append((eef[0], eef[1], eef[2] - FINGER_BELOW, eef[2] + 0.1, 0.024))
+        cols.append(gripper_shadow(eef))
         sx, sy = self._slope
         anchors = [(c[0] + sx * c[2], c[1] + sy * c[2], 0.0) for c in cols]  # shadow starts on the table
         n = len(centers)

@@ -15,6 +15,7 @@ from predroute.data.tabletop.agentview import MainRenderer
 from predroute.data.tabletop.expert import ScriptedExpert
 from predroute.data.tabletop.perturb import apply_perturbation, blur_image, parse_perturbation
 from predroute.data.tabletop.tasks import SPREAD, SUITES, TRUNCATE, Scene, Task, sample_scene
+from predroute.data.tabletop.version import SCENE_VERSION
 from predroute.data.tabletop.world import World
 from predroute.data.tabletop.wrist import WristRenderer
 from predroute.errors import UserError
@@ -150,7 +151,7 @@ def _episode(env: TabletopEnv, frames, wrists, states, actions, gts) -> Episode:
         visible=stack("visible").astype(bool))
     offset = scene.xy[target] - scene.means[target]
     meta = {
-        "source": "tabletop", "seed": env.seed, "suite": task.suite, "task_id": task.task_id,
+        "source": "tabletop", "scene_version": SCENE_VERSION, "seed": env.seed, "suite": task.suite, "task_id": task.task_id,
         "perturb": env.perturb, "magnitude": env.magnitude if env.perturb else 0.0,
         "success": bool(gt.success[-1]), "goals": [[g.obj, g.receptacle] for g in scene.goals],
         "layout": {"means": scene.means.tolist(), "xy": scene.xy.tolist(),

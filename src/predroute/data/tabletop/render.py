@@ -20,7 +20,7 @@ from predroute.data.tabletop.world import FINGER_BELOW, FINGER_TOP, MAX_WIDTH, B
 
 GRIPPER_ID = 255
 TABLE_X = (-0.62, 0.62)  # table top extent (metres)
-TABLE_Y = (-0.42, 0.58)
+TABLE_Y = (-0.42, 0.9)
 TABLE_EDGE = 0.05  # thickness of the visible front edge
 SHADOW = 0.42  # darkening of a full shadow
 
@@ -30,7 +30,7 @@ class Style:
     """Scene appearance the `environment` perturbation changes."""
 
     table: str = "wood"  # "wood" | "marble" | "cloth" | "plain"
-    table_color: tuple[float, float, float] = (0.66, 0.47, 0.3)
+    table_color: tuple[float, float, float] = (0.46, 0.43, 0.4)  # greyish wood, as LIBERO's floor-like table
     light_dir: tuple[float, float, float] = (0.35, 0.3, -1.0)  # from the light into the scene
     light: float = 1.0  # intensity
     tint: tuple[float, float, float] = (1.0, 0.98, 0.94)
@@ -256,7 +256,7 @@ def light_direction(style: Style) -> np.ndarray:
 def _spot(style: Style, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Lamp falloff over the table: the lighting gradient of the scene."""
     r2 = (x - style.spot[0]) ** 2 + (y - style.spot[1]) ** 2
-    return style.light * (1.08 - 0.5 * np.minimum(r2 / 0.8, 1.0))
+    return style.light * (1.2 - 0.8 * np.minimum(r2 / 1.0, 1.0))
 
 
 def surface_light(style: Style, nrm: np.ndarray) -> np.ndarray:
@@ -329,8 +329,8 @@ def pixel_box(cam: Camera, pts: np.ndarray, margin: int = 1) -> tuple[int, int, 
 def _table_texture(style: Style, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     base = np.asarray(style.table_color)
     if style.table == "wood":
-        grain = 0.06 * np.sin(55 * y + 4 * np.sin(9 * x)) + 0.03 * np.sin(170 * y + 2 * x)
-        plank = np.where((x % 0.16) < 0.004, -0.18, 0.0)
+        grain = 0.06 * np.sin(55 * y + 4 * np.sin(9 * x)) + 0.01 * np.sin(170 * y + 2 * x)
+        plank = np.where((x % 0.16) < 0.004, -0.08, 0.0)
         k = 1 + grain + plank
     elif style.table == "marble":
         k = 1 + 0.1 * np.sin(30 * (x + 0.4 * y) + 3 * np.sin(13 * y)) ** 8 * -1 + 0.04 * np.sin(90 * x * y)
@@ -412,17 +412,32 @@ def body_shadow(body: Body, base: np.ndarray) -> tuple[float, float, float, floa
 
 
 # --- the gripper -----------------------------------------------------------------------------------
+ARM_TOP = 0.55  # the forearm reaches this far above the grip point: above the camera, out of the image top
+ARM_RADIUS = 0.04
+
+
 def gripper_body(opening: float) -> Body:
-    """Two fingers that separate along x, a palm and a wrist; the base is the grip point."""
+    """Two fingers that separate along x, a palm, a wrist, the hand's housing and the robot's forearm
+    (a white column up to ARM_TOP, out of the top of the main camera's image, as LIBERO's agentview
+    shows the Panda arm and not only its gripper); the base is the grip point."""
     half = opening * MAX_WIDTH / 2
     dark, light, metal = (0.2, 0.2, 0.22), (0.8, 0.8, 0.82), (0.9, 0.9, 0.92)
+    white, joint = (0.93, 0.93, 0.94), (0.3, 0.3, 0.32)
     parts = (
         Part("box", -(half + 0.005), 0, -FINGER_BELOW, FINGER_TOP, 0.005, 0.01, dark, dark),
         Part("box", half + 0.005, 0, -FINGER_BELOW, FINGER_TOP, 0.005, 0.01, dark, dark),
         Part("box", 0, 0, FINGER_TOP, FINGER_TOP + 0.014, MAX_WIDTH / 2 + 0.01, 0.016, light, light),
-        Part("cyl", 0, 0, FINGER_TOP + 0.014, 0.14, 0.018, 0.018, metal, (0.35, 0.35, 0.38), "band"),
+        Part("cyl", 0, 0, FINGER_TOP + 0.014, 0.1, 0.018, 0.018, metal, (0.35, 0.35, 0.38), "band"),
+        Part("box", 0, 0, 0.1, 0.15, 0.05, 0.04, white, white),
+        Part("cyl", 0, 0, 0.15, ARM_TOP, ARM_RADIUS, ARM_RADIUS, white, joint, "plain", joint),
     )
-    return Body("gripper", parts, half, 0.01, 0.14 + FINGER_BELOW, 0.06, movable=False)
+    return Body("gripper", parts, half, 0.01, ARM_TOP + FINGER_BELOW, 0.06, movable=False)
+
+
+def gripper_shadow(eef: np.ndarray) -> tuple[float, float, float, float, float]:
+    """The column that stands in for the gripper's shadow caster (fingers to wrist; the forearm's
+    shadow is left out: it would fall mostly off the table's visible part)."""
+    return eef[0], eef[1], eef[2] - FINGER_BELOW, eef[2] + 0.1, 0.024
 
 
 def render_full(cam: Camera, bodies: list[Body], base: np.ndarray, style: Style, eef: np.ndarray,
@@ -440,8 +455,8 @@ def render_full(cam: Camera, bodies: list[Body], base: np.ndarray, style: Style,
     else:
         items.append((GRIPPER_ID, gripper_body(opening), eef))
     if shadows:
-        for _, b, p in items:
-            shade_table(cam, style, tab, rgb, ids, body_shadow(b, p))
+        for i, b, p in items:
+            shade_table(cam, style, tab, rgb, ids, gripper_shadow(p) if i == GRIPPER_ID else body_shadow(b, p))
     for i, b, p in items:
         box = pixel_box(cam, body_extent(b) + p)
         if box is None:
