@@ -105,6 +105,10 @@ def test_cli_writes_stats_and_checks_tolerance(tmp_path):
     assert (out / "compare.png").stat().st_size > 0
     # an earlier stats.json is a source; a source agrees with itself
     assert main(["data", "compare", str(out / "stats.json"), str(b), "--size", "32", "--names", "x", "sq"]) == 0
+    picked = cmp.compare_sources([f"{out / 'stats.json'}:static", b], 32, 100, 0, None, ["old", "new"])
+    assert list(picked) == ["old", "new"] and picked["old"] == s
+    with pytest.raises(UserError, match="no source 'nope'"):
+        cmp.compare_sources([f"{out / 'stats.json'}:nope", b], 32, 100, 0, None)
     cmp_self = cmp.agreement(q, q)
     assert all(cmp_self.values())
 

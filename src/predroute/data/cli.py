@@ -178,8 +178,8 @@ def compare(sources: Annotated[list[Path], tyro.conf.Positional], size: int = 64
     """Print the image statistics of two or more sources side by side (issue 17; Appendix B.1-B.3).
 
     Args:
-        sources: LIBERO-layout .hdf5 files or folders (or the stats.json of an earlier compare);
-            the last one is the reference of the tolerance check.
+        sources: LIBERO-layout .hdf5 files or folders, or the stats.json of an earlier compare
+            (STATS.json:NAME: only its source NAME); the last one is the reference of the tolerance check.
         size: frames are area-resized to size x size before measuring.
         clips: clips (o_t, o_t+24) drawn per source for the moving-pixel fraction.
         seed: seed of the clip and frame draws.

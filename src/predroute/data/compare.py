@@ -255,7 +255,7 @@ def source_name(path: str | os.PathLike, taken: list[str]) -> str:
 def compare_sources(paths: list[Path], size: int, clips: int, seed: int, out: Path | None,
                     names: list[str] | None = None) -> dict[str, dict]:
     """Statistics of each source (a LIBERO-layout file or folder, or the stats.json of an earlier
-    compare, whose sources are taken as they are), printed side by side and, with `out`, written as
+    compare, whose sources are taken as they are; FILE.json:NAME takes its source NAME only), printed side by side and, with `out`, written as
     stats.json, compare.md and compare.png. The last source is the reference of the tolerance check."""
     from predroute.io import atomic_json, atomic_text, json_safe, read_json
     from predroute.train.data import load_episodes
@@ -266,12 +266,17 @@ def compare_sources(paths: list[Path], size: int, clips: int, seed: int, out: Pa
         raise UserError(f"--names: {len(names)} names for {len(paths)} sources; expected one per source")
     stats, examples = {}, {}
     for i, path in enumerate(paths):
-        if Path(path).suffix == ".json":
-            earlier = read_json(path, "compare stats.json")
+        file, _, pick = str(path).partition(".json:")
+        if pick or Path(path).suffix == ".json":
+            file = file + ".json" if pick else file
+            earlier = read_json(file, "compare stats.json")
             if "sources" not in earlier or int(earlier.get("size", -1)) != size:
-                raise UserError(f"{path}: expected the stats.json of `predroute data compare --size {size}`")
+                raise UserError(f"{file}: expected the stats.json of `predroute data compare --size {size}`")
+            if pick and pick not in earlier["sources"]:
+                raise UserError(f"{path}: no source {pick!r}; expected one of {sorted(earlier['sources'])}")
             for name, s in earlier["sources"].items():
-                stats[source_name(name, list(stats))] = s
+                if not pick or name == pick:
+                    stats[source_name(names[i] if names and pick else name, list(stats))] = s
             continue
         episodes = load_episodes(Path(path), size)
         name = names[i] if names else source_name(path, list(stats))
