@@ -217,7 +217,7 @@ def figure(stats: dict[str, dict], examples: dict[str, np.ndarray], path: Path) 
 
     from predroute.io import save_figure
 
-    n = len(stats)
+    n = len(examples)  # sources read from an earlier stats.json have spectra but no frames here
     fig = plt.figure(figsize=(12, 3 + 2 * n))
     ax = fig.add_subplot(n + 1, 1, 1)
     for name, s in stats.items():
@@ -282,7 +282,8 @@ def compare_sources(paths: list[Path], size: int, clips: int, seed: int, out: Pa
         name = names[i] if names else source_name(path, list(stats))
         stats[name] = source_stats(episodes, clips, seed)
         stats[name]["path"] = str(path)
-        examples[name] = [episodes[k].agentview[len(episodes[k]) // 2] for k in range(min(6, len(episodes)))]
+        pick = np.linspace(0, len(episodes) - 1, min(6, len(episodes))).astype(int)  # spread over the tasks
+        examples[name] = [episodes[k].agentview[len(episodes[k]) // 2] for k in pick]
     text = markdown(stats, list(stats)[-1], size)
     print(text, end="")
     if out is not None:
