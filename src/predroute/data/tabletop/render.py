@@ -413,7 +413,7 @@ def body_shadow(body: Body, base: np.ndarray) -> tuple[float, float, float, floa
 
 # --- the gripper -----------------------------------------------------------------------------------
 ARM_TOP = 0.55  # the forearm reaches this far above the grip point: above the camera, out of the image top
-ARM_RADIUS = 0.04
+ARM_RADIUS = 0.05
 
 
 def gripper_body(opening: float) -> Body:
