@@ -239,9 +239,13 @@ def test_table_1_equals_aggregate_suites(tmp_path):
     assert "PRO mean" in header and "Ret." in header
     expect = [want[c] for c in CONDITIONS] + [want["pro_mean"], want["retention"]]
     assert np.allclose(numbers[:-1], np.round(expect[:-1], 1), atol=0.051)
-    assert abs(numbers[-1] - want["retention"]) <= 0.0005
-    assert 0 < want["retention"] < 1.5 and want["pro_mean"] > 0
-    assert res["table_1"]["retention"]["low"] <= want["retention"] <= res["table_1"]["retention"]["high"]
+    assert abs(numbers[-1] - want["retention"]) <= 0.00051  # three decimals (2.0625 prints 2.062)
+    assert np.isfinite(want["retention"]) and want["pro_mean"] > 0
+    for column in ("none", "pro_mean"):  # always defined: the interval brackets the estimate
+        iv = res["table_1"][column]
+        assert iv["low"] <= want[column] <= iv["high"]
+    iv = res["table_1"]["retention"]  # undefined (None) when some resample leaves a suite at 0 unperturbed
+    assert iv["low"] is None or iv["low"] <= want["retention"] <= iv["high"]
 
 
 def test_jobs_spread_cells_same_records(tmp_path):
