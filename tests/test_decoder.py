@@ -201,3 +201,28 @@ def test_aggregate_seeds_pools_the_correlation_median_and_ranges_seed_medians():
     corr = agg["all"]["change_map_correlation"]
     assert corr["pooled_median"] == pytest.approx(0.6)  # median of all nine samples, not of the seeds
     assert (corr["seed_median_min"], corr["seed_median_max"]) == pytest.approx((0.2, 0.75))
+
+
+def test_edge_term_ignores_a_constant_offset_and_penalises_blur():
+    target = torch.zeros(1, 3, 8, 8)
+    target[..., 2:6, 2:6] = 1.0
+    blurred = torch.nn.functional.avg_pool2d(target, 3, stride=1, padding=1, count_include_pad=False)
+    shifted = (target + 0.1).clamp(0, 1.1)
+    edge = lambda p: float(decoder_loss(p, target, 0.0, 1.0) - decoder_loss(p, target, 0.0, 0.0))
+    assert edge(target) == 0.0
+    assert edge(shifted) == pytest.approx(0.0, abs=1e-7)
+    assert edge(blurred) > 0.1
+    assert float(decoder_loss(blurred, target, 0.5, 0.0)) == pytest.approx(
+        float(torch.nn.functional.l1_loss(blurred, target) + 0.5 * torch.nn.functional.mse_loss(blurred, target)))
+
+
+@pytest.mark.parametrize("edge_weight", [0.0, 1.0])
+def test_a_fitted_decoder_recovers_the_oracle_change_slope(world, edge_weight):
+    """Calibration (Appendix B.2): on features that determine the frame, a decoder fitted long enough
+    decodes the oracle change at its true magnitude (slope ~1), while an underfitted one damps it."""
+    cfg = dataclasses.replace(SMOKE, steps=400, lr=3e-3, edge_weight=edge_weight, max_fit_frames=128)
+    enc = _PatchEncoder(world, "oracle")
+    slope = lambda c: run_decoder(enc, world, episode_ids=range(len(world)), config=c)["metrics"]["splits"]["all"][
+        "oracle_change_slope"]
+    assert 0.85 < slope(cfg) < 1.15
+    assert slope(dataclasses.replace(cfg, steps=5)) < 0.5

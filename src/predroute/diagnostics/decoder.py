@@ -48,7 +48,8 @@ class DecoderConfig:
     steps: int = 12_000  # Adam steps of the decoder fit
     batch_size: int = 48  # decoder training batch
     lr: float = 1.5e-3  # peak learning rate, cosine-decayed to 0
-    mse_weight: float = 0.5  # loss = l1 + mse_weight * MSE
+    mse_weight: float = 0.5  # loss = l1 + mse_weight * MSE (+ edge_weight * edge term)
+    edge_weight: float = 0.0  # l1 on horizontal and vertical finite differences (0: the paper's loss)
     channels: tuple[int, ...] = (256, 128, 64, 32)  # conv widths of the upsampling stages
     n_fit_episodes: int = 35  # held-out episodes whose real frames fit the decoder
     n_eval_episodes: int = 15  # disjoint episodes the forecasts are evaluated on
@@ -105,9 +106,20 @@ def to_float_images(frames) -> Tensor:
     return torch.as_tensor(np.asarray(frames)).permute(0, 3, 1, 2).float() / 255.0
 
 
-def decoder_loss(pred: Tensor, target: Tensor, mse_weight: float = 0.5) -> Tensor:
-    """l1 + 0.5 MSE (Table B.2)."""
-    return F.l1_loss(pred, target) + mse_weight * F.mse_loss(pred, target)
+def image_gradients(x: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, C, H, W) -> forward differences along rows (B, C, H-1, W) and columns (B, C, H, W-1)."""
+    return x[..., 1:, :] - x[..., :-1, :], x[..., :, 1:] - x[..., :, :-1]
+
+
+def decoder_loss(pred: Tensor, target: Tensor, mse_weight: float = 0.5, edge_weight: float = 0.0) -> Tensor:
+    """l1 + 0.5 MSE (Table B.2), plus optionally edge_weight x the l1 distance of the images'
+    finite differences (an edge term: blurring a small object away costs more than under l1 alone,
+    a constant offset costs nothing extra). The calibration is in benchmarks/decoder_calibration.py."""
+    loss = F.l1_loss(pred, target) + mse_weight * F.mse_loss(pred, target)
+    if edge_weight:
+        loss = loss + edge_weight * sum(F.l1_loss(p, t) for p, t in zip(image_gradients(pred),
+                                                                        image_gradients(target), strict=True))
+    return loss
 
 
 def fit_decoder(features: Tensor, frames: np.ndarray, config: DecoderConfig = DecoderConfig(),
@@ -129,7 +141,7 @@ def fit_decoder(features: Tensor, frames: np.ndarray, config: DecoderConfig = De
     for _ in tqdm(range(config.steps), desc="decoder", disable=None, leave=False):
         idx = torch.randint(len(features), (min(config.batch_size, len(features)),), generator=gen)
         target = to_float_images(frames[idx.numpy()]).to(device)
-        loss = decoder_loss(dec(features[idx.to(device)]), target, config.mse_weight)
+        loss = decoder_loss(dec(features[idx.to(device)]), target, config.mse_weight, config.edge_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

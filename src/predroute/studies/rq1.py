@@ -234,9 +234,13 @@ def diagnose_run(run_dir: Path, cfg, data, scale: DiagnosticScale, device: str, 
 
 
 def _cache_key(run_dir: Path, scale: DiagnosticScale) -> dict:
-    """Cached diagnostics are reused only for the same scale and the same final weights."""
+    """Cached diagnostics are reused only for the same scale, the same decoder settings behind its
+    preset name, and the same final weights."""
+    from predroute.diagnostics.decoder import get_decoder_preset
+
     weights = Path(run_dir) / "final" / "model.safetensors"
-    return {"scale": dataclasses.asdict(scale), "weights_mtime_ns": weights.stat().st_mtime_ns}
+    return {"scale": dataclasses.asdict(scale), "decoder": dataclasses.asdict(get_decoder_preset(scale.decoder)),
+            "weights_mtime_ns": weights.stat().st_mtime_ns}
 
 
 def _read_cached(folder: Path, key: dict) -> dict | None:
