@@ -46,6 +46,7 @@ torch.set_num_threads(1)
 
 VARIANTS = {  # overrides of the base preset
     "cpu": {},
+    "before": {"steps": 800, "lr": 1.5e-3, "edge_weight": 0.0},  # the cpu preset before the calibration
     "lr3e-3": {"lr": 3e-3},
     "lr5e-3": {"lr": 5e-3},
     "steps1600": {"steps": 1600},
@@ -62,6 +63,7 @@ VARIANTS = {  # overrides of the base preset
     "edge1": {"edge_weight": 1.0},
     "lr3e-3_edge1": {"lr": 3e-3, "edge_weight": 1.0},
     "lr3e-3_mse2_edge1": {"lr": 3e-3, "mse_weight": 2.0, "edge_weight": 1.0},
+    "lr3e-3_edge1_steps1200": {"lr": 3e-3, "edge_weight": 1.0, "steps": 1200},
 }
 
 
@@ -108,7 +110,8 @@ def gripper_window_error(model, decoder, episodes, starts: np.ndarray, half: int
             "recon_mse": float(se.mean())}
 
 
-def calibrate(run_dir: Path, base: str, variants: list[str], window: int, examples: dict) -> list[dict]:
+def calibrate(run_dir: Path, base: str, variants: list[str], window: int, examples: dict,
+              out_dir: Path | None = None) -> list[dict]:
     """One row per variant for one run (its own data, validation episodes and near-center split);
     each variant's figure examples (`run_decoder`'s) go into `examples` under "run / variant"."""
     from predroute.studies.rq1 import load_study_data
@@ -139,7 +142,17 @@ def calibrate(run_dir: Path, base: str, variants: list[str], window: int, exampl
         rows.append(row)
         examples[f"{run_dir.name} / {name}"] = out["examples"]
         print(format_row(row), flush=True)
+        if out_dir is not None:  # each row is kept as soon as it is measured
+            append_rows(out_dir, [row])
     return rows
+
+
+def append_rows(out: Path, rows: list[dict]) -> list[dict]:
+    """out/rows.json gains `rows`; returns every row it holds."""
+    path = out / "rows.json"
+    every = (json.loads(path.read_text()) if path.is_file() else []) + json_safe(rows)
+    atomic_text(path, json.dumps(every, indent=1, allow_nan=False))
+    return every
 
 
 HEADER = ("| run | variant | oracle slope | intercept | MSE copy | MSE oracle | gripper MSE | gripper R^2 "
@@ -180,13 +193,11 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     print(HEADER, flush=True)
     examples: dict = {}
-    rows = [r for run in args.runs for r in calibrate(run, args.base, args.variants.split(","), args.window, examples)]
+    for run in args.runs:
+        calibrate(run, args.base, args.variants.split(","), args.window, examples, args.out)
     if args.out is None:
         return
-    path = args.out / "rows.json"
-    rows = (json.loads(path.read_text()) if path.is_file() else []) + json_safe(rows)
-    atomic_text(path, json.dumps(rows, indent=1, allow_nan=False))
-    write_report(args.out, rows)
+    write_report(args.out, append_rows(args.out, []))
     if examples:
         from predroute.diagnostics.decoder import plot_decoded_forecasts
 
