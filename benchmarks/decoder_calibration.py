@@ -46,7 +46,6 @@ torch.set_num_threads(1)
 
 VARIANTS = {  # overrides of the base preset
     "cpu": {},
-    "before": {"steps": 800, "lr": 1.5e-3, "edge_weight": 0.0},  # the cpu preset before the calibration
     "lr3e-3": {"lr": 3e-3},
     "lr5e-3": {"lr": 5e-3},
     "steps1600": {"steps": 1600},
@@ -155,13 +154,13 @@ def append_rows(out: Path, rows: list[dict]) -> list[dict]:
     return every
 
 
-HEADER = ("| run | variant | oracle slope | intercept | MSE copy | MSE oracle | gripper MSE | gripper R^2 "
-          "| recon MSE | fit CPU s |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+HEADER = ("| data | run | variant | oracle slope | intercept | MSE copy | MSE oracle | gripper MSE | gripper R^2 "
+          "| recon MSE | fit CPU s |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 
 def format_row(r: dict) -> str:
     f = lambda x, p: "n/a" if x is None or not np.isfinite(x) else f"{x:.{p}f}"
-    return (f"| {r['run']} | {r['variant']} | {f(r['oracle_slope'], 3)} | {f(r['oracle_intercept'], 4)} | "
+    return (f"| {Path(r['data']).name} | {r['run']} | {r['variant']} | {f(r['oracle_slope'], 3)} | {f(r['oracle_intercept'], 4)} | "
             f"{f(r['mse_copy'], 5)} | {f(r['mse_oracle'], 5)} | {f(r['gripper_mse'], 5)} | "
             f"{f(r['gripper_r2'], 3)} | {f(r['recon_mse'], 5)} | {f(r['fit_cpu_s'], 0)} |")
 

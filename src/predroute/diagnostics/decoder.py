@@ -64,10 +64,10 @@ class DecoderConfig:
 
 PRESETS = {
     "paper": DecoderConfig(),
-    # cpu: calibrated in docs/results/decoder_calibration (benchmarks/decoder_calibration.py): a
-    # higher peak lr, the edge term and 1,200 steps instead of 800 steps at 1.5e-3 with the paper's loss
-    "cpu": DecoderConfig(steps=1200, batch_size=32, lr=3e-3, edge_weight=1.0, channels=(96, 64, 32, 16),
-                         max_fit_frames=2048, max_eval_clips=256),
+    # cpu: measured against one candidate (lr 3e-3, edge term 1.0, 1,200 steps) in
+    # docs/results/decoder_calibration; the candidate lowered the tabletop slope, so this stays
+    "cpu": DecoderConfig(steps=800, batch_size=32, channels=(96, 64, 32, 16), max_fit_frames=2048,
+                         max_eval_clips=256),
     "smoke": DecoderConfig(steps=8, batch_size=8, channels=(16, 8), max_fit_frames=32, max_eval_clips=12),
 }
 
