@@ -119,6 +119,46 @@ def test_the_prefix_never_reads_the_suffix():
     torch.testing.assert_close(solo, a[:1], rtol=1e-5, atol=1e-5)
 
 
+def reference_actions(m, x, noise):
+    """`sample_actions` written plainly: the whole prefix over the padded tokens, per-sample flow times,
+    and in every layer of every Euler step the prefix keys/values concatenated with the suffix's."""
+    with torch.no_grad():
+        _, _, _, kv, valid, pos = m._encode(x["images"], x["tokens"], x["state"], x["wrist"])
+        b, steps = noise.shape[0], m.cfg.num_steps
+        rope, keys = m._rope(pos[2]), torch.cat((valid, valid.new_ones(b, noise.shape[1])), 1)[:, None, None]
+        a, dt = noise, -1.0 / steps
+        for i in range(steps):
+            h, cond = m.embed_suffix(a, torch.full((b,), 1.0 + i * dt))
+            for blk, (kp, vp) in zip(m.expert, kv, strict=True):
+                q, k, v = blk.attn_in(h, rope, cond)
+                o = torch.nn.functional.scaled_dot_product_attention(q, torch.cat((kp, k), 2), torch.cat((vp, v), 2),
+                                                                     attn_mask=keys)
+                h = blk.attn_out(h, o, cond)
+            h = m.expert_norm(h)
+            if m.final_modulation is not None:
+                shift, scale = m.final_modulation(cond).chunk(2, dim=-1)
+                h = h * (1 + scale[:, None]) + shift[:, None]
+            a = a + dt * m.action_out(h)
+    return a
+
+
+@pytest.mark.parametrize("conditioning", ["adanorm", "concat"])
+def test_fast_sampling_equals_the_plain_computation(conditioning):
+    """sample_actions' shortcuts (trimmed padding, keys/values only from the last prefix block, the
+    reused key/value buffers, one time condition per step) change no action beyond float rounding."""
+    m = model("vision", time_conditioning=conditioning)
+    torch.manual_seed(0)
+    for p in m.parameters():  # zero-initialized modulations would hide a wrong time condition
+        p.data.add_(0.05 * torch.randn_like(p))
+    x = batch(m.cfg, b=4, n_words=(3, 7))  # every row padded: trim_padding drops columns
+    noise = torch.randn(4, m.cfg.action_horizon, m.cfg.action_dim, generator=torch.Generator().manual_seed(1))
+    fast, plain = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]), reference_actions(m, x, noise)
+    torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)
+    assert (fast - noise).abs().max() > 0.1  # the flow moved the noise: the comparison is not vacuous
+    late = reference_actions(m, x, noise.flip(0))  # a wrong pairing of noise and sample would show
+    assert (late - fast).abs().max() > 1e-2
+
+
 def test_shuffled_future_only_reassigns_the_residuals():
     torch.manual_seed(0)
     m = model("vision_shuffled")

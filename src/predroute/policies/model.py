@@ -68,9 +68,44 @@ def time_embedding(t: Tensor, dim: int, min_period: float = 4e-3, max_period: fl
     return torch.cat((angle.sin(), angle.cos()), dim=-1).float()
 
 
-def attend_masked(q: Tensor, k: Tensor, v: Tensor, key_valid: Tensor) -> Tensor:
-    """SDPA of q (B, h, Lq, dh) over keys k, v (B, h, Lk, dh) whose valid ones key_valid (B, Lk) marks."""
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=key_valid[:, None, None, :])
+def key_mask(key_valid: Tensor) -> Tensor:
+    """(B, Lk) bool -> (B, 1, 1, Lk) float additive mask (0 valid, -inf not): what SDPA makes of a boolean
+    mask on every call (the same values bit for bit), made once per forward."""
+    mask = torch.zeros(key_valid.shape, device=key_valid.device)
+    return mask.masked_fill_(~key_valid, float("-inf"))[:, None, None, :]
+
+
+def attend_masked(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+    """SDPA of q (B, h, Lq, dh) over keys k, v (B, h, Lk, dh) under a `key_mask` (B, 1, 1, Lk)."""
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+
+def trim_padding(tokens: Tensor) -> Tensor:
+    """(B, L) ids -> (B, L') with the trailing columns that are padding in every row dropped. Padding is
+    masked as a key and advances no rotary index, so the valid tokens' outputs are the same (up to the
+    summation order of the attention kernel); the prefix is shorter (Section 6, inference only)."""
+    used = torch.nonzero(tokens.ne(0).any(dim=0))
+    return tokens[:, :int(used.max()) + 1] if len(used) else tokens[:, :0]
+
+
+class JointKV:
+    """Per-layer keys and values [prefix | own] of the tokens that read the prefix (the action expert, the
+    special tokens), with their key mask. The prefix part is copied in once; each pass writes its own
+    tokens' keys and values into the tail, so the `num_steps` Euler steps of one chunk reuse one buffer
+    instead of concatenating the prefix anew in every layer of every step."""
+
+    def __init__(self, kv: list, valid: Tensor, n: int):
+        b, h, self.n_prefix, dh = kv[0][0].shape
+        self.k = [torch.cat((k, k.new_empty(b, h, n, dh)), 2) for k, _ in kv]
+        self.v = [torch.cat((v, v.new_empty(b, h, n, dh)), 2) for _, v in kv]
+        self.mask = key_mask(torch.cat((valid, valid.new_ones(b, n)), dim=1))
+
+    def attend(self, layer: int, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        """q (B, h, n, dh) over the prefix and the n own keys k, v (B, h, n, dh) of this layer."""
+        keys, values = self.k[layer], self.v[layer]
+        keys[:, :, self.n_prefix:] = k
+        values[:, :, self.n_prefix:] = v
+        return attend_masked(q, keys, values, self.mask)
 
 
 class ExpertBlock(nn.Module):
@@ -192,22 +227,25 @@ class VLAPolicy(nn.Module):
         cos, sin = rope_angles(positions, self.cfg.width // self.cfg.heads, self.cfg.rope_base)
         return cos[:, None], sin[:, None]
 
-    def run_prefix(self, x: Tensor, valid: Tensor, positions: Tensor) -> tuple[Tensor, list]:
-        """Prefix transformer: -> (final-normed prefix tokens (B, Lp, D), per-layer prefix (k, v))."""
-        rope, kv = self._rope(positions), []
-        for blk in self.blocks:
+    def run_prefix(self, x: Tensor, valid: Tensor, positions: Tensor, output: bool = True
+                   ) -> tuple[Tensor | None, list]:
+        """Prefix transformer: -> (final-normed prefix tokens (B, Lp, D), per-layer prefix (k, v)).
+
+        With output=False (inference: only the keys and values are read) the last block stops after its
+        keys and values, and None stands for the tokens."""
+        rope, kv, mask = self._rope(positions), [], key_mask(valid)
+        for i, blk in enumerate(self.blocks):
             q, k, v = blk.attn_in(x, rope)
             kv.append((k, v))
-            x = blk.attn_out(x, attend_masked(q, k, v, valid))
-        return self.norm(x), kv
+            if output or i + 1 < len(self.blocks):
+                x = blk.attn_out(x, attend_masked(q, k, v, mask))
+        return (self.norm(x) if output else None), kv
 
     def run_special(self, xs: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
         """Special tokens through the prefix blocks, reading prefix + special keys: -> (B, M, D) normed."""
-        rope = self._rope(positions)
-        keys = torch.cat((valid, valid.new_ones(xs.shape[:2])), dim=1)
-        for blk, (kp, vp) in zip(self.blocks, kv, strict=True):
-            q, k, v = blk.attn_in(xs, rope)
-            xs = blk.attn_out(xs, attend_masked(q, torch.cat((kp, k), 2), torch.cat((vp, v), 2), keys))
+        rope, joint = self._rope(positions), JointKV(kv, valid, xs.shape[1])
+        for i, blk in enumerate(self.blocks):
+            xs = blk.attn_out(xs, joint.attend(i, *blk.attn_in(xs, rope)))
         return self.norm(xs)
 
     # ------------------------------------------------------------------ suffix
@@ -217,17 +255,16 @@ class VLAPolicy(nn.Module):
         emb = time_embedding(time, self.cfg.expert_width)
         if self.cfg.time_conditioning == "adanorm":
             return x, self.time_mlp(emb)
-        x = self.time_mlp(torch.cat((x, emb[:, None].expand_as(x)), dim=-1))
+        x = self.time_mlp(torch.cat((x, emb[:, None].expand(*x.shape[:2], -1)), dim=-1))
         return x, None
 
-    def run_suffix(self, noisy_actions: Tensor, time: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
-        """Action expert over the cached prefix keys/values: -> predicted velocity v (B, H, action_dim)."""
+    def run_suffix(self, noisy_actions: Tensor, time: Tensor, joint: JointKV, rope: tuple[Tensor, Tensor]) -> Tensor:
+        """Action expert over the cached prefix keys/values (`JointKV`) at the suffix's rotary angles
+        (`_rope` of the suffix positions): -> predicted velocity v (B, H, action_dim). time is (B,) or,
+        when every sample shares it (inference), (1,): the time condition is then computed once."""
         x, cond = self.embed_suffix(noisy_actions, time)
-        rope = self._rope(positions)
-        keys = torch.cat((valid, valid.new_ones(x.shape[:2])), dim=1)
-        for blk, (kp, vp) in zip(self.expert, kv, strict=True):
-            q, k, v = blk.attn_in(x, rope, cond)
-            x = blk.attn_out(x, attend_masked(q, torch.cat((kp, k), 2), torch.cat((vp, v), 2), keys), cond)
+        for i, blk in enumerate(self.expert):
+            x = blk.attn_out(x, joint.attend(i, *blk.attn_in(x, rope, cond)), cond)
         h = self.expert_norm(x)
         if self.final_modulation is not None:
             shift, scale = self.final_modulation(cond).chunk(2, dim=-1)
@@ -253,7 +290,8 @@ class VLAPolicy(nn.Module):
         noise = torch.randn(actions.shape, device=actions.device)
         time = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(actions.device) * 0.999 + 0.001
         t = time[:, None, None]
-        v = self.run_suffix(t * noise + (1 - t) * actions, time, kv, valid, positions)
+        joint = JointKV(kv, valid, self.cfg.action_horizon)
+        v = self.run_suffix(t * noise + (1 - t) * actions, time, joint, self._rope(positions))
         return F.mse_loss(v, noise - actions)
 
     def forecast_terms(self, main: Tensor, future, prefix_out: Tensor, kv: list, valid: Tensor,
@@ -312,18 +350,26 @@ class VLAPolicy(nn.Module):
             self.target.update(self.vision)
 
     # ------------------------------------------------------------------ inference
-    @torch.no_grad()
+    @torch.inference_mode()
     def sample_actions(self, images, tokens: Tensor, state: Tensor, noise: Tensor, wrist=None,
                        num_steps: int | None = None) -> Tensor:
         """Euler integration of the flow from noise (B, H, action_dim) at t = 1 to actions at t = 0.
 
-        The prefix (and its per-layer keys/values) is computed once; special tokens are never run, since
-        nothing reads them. Returns normalized actions (B, H, action_dim).
+        The prefix is computed once, and only as far as its per-layer keys and values (nothing at
+        inference reads its output tokens; special tokens are never run, since nothing reads them), over
+        the instructions' longest length (`trim_padding`). Every Euler step reuses those keys and values in
+        place (`JointKV`), the suffix's rotary angles, and one time condition for the whole batch (all
+        samples share the step's time). Returns normalized actions (B, H, action_dim).
         """
-        _, _, _, kv, valid, pos = self._encode(images, tokens, state, wrist)
+        main, cam = self._inputs(images, wrist)
+        tokens = trim_padding(tokens.to(main.device))
+        x, valid, _, n_visual = self.embed_prefix(main, tokens, state.to(main.device), cam)
+        pos = self.positions(valid, n_visual)
+        _, kv = self.run_prefix(x, valid, pos[0], output=False)
+        joint, rope = JointKV(kv, valid, self.cfg.action_horizon), self._rope(pos[2])
         steps = int(num_steps or self.cfg.num_steps)
         x, dt = noise.to(self._device.device), -1.0 / steps
         for i in range(steps):
-            time = torch.full((x.shape[0],), 1.0 + i * dt, device=x.device)
-            x = x + dt * self.run_suffix(x, time, kv, valid, pos[2])
+            time = torch.full((1,), 1.0 + i * dt, device=x.device)
+            x = x + dt * self.run_suffix(x, time, joint, rope)
         return x

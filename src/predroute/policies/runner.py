@@ -49,7 +49,7 @@ class PolicyRunner:
     def reset(self, seeds: np.ndarray) -> None:  # stateless between calls: nothing to reset
         return None
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: dict) -> np.ndarray:
         """Batched obs (the evaluator's protocol) -> (B, H, 7) float32 actions in [-1, 1]."""
         cfg = self.model.cfg
