@@ -41,6 +41,20 @@ def test_rope_logits_depend_only_on_relative_offset():
     assert abs(logit(0, 3) - logit(0, 4)) > 1e-3  # the offset itself does matter
 
 
+def test_flat_rope_rotates_q_and_k_as_apply_rope_does_bit_for_bit():
+    from predroute.models.rope import flat_rope
+    from predroute.models.vit import rotated_heads
+
+    g = torch.Generator().manual_seed(0)
+    b, n, heads, dh = 3, 7, 4, 8
+    qkv = torch.randn(b, n, 3 * heads * dh, generator=g)
+    cos, sin = rope_angles(torch.randint(0, 600, (b, n), generator=g), dh)
+    per_head = rotated_heads(qkv, heads, (cos[:, None], sin[:, None]))
+    flat = rotated_heads(qkv, heads, flat_rope(cos[:, None], sin[:, None], 2 * heads))
+    assert all(torch.equal(a, c) for a, c in zip(per_head, flat, strict=True))
+    assert not torch.equal(per_head[0], rotated_heads(qkv, heads, None)[0])  # the rotation did something
+
+
 def _readout_jacobian(model, final_norm: bool = False) -> torch.Tensor:  # (N, N, D, D): B_ij = dz_i / dv_j
     acts = torch.randn(1, model.cfg.num_patches, model.cfg.width, generator=torch.Generator().manual_seed(1))
     jac = torch.autograd.functional.jacobian(lambda a: model.readout_tokens(a, final_norm=final_norm), acts)

@@ -26,9 +26,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from predroute.models.images import resize_images
-from predroute.models.rope import apply_rope, rope_angles
+from predroute.models.rope import FlatRope, apply_flat_rope, apply_rope, rope_angles
 
-Rope = tuple[Tensor, Tensor] | None  # (cos, sin), each (L, head_dim // 2), or None (no RoPE)
+Rope = tuple[Tensor, Tensor] | FlatRope | None  # (cos, sin), each (L, head_dim // 2); FlatRope; or None (no RoPE)
 
 
 def attend(q: Tensor, k: Tensor, v: Tensor, need_weights: bool = False) -> tuple[Tensor, Tensor | None]:
@@ -62,6 +62,23 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return torch.matmul(x, weight.t()).add_(bias)
 
 
+def rotated_heads(qkv: Tensor, heads: int, rope: Rope) -> tuple[Tensor, Tensor, Tensor]:
+    """A fused projection (B, L, 3 * inner) -> q, k, v (B, heads, L, inner // heads), q and k rotated.
+
+    The heads are strided views (see `Attention._heads`). A `FlatRope` (inference) rotates q and k
+    together in the projection's own layout; (cos, sin) rotates each per head (`apply_rope`)."""
+    b, n, three = qkv.shape
+    if isinstance(rope, FlatRope):
+        inner = three // 3
+        qk = apply_flat_rope(qkv[..., :2 * inner], rope).view(b, n, 2, heads, -1)
+        q, k = (part.transpose(1, 2) for part in qk.unbind(2))
+        return q, k, qkv[..., 2 * inner:].view(b, n, heads, -1).transpose(1, 2)
+    q, k, v = (part.transpose(1, 2) for part in qkv.view(b, n, 3, heads, -1).unbind(2))
+    if rope is not None:
+        q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+    return q, k, v
+
+
 class Attention(nn.Module):
     """Multi-head self-attention with one fused qkv projection."""
 
@@ -80,10 +97,7 @@ class Attention(nn.Module):
         return tuple(part.transpose(1, 2) for part in t.view(b, n, parts, self.heads, -1).unbind(2))
 
     def qkv_heads(self, h: Tensor, rope: Rope) -> tuple[Tensor, Tensor, Tensor]:  # h (B, L, D)
-        q, k, v = self._heads(self.qkv(h), 3)
-        if rope is not None:
-            q, k = apply_rope(q, *rope), apply_rope(k, *rope)
-        return q, k, v
+        return rotated_heads(self.qkv(h), self.heads, rope)
 
     def kv_heads(self, h: Tensor, rope: Rope) -> tuple[Tensor, Tensor]:  # keys/values only, (B, L, D)
         width = h.shape[-1]

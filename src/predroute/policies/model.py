@@ -48,8 +48,8 @@ from torch import Tensor
 from predroute.errors import UserError
 from predroute.interfaces import PredictionInterface, special_positions
 from predroute.models.images import to_model_input
-from predroute.models.rope import apply_rope, rope_angles
-from predroute.models.vit import Block, Linear, VisionTransformer, init_weights, seeded_init
+from predroute.models.rope import flat_rope, rope_angles
+from predroute.models.vit import Block, Linear, VisionTransformer, init_weights, rotated_heads, seeded_init
 from predroute.objective import forecast_loss
 from predroute.policies.config import INTERFACES, TIME_CONDITIONING, PolicyConfig  # noqa: F401  (re-exported)
 from predroute.targets import EMATarget, region_pool, residual_target
@@ -131,10 +131,7 @@ class ExpertBlock(nn.Module):
         return h * (1 + scale[:, None]) + shift[:, None]
 
     def attn_in(self, x: Tensor, rope, cond: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-        b, n, _ = x.shape
-        qkv = self.qkv(self._modulate(self.norm1(x), cond, 0)).view(b, n, 3, self.heads, -1)
-        q, k, v = (part.transpose(1, 2) for part in qkv.unbind(2))
-        return apply_rope(q, *rope), apply_rope(k, *rope), v
+        return rotated_heads(self.qkv(self._modulate(self.norm1(x), cond, 0)), self.heads, rope)
 
     def attn_out(self, x: Tensor, o: Tensor, cond: Tensor | None) -> Tensor:
         b, _, n, _ = o.shape
@@ -223,17 +220,18 @@ class VLAPolicy(nn.Module):
         suffix = last + 1 + torch.arange(self.cfg.action_horizon, device=valid.device)
         return prefix, special, suffix
 
-    def _rope(self, positions: Tensor) -> tuple[Tensor, Tensor]:  # (B, L) -> cos, sin (B, 1, L, dh / 2)
+    def _rope(self, positions: Tensor, flat: bool = False):  # (B, L) -> cos, sin (B, 1, L, dh / 2)
+        """Rotary angles of positions (B, L); flat=True: as a `FlatRope` for q and k together (inference)."""
         cos, sin = rope_angles(positions, self.cfg.width // self.cfg.heads, self.cfg.rope_base)
-        return cos[:, None], sin[:, None]
+        return flat_rope(cos[:, None], sin[:, None], 2 * self.cfg.heads) if flat else (cos[:, None], sin[:, None])
 
     def run_prefix(self, x: Tensor, valid: Tensor, positions: Tensor, output: bool = True
                    ) -> tuple[Tensor | None, list]:
         """Prefix transformer: -> (final-normed prefix tokens (B, Lp, D), per-layer prefix (k, v)).
 
         With output=False (inference: only the keys and values are read) the last block stops after its
-        keys and values, and None stands for the tokens."""
-        rope, kv, mask = self._rope(positions), [], key_mask(valid)
+        keys and values, None stands for the tokens, and the rotation runs as a `FlatRope`."""
+        rope, kv, mask = self._rope(positions, flat=not output), [], key_mask(valid)
         for i, blk in enumerate(self.blocks):
             q, k, v = blk.attn_in(x, rope)
             kv.append((k, v))
@@ -366,7 +364,7 @@ class VLAPolicy(nn.Module):
         x, valid, _, n_visual = self.embed_prefix(main, tokens, state.to(main.device), cam)
         pos = self.positions(valid, n_visual)
         _, kv = self.run_prefix(x, valid, pos[0], output=False)
-        joint, rope = JointKV(kv, valid, self.cfg.action_horizon), self._rope(pos[2])
+        joint, rope = JointKV(kv, valid, self.cfg.action_horizon), self._rope(pos[2])  # 16 rows: per head is faster
         steps = int(num_steps or self.cfg.num_steps)
         x, dt = noise.to(self._device.device), -1.0 / steps
         for i in range(steps):
