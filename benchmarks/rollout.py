@@ -2,11 +2,12 @@
 environment steps/s with the same policy, one thread; a full 24-cell, ten-trial evaluation of a `cpu`
 policy in <= 15 minutes on two cores).
 
-    python benchmarks/rollout.py [--run RUN_DIR] [--episodes 20] [--steps 120] [--suite object]
+    python benchmarks/rollout.py [--run RUN_DIR] [--episodes 100] [--steps 120] [--suite object] [--policies run]
     python benchmarks/rollout.py --full OUT [--run RUN_DIR] [--trials 10] [--jobs 2]
     python benchmarks/rollout.py --lengths 24
 
-Default mode: the same `episodes` episodes (tasks in turn, condition none) rolled out once as one batch
+Default mode: the same `episodes` episodes (tasks in turn, condition none; 100 is one cell of ten
+trials, which is what `predroute eval policy` steps as one batch) rolled out once as one batch
 (`eval.runner.rollout`, one policy call per replanning step for all live episodes) and once one
 episode at a time through the same runner, each capped at `steps` steps; it prints environment steps/s
 and the split of time between policy and environment. Policies: the scripted expert, `tiny-vit` (an
@@ -91,7 +92,8 @@ def measure(name: str, run: str | None, suite: str, episodes: int, steps: int) -
             rollout(env, policy, tasks[g], trials[g], seeds[g], timer=timer)
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu
         out[mode] = {"steps_s": timer.steps / wall, "cpu_steps_s": timer.steps / cpu, "policy": timer.policy,
-                     "env": timer.env, "wall": wall, "cpu": cpu, "calls": timer.calls, "steps": timer.steps}
+                     "env": timer.env, "policy_cpu": timer.policy_cpu, "env_cpu": timer.env_cpu, "wall": wall,
+                     "cpu": cpu, "calls": timer.calls, "steps": timer.steps}
     return out
 
 
@@ -137,7 +139,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", default=None, help="a trained policy's run directory (also benchmarked)")
     p.add_argument("--suite", default="object")
-    p.add_argument("--episodes", type=int, default=20, help="episodes (tasks in turn) per mode")
+    p.add_argument("--episodes", type=int, default=100, help="episodes (tasks in turn) per mode; 100 = one cell")
+    p.add_argument("--policies", default="expert,tiny-vit,run", help="which of expert, tiny-vit, run to measure")
     p.add_argument("--steps", type=int, default=120, help="episode cap for the speed runs")
     p.add_argument("--full", default=None, help="time a whole 24-cell evaluation into this folder instead")
     p.add_argument("--trials", type=int, default=10, help="--full: trials per task")
@@ -153,10 +156,10 @@ def main() -> None:
           f"{args.suite}, condition none, {args.episodes} episodes capped at {args.steps} steps; load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print("steps/s: environment steps per wall second; cpu steps/s: per CPU second of this process (what a busy "
-          "machine does not distort); policy / env: wall seconds inside the policy and the environment")
+          "machine does not distort); policy / env: CPU seconds inside the policy and the environment")
     print(f"{'policy':<16}{'mode':<9}{'steps/s':>9}{'cpu st/s':>10}{'wall s':>8}{'cpu s':>7}{'policy s':>9}{'env s':>7}"
           f"{'calls':>7}{'speedup':>9}{'cpu spd':>8}")
-    names = ["expert", "tiny-vit"] + (["run"] if args.run else [])
+    names = [n for n in args.policies.split(",") if n in ("expert", "tiny-vit") or (n == "run" and args.run)]
     for name in names:
         r = measure(name, args.run, args.suite, args.episodes, args.steps)
         label = Path(args.run).name if name == "run" else name
@@ -165,7 +168,7 @@ def main() -> None:
             speed = f"{r['batched']['steps_s'] / r['loop']['steps_s']:.1f}x" if mode == "batched" else ""
             cspeed = f"{r['batched']['cpu_steps_s'] / r['loop']['cpu_steps_s']:.1f}x" if mode == "batched" else ""
             print(f"{label:<16}{mode:<9}{m['steps_s']:>9.0f}{m['cpu_steps_s']:>10.0f}{m['wall']:>8.1f}{m['cpu']:>7.1f}"
-                  f"{m['policy']:>9.1f}{m['env']:>7.1f}{m['calls']:>7d}{speed:>9}{cspeed:>8}")
+                  f"{m['policy_cpu']:>9.1f}{m['env_cpu']:>7.1f}{m['calls']:>7d}{speed:>9}{cspeed:>8}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -20,10 +20,12 @@ from predroute.eval.protocol import ACTION_DIM, BatchEnv, Policy
 
 
 class Timer:
-    """Seconds spent in the policy and in the environment (benchmarks/rollout.py's split)."""
+    """Seconds spent in the policy and in the environment (benchmarks/rollout.py's split): wall seconds,
+    and CPU seconds of this process (`*_cpu`: what a machine loaded by other jobs does not inflate)."""
 
     def __init__(self):
         self.policy = self.env = 0.0
+        self.policy_cpu = self.env_cpu = 0.0
         self.steps = 0  # environment steps (one per live episode per executed action)
         self.calls = 0  # policy calls
 
@@ -59,12 +61,13 @@ def rollout(env: BatchEnv, policy: Policy, tasks: Sequence[int], trials: Sequenc
     records: list[dict] = []
     instructions = env.instructions()
     while env.live.any():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         obs = env.observe(images)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         chunk = check_chunk(policy.act(obs), len(obs["index"]), policy)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         timer.policy += t2 - t1
+        timer.policy_cpu += c2 - c1
         timer.calls += 1
         index = obs["index"]
         for j in range(min(k, chunk.shape[1])):
@@ -82,6 +85,7 @@ def rollout(env: BatchEnv, policy: Policy, tasks: Sequence[int], trials: Sequenc
                 if on_done is not None:
                     on_done(new)
         timer.env += (t1 - t0) + (time.perf_counter() - t2)
+        timer.env_cpu += (c1 - c0) + (time.process_time() - c2)
     return records, {i: np.stack(frames) for i, frames in reels.items()}
 
 
