@@ -29,6 +29,7 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("train", "policy"): "predroute.train.cli:policy",
     ("study", "rq1"): "predroute.studies.rq1:main",
     ("study", "rq2"): "predroute.studies.rq2:main",
+    ("study", "rq3"): "predroute.studies.rq3:main",
     ("audit", "credit"): "predroute.diagnostics.credit_cli:audit_credit",
     ("protocol", "sheets"): "predroute.stats.protocol_cli:sheets",
     ("protocol", "score"): "predroute.stats.protocol_cli:score",

@@ -196,28 +196,42 @@ def seed_columns(per_seed: Sequence[dict | None]) -> dict[str, dict]:
 
 
 def seed_table_1(name: str, columns: dict[str, dict], seeds: int, note: str) -> str:
-    """Table 1's layout over seeds (Section 6): LIBERO, Position and PRO mean as mean ± std, the other
-    columns seed means, retention a fraction."""
+    """Table 1's layout over seeds (Section 6) for one variant (`seed_rows_1`)."""
+    return seed_rows_1(f"{name}, {seeds} seeds", {name: columns}, note)
+
+
+def seed_rows_1(title: str, rows: dict[str, dict[str, dict]], note: str) -> str:
+    """Table 1's layout over seeds (Section 6), one row per variant name -> `seed_columns`: LIBERO,
+    Position and PRO mean as mean ± std, the other columns seed means, retention a fraction."""
     from predroute.stats.aggregate import format_cell
 
-    if not columns:
-        return f"# Table 1 ({name}, {seeds} seeds)\n\nTable 1 needs the paper's six conditions in every suite.\n"
-    keys = [k for k in columns if k != "retention"] + ["retention"]
-    cells = [format_cell(columns[k] if k in SEED_STD else {**columns[k], "std": None},
-                         digits=3 if k == "retention" else 1, missing="n/a") for k in keys]
-    head = "| Variant | " + " | ".join(T1_LABELS.get(k, k) for k in keys) + " |"
-    return (f"# Table 1 ({name}, {seeds} seeds)\n\n{head}\n|---|" + "---:|" * len(keys) + f"\n| {name} | "
-            + " | ".join(cells) + f" |\n\n{note}\n")
+    filled = [c for c in rows.values() if c]
+    if not filled:
+        return f"# Table 1 ({title})\n\nTable 1 needs the paper's six conditions in every suite.\n"
+    keys = [k for k in filled[0] if k != "retention"] + ["retention"]
+    lines = ["| Variant | " + " | ".join(T1_LABELS.get(k, k) for k in keys) + " |", "|---|" + "---:|" * len(keys)]
+    for name, columns in rows.items():
+        cells = [format_cell(columns.get(k) if k in SEED_STD else {**columns.get(k, {}), "std": None},
+                             digits=3 if k == "retention" else 1, missing="n/a") for k in keys]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return f"# Table 1 ({title})\n\n" + "\n".join(lines) + f"\n\n{note}\n"
 
 
 def seed_table_d1(name: str, per_seed: Sequence[dict], conditions: Sequence[str], note: str) -> str:
-    """Table D.1's layout over seeds (Appendix D.2): each cell the mean over seeds of its success %."""
-    suites = suite_order(per_seed[0])
+    """Table D.1's layout over seeds (Appendix D.2) for one variant (`seed_blocks_d1`)."""
+    return seed_blocks_d1(f"{name}, {len(per_seed)} seeds", {name: per_seed}, conditions, note)
+
+
+def seed_blocks_d1(title: str, blocks: dict[str, Sequence[dict]], conditions: Sequence[str], note: str) -> str:
+    """Table D.1's layout over seeds (Appendix D.2), one block of suite rows per variant name -> its
+    seeds' {suite: {condition: success %}}: each cell the mean over seeds of its success %."""
     head = "| Variant / suite | " + " | ".join(D1_LABELS.get(c, c) for c in conditions) + " |"
-    lines = [head, "|---|" + "---:|" * len(conditions), f"| *{name}* |" + " |" * len(conditions)]
-    for s in suites:
-        means = [np.mean([p[s][c] for p in per_seed]) if all(c in p.get(s, {}) for p in per_seed) else None
-                 for c in conditions]
-        lines.append(f"| {SUITE_LABELS.get(s, s)} | " + " | ".join("n/a" if m is None else f"{m:.1f}" for m in means)
-                     + " |")
-    return f"# Table D.1 ({name}, {len(per_seed)} seeds)\n\n" + "\n".join(lines) + f"\n\n{note}\n"
+    lines = [head, "|---|" + "---:|" * len(conditions)]
+    for name, per_seed in blocks.items():
+        lines.append(f"| *{name}* |" + " |" * len(conditions))
+        for s in suite_order(per_seed[0]):
+            means = [np.mean([p[s][c] for p in per_seed]) if all(c in p.get(s, {}) for p in per_seed) else None
+                     for c in conditions]
+            lines.append(f"| {SUITE_LABELS.get(s, s)} | "
+                         + " | ".join("n/a" if m is None else f"{m:.1f}" for m in means) + " |")
+    return f"# Table D.1 ({title})\n\n" + "\n".join(lines) + f"\n\n{note}\n"

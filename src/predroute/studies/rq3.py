@@ -1,0 +1,341 @@
+"""The RQ3 study: does the prediction interface shape a VLA policy's robustness? (Section 6, Appendix D;
+Table 1, Table D.1, Figure D.2.)
+
+For every seed it trains the six policy variants of Appendix D.1 (`none`, `special16`, `special_full`,
+`anchored_full`, `vision`, `vision_shuffled`) with `predroute train policy`'s loop (a finished run is
+reused, a killed one resumes from its newest checkpoint), then evaluates each closed loop with
+`predroute eval policy`'s evaluator: the same paired episodes (trial k of task t has one seed under
+every condition and for every variant), resumed through its per-episode records; a finished
+evaluation (results.json of the same config, no episode left) is read, not rerun. Output folder:
+
+    runs/<variant>_seed<s>/     training runs (predroute.train)
+    eval/<variant>_seed<s>/     evaluations (records/, results.json, per-run tables)
+    logs/<variant>_seed<s>.log  each run's training and evaluation output
+    table_1.md                  Table 1: LIBERO mean, Position and PRO mean as mean ± std over seeds,
+                                the other columns seed means, retention; the paper's values beside
+    table_d1.md                 Table D.1: per suite x condition, seed means
+    results.json                git commit, the full configs, per-run results, the Figure D.2 offsets
+    summary.png                 success per condition and variant (bars: seed means, dots: seeds)
+    anchored_index.png          Figure D.2: special-token-to-patch offsets, native against anchored
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from predroute.errors import UserError
+from predroute.io import atomic_json, atomic_text, save_figure
+from predroute.policies.config import INTERFACES as VARIANTS
+
+LABELS = {"none": "Baseline (no forecast)", "special16": "Special-token (M=16)",
+          "special_full": "Special-token (M=N)", "anchored_full": "Special-token (M=N, anchored)",
+          "vision": "Vision-token", "vision_shuffled": "Vision-token, shuffled future"}
+# Table 1 of the paper (pi0.5, three seeds; M = N = 256 there): LIBERO, Lang., Position, Object, Task, Env.,
+# PRO mean, Ret.
+PAPER_T1 = {
+    "none": ("92.3 ± 1.3", "86.0", "48.8 ± 5.9", "72.3", "40.8", "49.5", "59.5 ± 1.8", "0.635"),
+    "special16": ("92.0 ± 1.7", "84.0", "45.9 ± 3.2", "79.1", "43.2", "51.7", "60.8 ± 1.5", "0.653"),
+    "special_full": ("90.7 ± 0.8", "85.7", "45.3 ± 3.3", "76.6", "41.4", "52.2", "60.2 ± 1.8", "0.658"),
+    "anchored_full": ("92.6 ± 0.5", "85.8", "54.5 ± 2.4", "80.3", "44.3", "52.4", "63.5 ± 1.1", "0.678"),
+    "vision": ("94.7 ± 1.9", "88.3", "60.9 ± 1.0", "77.6", "46.0", "58.8", "66.3 ± 0.6", "0.696"),
+    "vision_shuffled": ("92.2 ± 1.6", "85.0", "42.8 ± 6.3", "76.6", "38.8", "52.7", "59.2 ± 1.6", "0.635"),
+}
+
+
+def run_name(variant: str, seed: int) -> str:
+    return f"{variant}_seed{seed}"
+
+
+def run_config(preset: str, variant: str, seed: int, data: str | None = None):
+    """PolicyTrainConfig of one variant and seed: the policy preset with this interface (Appendix D.1)."""
+    from predroute.train.presets import get_policy_preset
+
+    base = get_policy_preset(preset)
+    return dataclasses.replace(base, model=dataclasses.replace(base.model, interface=variant), seed=seed,
+                               data=None if data is None else str(data))
+
+
+def main(preset: str = "cpu", seeds: tuple[int, ...] = (0, 1, 2), variants: tuple[str, ...] = VARIANTS,
+         data: str | None = None, out: str = "runs/rq3", jobs: int = 2, trials: int = 10,
+         suites: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None,
+         backend: str = "tabletop", eval_seed: int = 0, videos: int = 0, device: str = "cpu") -> dict:
+    """RQ3: train the six policy variants per seed, evaluate them closed loop, write Table 1, Table D.1
+    and Figure D.2.
+
+    Args:
+        preset: policy preset: paper (GPU), cpu (about an hour per run on one core), smoke (seconds).
+        seeds: training seeds; each trains every variant.
+        variants: policy interfaces (default: all six of Appendix D.1).
+        data: LIBERO-layout HDF5 file or folder; default: the generated tabletop demonstrations.
+        out: the study's output folder (runs, evaluations, logs, tables, figures); rerun to resume.
+        jobs: runs trained (then evaluated) at a time, as one-thread local processes; 1: all here.
+        trials: episodes per task in every evaluation cell (the paper: 10).
+        suites: evaluated suites (default: the backend's four).
+        conditions: evaluated conditions (default: none and the five LIBERO-PRO families).
+        backend: environment backend of the evaluation (tabletop; libero when installed).
+        eval_seed: evaluation seed: the same paired episodes for every variant and training seed.
+        videos: rollout GIFs per evaluation cell.
+        device: where the evaluated policies run (cpu, cuda).
+    """
+    from predroute.eval.evaluate import git_commit
+
+    check_args(preset, seeds, variants, jobs)
+    start = time.perf_counter()
+    root = Path(out)
+    planned = {(v, s): (root / "runs" / run_name(v, s), run_config(preset, v, s, data)) for s in seeds for v in variants}
+    trained = train_runs(planned, root, jobs)
+    evals, evaluated = evaluate_runs(planned, root, jobs, trials, suites, conditions, backend, eval_seed, videos, device)
+    first_cfg = next(iter(planned.values()))[1]
+    offsets = index_offsets(first_cfg.model, training_instructions(first_cfg))
+    results = {
+        "study": dict(preset=preset, seeds=list(seeds), variants=list(variants), data=data, trials=trials,
+                      backend=backend, eval_seed=eval_seed, jobs=jobs, commit=git_commit(),
+                      wall_s=time.perf_counter() - start, trained_now=trained, evaluated_now=evaluated),
+        "train_config": {run_name(*k): asdict(cfg) for k, (_, cfg) in planned.items()},
+        "eval_config": {run_name(*k): asdict(e["cfg"]) for k, e in evals.items()},
+        "runs": {run_name(*k): {"variant": k[0], "seed": k[1], "run": str(planned[k][0]), "eval": str(e["root"]),
+                                **{f: e["results"].get(f) for f in ("episodes", "success", "table_1", "timing")}}
+                 for k, e in evals.items()},
+        "table_1": table_1_columns(evals, variants, seeds),
+        "offsets": offsets,
+    }
+    write_outputs(root, results, evals, variants, seeds)
+    print(f"RQ3 study written to {root}\n\n" + (root / "table_1.md").read_text())
+    return results
+
+
+def check_args(preset: str, seeds, variants, jobs: int) -> None:
+    from predroute.studies.rq1 import check_study_args
+
+    check_study_args(preset, seeds)
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or not variants:
+        raise UserError(f"--variants {' '.join(variants)}: expected some of {', '.join(VARIANTS)}")
+    if len(set(variants)) != len(variants):
+        raise UserError(f"--variants {' '.join(variants)}: a variant is repeated")
+    if jobs < 1:
+        raise UserError(f"--jobs {jobs}: expected a positive integer")
+
+
+# ----------------------------------------------------------------------------- training and evaluation
+
+
+def _logged(log: str, fn, *args):
+    """fn(*args) with this process's output appended to `log` (each run's OUT/logs/<run>.log)."""
+    Path(log).parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a", buffering=1) as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+        return fn(*args)
+
+
+def _train_run(cfg, run_dir: str, log: str) -> str:
+    from predroute.train.loop import train
+
+    return str(_logged(log, train, cfg, run_dir))
+
+
+def train_runs(planned: dict, root: Path, jobs: int) -> list[str]:
+    """Train every planned (variant, seed) -> (run_dir, cfg) that has no finished run of its config
+    (the loop resumes a killed one from its newest checkpoint); returns the names trained now."""
+    from predroute.policies.data import policy_data_paths
+    from predroute.studies.workers import run_tasks
+    from predroute.train.loop import is_finished_run_of
+
+    todo = {k: v for k, v in planned.items() if not is_finished_run_of(*v)}
+    print(f"RQ3: {len(planned) - len(todo)}/{len(planned)} runs already trained; training {len(todo)}, "
+          f"{jobs} at a time; logs: {root / 'logs'}/<run>.log", flush=True)
+    if todo:
+        for path in {str(p) for _, cfg in todo.values() for p in policy_data_paths(cfg)}:  # cached before workers
+            print(f"data: {path}", flush=True)
+        run_tasks(_train_run, {k: (cfg, str(d), str(root / "logs" / f"{run_name(*k)}.log"))
+                               for k, (d, cfg) in todo.items()}, jobs, label="runs trained", name=lambda k: run_name(*k))
+    return [run_name(*k) for k in todo]
+
+
+def _evaluate_run(cfg, eval_root: str, log: str) -> dict:
+    from predroute.eval.evaluate import evaluate
+
+    return _logged(log, evaluate, cfg, Path(eval_root), 1)
+
+
+def finished_evaluation(cfg, eval_root: Path) -> dict | None:
+    """The results.json of a finished evaluation of `cfg` in eval_root (same config, no episode left), else None."""
+    import json
+
+    from predroute.eval.evaluate import plan
+    from predroute.io import json_safe
+
+    path = eval_root / "results.json"
+    if not path.is_file():
+        return None
+    results = json.loads(path.read_text())
+    if results.get("config") != json_safe(asdict(cfg)) or plan(cfg, eval_root):
+        return None
+    return results
+
+
+def evaluate_runs(planned: dict, root: Path, jobs: int, trials: int, suites, conditions, backend: str,
+                  eval_seed: int, videos: int, device: str) -> tuple[dict, list[str]]:
+    """({(variant, seed): {"cfg", "root", "results"}}, names evaluated now): every run's evaluation,
+    read where finished, else run (or resumed through its records) `jobs` at a time."""
+    from predroute.eval.evaluate import make_config
+    from predroute.studies.workers import run_tasks
+
+    evals, todo = {}, {}
+    for key, (run_dir, _) in planned.items():
+        cfg = make_config(str(run_dir), None, suites, conditions, trials, eval_seed, None, backend, 0, videos, device)
+        eval_root = root / "eval" / run_name(*key)
+        evals[key] = {"cfg": cfg, "root": eval_root, "results": finished_evaluation(cfg, eval_root)}
+        if evals[key]["results"] is None:
+            todo[key] = (cfg, str(eval_root), str(root / "logs" / f"{run_name(*key)}.log"))
+    print(f"RQ3: {len(planned) - len(todo)}/{len(planned)} evaluations already done; evaluating {len(todo)}, "
+          f"{jobs} at a time", flush=True)
+    if todo:
+        done = run_tasks(_evaluate_run, todo, jobs, label="evaluations done", name=lambda k: run_name(*k))
+        for key, results in done.items():
+            evals[key]["results"] = results
+    return evals, [run_name(*k) for k in todo]
+
+
+# ----------------------------------------------------------------------------- tables and figures
+
+
+def table_1_columns(evals: dict, variants, seeds) -> dict:
+    """{variant: {column: seed_cell}} of Table 1 over the training seeds (`tables.seed_columns` of each
+    seed's `aggregate_suites` columns)."""
+    from predroute.eval import tables
+
+    return {v: tables.seed_columns([evals[v, s]["results"]["table_1"] for s in seeds]) for v in variants}
+
+
+def write_outputs(root: Path, results: dict, evals: dict, variants, seeds) -> None:
+    from predroute.eval import tables
+
+    cfg = next(iter(evals.values()))["cfg"]
+    note = (f"Success (%) over {len(seeds)} training seed(s) ({', '.join(map(str, seeds))}), "
+            f"{results['study']['preset']} preset: LIBERO mean, Position and PRO mean are mean ± sample std over "
+            f"seeds, the other columns seed means; retention a fraction. {cfg.trials} trial(s) per task, evaluation "
+            f"seed {cfg.seed}, backend {cfg.backend}; episode limits (steps): "
+            + ", ".join(f"{s} {n}" for s, n in cfg.limits.items()) + ". Each run's 95% episode-bootstrap intervals "
+            "are in eval/<run>/table_1.md.")
+    rows = {LABELS[v]: results["table_1"][v] for v in variants}
+    paper = ["", "**Paper** (Table 1, pi0.5 on LIBERO / LIBERO-PRO, three seeds, M = N = 256):", "",
+             "| Variant | LIBERO mean | Lang. | Position | Object | Task | Env. | PRO mean | Ret. |",
+             "|---|" + "---:|" * 8] + [f"| {LABELS[v]} | " + " | ".join(PAPER_T1[v]) + " |" for v in variants]
+    atomic_text(root / "table_1.md", tables.seed_rows_1(f"RQ3, {len(seeds)} seeds", rows, note) + "\n".join(paper) + "\n")
+    blocks = {LABELS[v]: [evals[v, s]["results"]["success"] for s in seeds] for v in variants}
+    atomic_text(root / "table_d1.md", tables.seed_blocks_d1(f"RQ3, {len(seeds)} seeds", blocks, cfg.conditions, note))
+    atomic_json(root / "results.json", results, indent=1)
+    plot_summary(results, evals, variants, seeds, cfg.conditions, root / "summary.png")
+    plot_anchored_index(results["offsets"], root / "anchored_index.png")
+
+
+def condition_means(success: dict, conditions) -> list[float]:
+    """Per condition, the mean over suites of one evaluation's per-cell success % (Table 1's columns)."""
+    return [float(np.mean([cells[c] for cells in success.values()])) for c in conditions]
+
+
+def plot_summary(results: dict, evals: dict, variants, seeds, conditions, path: Path) -> None:
+    """summary.png: success per condition (groups) and variant (bars: seed means), one dot per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from predroute.eval.tables import D1_LABELS
+
+    width = 0.8 / len(variants)
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(conditions), 3.6))
+    for i, v in enumerate(variants):
+        per_seed = np.array([condition_means(evals[v, s]["results"]["success"], conditions) for s in seeds])  # (S, C)
+        x = np.arange(len(conditions)) + (i - (len(variants) - 1) / 2) * width
+        bars = ax.bar(x, per_seed.mean(0), width, alpha=0.55, label=LABELS[v])
+        for row in per_seed:
+            ax.plot(x, row, ".", color=bars.patches[0].get_facecolor(), ms=5, alpha=1.0, mec="k", mew=0.4)
+    ax.set_xticks(np.arange(len(conditions)), [D1_LABELS.get(c, c) for c in conditions])
+    ax.set_ylim(0, 118)
+    ax.set_yticks(range(0, 101, 20))
+    ax.set_ylabel("success (%), mean over suites")
+    study = results["study"]
+    ax.set_title(f"RQ3 ({study['preset']} preset, {len(seeds)} seed(s), {study['trials']} trial(s) per task): "
+                 "bars = seed means, dots = seeds", fontsize=9)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", frameon=False)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+# ----------------------------------------------------------------------------- Figure D.2
+
+
+def training_instructions(cfg) -> list[str]:
+    """The distinct instructions of the demonstrations a policy config trains on, in file order."""
+    from predroute.data.hdf5 import describe
+    from predroute.policies.data import policy_data_paths
+
+    return list(dict.fromkeys(info.instruction for path in policy_data_paths(cfg) for info in describe(path)))
+
+
+def index_offsets(model_cfg, instructions: list[str]) -> dict:
+    """Figure D.2's data (Appendix D.1): per instruction, its valid language tokens and the RoPE offset
+    between special token k and main-camera patch k under native (special_full) and anchored
+    (anchored_full) indexing, read from the policy's own index construction (`VLAPolicy.embed_prefix`
+    then `VLAPolicy.positions`, which call `interfaces.special_positions`) on the run's tokenizer.
+
+    Returns {"instructions", "n_lang": (B,), "native": (B,) and "anchored": (B,) offsets (the same for
+    every k, else a UserError), "n_visual"}."""
+    import torch
+
+    from predroute.policies.model import build_policy
+    from predroute.policies.tokenizer import WordTokenizer
+
+    tokenizer = WordTokenizer.fit(instructions, model_cfg.max_lang, model_cfg.vocab_size)  # as `setup_policy`
+    tokens = torch.from_numpy(tokenizer.encode(instructions))
+    b, s = len(instructions), model_cfg.image_size
+    image = torch.zeros(b, 3, s, s)
+    out = {"instructions": instructions, "n_lang": (tokens != 0).sum(1).tolist()}
+    for scheme, variant in (("native", "special_full"), ("anchored", "anchored_full")):
+        model = build_policy(dataclasses.replace(model_cfg, interface=variant), seed=0).eval()
+        with torch.no_grad():
+            _, valid, _, n_visual = model.embed_prefix(image, tokens, torch.zeros(b, model_cfg.state_dim),
+                                                       image if model_cfg.wrist else None)
+            prefix, special, _ = model.positions(valid, n_visual)
+        offsets = special - prefix[:, :model_cfg.num_patches]  # (B, N): special token k minus main patch k
+        if not torch.equal(offsets, offsets[:, :1].expand_as(offsets)):
+            raise UserError(f"{variant}: special token k's offset to patch k differs across k")
+        out[scheme], out["n_visual"] = offsets[:, 0].tolist(), int(n_visual)
+    return out
+
+
+def plot_anchored_index(offsets: dict, path: Path) -> None:
+    """Figure D.2: (a) the special-token-to-patch offset against instruction length, native and anchored;
+    (b) the offsets the training instructions induce (instructions per offset)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_lang, native, anchored = (np.array(offsets[k]) for k in ("n_lang", "native", "anchored"))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
+    for values, label, style in ((native, "native (cumulative)", "o-"), (anchored, "anchored (D + k)", "s-")):
+        order = np.argsort(n_lang, kind="stable")
+        a.plot(n_lang[order], values[order], style, ms=4, label=label)
+    a.xaxis.get_major_locator().set_params(integer=True)
+    a.set_xlabel("valid language tokens of the instruction")
+    a.set_ylabel("RoPE index: special k - patch k")
+    a.set_title("offset against instruction length", fontsize=9)
+    a.legend(fontsize=8, frameon=False)
+    lo, hi = min(native.min(), anchored.min()), max(native.max(), anchored.max())
+    bins = np.arange(lo, hi + 2) - 0.5
+    b.hist(native, bins, alpha=0.6, label="native")
+    b.hist(anchored, bins, alpha=0.6, label="anchored")
+    b.set_xlabel("offset special k - patch k")
+    b.set_ylabel("training instructions")
+    b.set_title(f"offsets induced by the {len(native)} training instructions (D = {offsets['n_visual']})", fontsize=9)
+    b.legend(fontsize=8, frameon=False)
+    fig.tight_layout()
+    save_figure(fig, path)

@@ -1,0 +1,155 @@
+"""The RQ3 study (issue 15, item 1): end to end at the smoke preset, reuse on a rerun, Table 1 =
+aggregate_suites over seeds, Figure D.2's offsets."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from predroute.errors import UserError
+from predroute.eval import protocol
+from predroute.eval.tabletop import CONDITIONS, TabletopBackend, TabletopBatchEnv
+from predroute.stats import aggregate_suites, seed_summary
+from predroute.studies import rq3
+from predroute.train.presets import POLICY_PRESETS
+
+LIMIT = 3  # steps per episode of the quick backend
+
+
+class QuickEnv(TabletopBatchEnv):
+    """Tabletop episodes of LIMIT steps that succeed when the policy's first x action exceeds a threshold
+    of the condition: outcomes follow the trained policy (they differ across variants and seeds) and
+    the condition (retention is not 1) at a few steps each."""
+
+    def _advance(self, episode, action):
+        _, truncated = super()._advance(episode, action)
+        threshold = -0.4 + 0.15 * CONDITIONS.index(self.condition)
+        return episode.t == 1 and float(action[0]) > threshold, truncated
+
+
+class QuickBackend(TabletopBackend):
+    name = "quick"
+
+    def n_tasks(self, suite: str) -> int:
+        return min(3, super().n_tasks(suite))
+
+    def max_steps(self, suite: str) -> int:
+        return LIMIT
+
+    def make(self, suite, condition, size, wrist):
+        self._check(suite)
+        return QuickEnv(suite, condition, size, wrist, max_steps=LIMIT)
+
+
+QUICK = QuickBackend()
+VARIANTS = ("none", "anchored_full", "vision")
+SEEDS = (0, 1)
+SUITES = ("object", "spatial")
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("PREDROUTE_CACHE", str(tmp_path_factory.mktemp("cache")))
+    mp.setitem(protocol.BACKENDS, "quick", f"{__name__}:QUICK")
+    out = tmp_path_factory.mktemp("rq3")
+    kw = dict(preset="smoke", seeds=SEEDS, variants=VARIANTS, out=str(out), jobs=1, trials=2, suites=SUITES,
+              backend="quick")
+    first = rq3.main(**kw)
+    yield out, kw, first
+    mp.undo()
+
+
+def test_smoke_study_writes_every_table_and_figure(study):
+    out, _, res = study
+    for name in ("table_1.md", "table_d1.md", "results.json", "summary.png", "anchored_index.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert sorted(res["study"]["trained_now"]) == sorted(rq3.run_name(v, s) for v in VARIANTS for s in SEEDS)
+    for v in VARIANTS:
+        for s in SEEDS:
+            name = rq3.run_name(v, s)
+            assert (out / "runs" / name / "final" / "model.safetensors").is_file()
+            assert (out / "logs" / f"{name}.log").read_text().strip()  # training and evaluation output
+            run = res["runs"][name]
+            assert run["episodes"] == len(SUITES) * 6 * 3 * 2  # suites x conditions x tasks x trials
+            assert res["train_config"][name]["model"]["interface"] == v and res["train_config"][name]["seed"] == s
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["study"]["commit"] and saved["eval_config"][rq3.run_name("vision", 0)]["backend"] == "quick"
+    t1 = (out / "table_1.md").read_text()
+    for v in VARIANTS:
+        assert rq3.LABELS[v] in t1 and " | ".join(rq3.PAPER_T1[v]) in t1
+    d1 = (out / "table_d1.md").read_text()
+    assert d1.count("| Object |") == len(VARIANTS) and d1.count("| Spatial |") == len(VARIANTS)
+
+
+def test_table_1_is_aggregate_suites_over_seeds(study):
+    out, _, res = study
+    for v in VARIANTS:
+        per_seed = [res["runs"][rq3.run_name(v, s)]["success"] for s in SEEDS]
+        assert all(cells["none"] > 0 for success in per_seed for cells in success.values()), "retention undefined"
+        agg = [aggregate_suites(success) for success in per_seed]
+        columns = res["table_1"][v]
+        for column in ("none", "language", "position", "object", "task", "environment", "pro_mean", "retention"):
+            mean, std = seed_summary([a[column] for a in agg])
+            assert columns[column]["mean"] == pytest.approx(mean) and columns[column]["std"] == pytest.approx(std)
+        row = next(line for line in (out / "table_1.md").read_text().splitlines()
+                   if line.startswith(f"| {rq3.LABELS[v]} |") and "±" in line)
+        mean, std = seed_summary([a["position"] for a in agg])
+        assert f"| {mean:.1f} ± {std:.1f} |" in row
+        d1 = np.mean([success["spatial"]["position"] for success in per_seed])
+        block = (out / "table_d1.md").read_text().split(f"| *{rq3.LABELS[v]}* |")[1]
+        spatial = next(line for line in block.splitlines() if line.startswith("| Spatial |"))
+        assert spatial.split(" | ")[3] == f"{d1:.1f}"  # none, lang., pos.
+    # the outcomes differ across runs and conditions (the quick backend's success follows each policy)
+    assert len({json.dumps(res["runs"][rq3.run_name(v, s)]["success"]) for v in VARIANTS for s in SEEDS}) > 1
+    assert len({round(res["table_1"][v][c]["mean"], 6) for v in VARIANTS for c in ("none", "position", "task")}) > 1
+
+
+def test_rerun_reuses_every_run_and_evaluation(study):
+    out, kw, _ = study
+    stamps = {p: p.stat().st_mtime_ns for p in [*out.glob("runs/*/final/model.safetensors"),
+                                                 *out.glob("eval/*/records/*.jsonl")]}
+    again = rq3.main(**kw)
+    assert again["study"]["trained_now"] == [] and again["study"]["evaluated_now"] == []
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert again["table_1"] == json.loads((out / "results.json").read_text())["table_1"]
+
+
+def test_a_killed_evaluation_resumes_with_only_its_missing_episodes(study):
+    out, kw, first = study
+    name = rq3.run_name("vision", 1)
+    cell = out / "eval" / name / "records" / "spatial__position.jsonl"
+    lines = cell.read_text().splitlines(keepends=True)
+    cell.write_text("".join(lines[:2]))  # the evaluation "killed" after two episodes of this cell
+    (out / "eval" / name / "results.json").unlink()
+    again = rq3.main(**kw)
+    assert again["study"]["evaluated_now"] == [name] and again["study"]["trained_now"] == []
+    assert cell.read_text().splitlines(keepends=True)[:2] == lines[:2] and len(cell.read_text().splitlines()) == len(lines)
+    assert again["runs"][name]["success"] == first["runs"][name]["success"]
+
+
+def test_index_offsets_anchored_constant_native_follow_the_instruction(study):
+    _, _, res = study
+    cfg = POLICY_PRESETS["smoke"].model
+    d = 2 * cfg.num_patches  # main + wrist camera tokens precede the language
+    texts = ["pick up the bowl", "put the black bowl on the plate", "open the top drawer and put the bowl inside it"]
+    off = rq3.index_offsets(cfg, texts)
+    assert off["n_visual"] == d and off["anchored"] == [d] * len(texts)
+    assert off["native"] == [d + n + 1 for n in off["n_lang"]]  # after the words and the state token
+    assert len(set(off["n_lang"])) == len(texts)
+    study_off = res["offsets"]  # the training instructions of the smoke study
+    assert len(set(study_off["anchored"])) == 1 and len(set(study_off["native"])) > 1
+    assert len(study_off["instructions"]) == len(set(study_off["instructions"])) > 1
+
+
+def test_bad_arguments_are_one_line_user_errors(tmp_path):
+    with pytest.raises(UserError, match="--variants"):
+        rq3.main(preset="smoke", seeds=(0,), variants=("vision", "pixels"), out=str(tmp_path))
+    with pytest.raises(UserError, match="repeated"):
+        rq3.main(preset="smoke", seeds=(0,), variants=("vision", "vision"), out=str(tmp_path))
+    with pytest.raises(UserError, match="--preset"):
+        rq3.main(preset="huge", seeds=(0,), out=str(tmp_path))
+    with pytest.raises(UserError, match="--jobs"):
+        rq3.main(preset="smoke", seeds=(0,), jobs=0, out=str(tmp_path))
