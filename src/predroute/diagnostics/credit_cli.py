@@ -2,6 +2,7 @@
 
     predroute audit credit RUN_DIR [--out DIR]
     predroute audit credit --init --preset paper --interface vision|special|shuffled --seeds 0 1 2 --json
+    predroute audit credit POLICY_RUN [--layers 0 2 3] [--clips 60] [--out DIR]   (Table D.3)
 
 Implements the measurement of Appendix C.1 (Table C.1, controlled model at initialization): the
 same-region gradient share and the centered gradient rank at the input of the first block, on a few
@@ -60,25 +61,30 @@ def init_config(preset: str, interface: str):
 
 def audit_model(model, frames_t, frames_th, grid: int, batch: int, seed: int) -> dict:
     """Per-sample credit diagnostics of `model` (its `credit_terms`) over all clips, `batch` at a time."""
+    n = len(frames_t)
+    pairs = [(frames_t[s:s + batch], frames_th[s:s + batch]) for s in range(0, n, batch)]
+    return audit_terms(model.credit_terms, pairs, grid, seed)
+
+
+def audit_terms(terms, batches, grid: int, seed: int) -> dict:
+    """Per-sample credit diagnostics of a `credit.Terms` over batches [(obs_t, obs_th), ...]:
+    {"share", "shuffled", "rank": (n,), "routing": (R, N), "regions": (R, R)} (routing and regions
+    averaged over the n samples, a sample's NaN rows counted as zero)."""
     import torch
     from tqdm.auto import tqdm
 
     from predroute.diagnostics import credit
 
     gen = torch.Generator().manual_seed(seed)
-    shares, shuffled, ranks, routing, regions = [], [], [], 0.0, 0.0
-    n = len(frames_t)
-    for start in tqdm(range(0, n, batch), desc="credit", disable=None, leave=False):
-        a = credit.audit_batch(model.credit_terms, frames_t[start:start + batch],
-                               frames_th[start:start + batch], grid=grid, generator=gen)
-        k = len(a.same_region_share)
-        shares.append(a.same_region_share)
-        shuffled.append(a.shuffled_share)
-        ranks.append(a.centered_grad_rank)
-        routing = routing + a.routing.nan_to_num() * k / n
-        regions = regions + a.regions.nan_to_num() * k / n
-    return {"share": torch.cat(shares), "shuffled": torch.cat(shuffled), "rank": torch.cat(ranks),
-            "routing": routing, "regions": regions}
+    audits = [credit.audit_batch(terms, obs_t, obs_th, grid=grid, generator=gen)
+              for obs_t, obs_th in tqdm(batches, desc="credit", disable=None, leave=False)]
+    sizes = [len(a.same_region_share) for a in audits]
+    n = sum(sizes)
+    return {"share": torch.cat([a.same_region_share for a in audits]),
+            "shuffled": torch.cat([a.shuffled_share for a in audits]),
+            "rank": torch.cat([a.centered_grad_rank for a in audits]),
+            "routing": sum(a.routing.nan_to_num() * k / n for a, k in zip(audits, sizes, strict=True)),
+            "regions": sum(a.regions.nan_to_num() * k / n for a, k in zip(audits, sizes, strict=True))}
 
 
 def _summary(values: list[float]) -> dict:
@@ -114,6 +120,7 @@ def audit_credit(
     source: int = 5,
     out: Path | None = None,
     json: bool = False,
+    layers: tuple[int, ...] | None = None,
 ) -> dict:
     """Same-region gradient share and centered gradient rank of a run or of initializations (App. C.1).
 
@@ -131,8 +138,12 @@ def audit_credit(
         batch: clips per batched backward (memory: grid^2 x batch backward passes at once).
         grid: region grid side (4: the paper's 4x4 grid, chance = 1/16).
         source: forecast region drawn in the credit-map figure (5: a central 2x2-patch region).
-        out: folder for credit.json, credit_map.png and region_routing.png.
+        out: folder for credit.json, credit_map.png and region_routing.png (a policy run: credit.json
+            and credit.md).
         json: print the result as one JSON object.
+        layers: a policy run only: prefix layers to measure at (0 = the prefix input; default the prefix
+            input, every other layer and the last one the special tokens read). A policy run reads
+            --clips frames from --episodes demonstrations of each of its data files (Table D.3).
     """
     for flag, value in (("--clips", clips), ("--batch", batch), ("--episodes", episodes), ("--grid", grid)):
         check_number(flag, value, low=1, integer=True)
@@ -140,6 +151,12 @@ def audit_credit(
         raise UserError(f"--source {source}: expected a region index in 0..{grid * grid - 1}")
     if init == (run is not None):
         raise UserError("audit credit: give either a RUN directory or --init (not both)")
+    if run is not None and _is_policy_run(Path(run)):
+        from predroute.diagnostics.policy_audit import audit_policy_run
+
+        return audit_policy_run(Path(run), layers, clips, episodes, batch, data_seed, grid, out, json)
+    if layers is not None:
+        raise UserError("--layers: only for a policy run (the controlled model is audited at its first block)")
     import torch  # here, after the flags are checked: a wrong flag answers without loading torch
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
@@ -172,6 +189,15 @@ def audit_credit(
         print(f"{name}: same-region share {fmt(s, 3)} (chance {1 / grid**2:.4f}), "
               f"centered gradient rank {fmt(r, 2)}")
     return result
+
+
+def _is_policy_run(run: Path) -> bool:
+    """True when RUN (or RUN/checkpoints/step_N) has a policy config.json (kind "policy")."""
+    from predroute.policies.runner import run_and_weights
+    from predroute.train.presets import PolicyTrainConfig, load_config
+
+    config = run_and_weights(run)[0] / "config.json"
+    return config.is_file() and isinstance(load_config(config), PolicyTrainConfig)
 
 
 def _init_models(preset: str, interface: str, seeds: tuple[int, ...]):

@@ -192,13 +192,20 @@ class VLAPolicy(nn.Module):
         cos, sin = rope_angles(positions, self.cfg.width // self.cfg.heads, self.cfg.rope_base)
         return cos[:, None], sin[:, None]
 
-    def run_prefix(self, x: Tensor, valid: Tensor, positions: Tensor) -> tuple[Tensor, list]:
-        """Prefix transformer: -> (final-normed prefix tokens (B, Lp, D), per-layer prefix (k, v))."""
+    def run_prefix(self, x: Tensor, valid: Tensor, positions: Tensor, tap=None) -> tuple[Tensor, list]:
+        """Prefix transformer: -> (final-normed prefix tokens (B, Lp, D), per-layer prefix (k, v)).
+
+        tap: optional `tap(l, x) -> x` called on the prefix tokens x (B, Lp, D) entering block l
+        (l = 0: the prefix input) and on the last block's output (l = depth, before the final norm);
+        the diagnostics read layer l there (probes) or re-root the graph at it (credit, Appendix D.3).
+        """
         rope, kv = self._rope(positions), []
-        for blk in self.blocks:
+        for layer, blk in enumerate(self.blocks):
+            x = x if tap is None else tap(layer, x)
             q, k, v = blk.attn_in(x, rope)
             kv.append((k, v))
             x = blk.attn_out(x, attend_masked(q, k, v, valid))
+        x = x if tap is None else tap(len(self.blocks), x)
         return self.norm(x), kv
 
     def run_special(self, xs: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
@@ -240,11 +247,11 @@ class VLAPolicy(nn.Module):
         main = to_model_input(images, size, device)
         return main, (to_model_input(wrist, size, device) if self.cfg.wrist else None)
 
-    def _encode(self, images, tokens, state, wrist):
+    def _encode(self, images, tokens, state, wrist, tap=None):
         main, cam = self._inputs(images, wrist)
         x, valid, acts, n_visual = self.embed_prefix(main, tokens.to(main.device), state.to(main.device), cam)
         pos = self.positions(valid, n_visual)
-        out, kv = self.run_prefix(x, valid, pos[0])
+        out, kv = self.run_prefix(x, valid, pos[0], tap)
         return main, acts, out, kv, valid, pos
 
     def flow_loss(self, actions: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
@@ -297,13 +304,50 @@ class VLAPolicy(nn.Module):
         parts["loss"] = loss.detach()
         return loss, parts
 
-    def credit_terms(self, images, tokens: Tensor, state: Tensor, future, wrist=None) -> tuple[Tensor, Tensor]:
-        """-> (main image tokens at the prefix input (B, N, D), in the graph; per-target forecast losses)."""
+    def credit_terms(self, images, tokens: Tensor, state: Tensor, future, wrist=None,
+                     layer: int = 0) -> tuple[Tensor, Tensor]:
+        """-> (main image tokens (B, N, D) at prefix layer `layer`, in the graph; per-target forecast
+        losses (B, n_targets)). layer 0: the prefix input (after the vision projection, before the
+        prefix transformer); layer l: the main-camera outputs of block l (Table D.3). At l > 0 the
+        tokens are re-rooted (the rest of the prefix is concatenated back onto them), so the gradient
+        is the one through the blocks after l."""
         if not self.cfg.forecasts:
             raise UserError("credit: the 'none' policy has no forecast loss to attribute")
-        main, acts, out, kv, valid, pos = self._encode(images, tokens, state, wrist)
+        if not 0 <= layer <= self.cfg.depth:
+            raise UserError(f"credit: layer {layer} is outside 0..{self.cfg.depth} (the prefix depth)")
+        if layer == self.cfg.depth and self.interface.uses_special:
+            raise UserError(f"credit: layer {layer} (the last block's output) reaches no special token; "
+                            f"{self.cfg.interface!r} reads the main tokens through layers 0..{layer - 1}")
+        n, found = self.cfg.num_patches, []
+
+        def tap(at: int, x: Tensor) -> Tensor:
+            if at != layer:
+                return x
+            found.append(x[:, :n])
+            return torch.cat((found[0], x[:, n:]), dim=1)
+
+        main, _, out, kv, valid, pos = self._encode(images, tokens, state, wrist, tap)
         per_target, _ = self.forecast_terms(main, future, out, kv, valid, pos[1])
-        return acts, per_target
+        return found[0], per_target
+
+    @torch.no_grad()
+    def prefix_tokens(self, images, tokens: Tensor, state: Tensor, wrist=None,
+                      layers=None) -> dict[int, Tensor]:
+        """Main-camera tokens {l: (B, N, D)} at prefix layers `layers` (default 0..depth; 0 the prefix
+        input, l the output of block l before the final norm), for the layer probes (Appendix D.4)."""
+        layers = range(self.cfg.depth + 1) if layers is None else layers
+        bad = [l for l in layers if not 0 <= l <= self.cfg.depth]
+        if bad:
+            raise UserError(f"probes: layers {bad} are outside 0..{self.cfg.depth} (the prefix depth)")
+        n, out = self.cfg.num_patches, {}
+
+        def tap(at: int, x: Tensor) -> Tensor:
+            if at in layers:
+                out[at] = x[:, :n]
+            return x
+
+        self._encode(images, tokens, state, wrist, tap)
+        return {l: out[l] for l in layers}
 
     @torch.no_grad()
     def update_target(self) -> None:

@@ -1,0 +1,182 @@
+"""Diagnostics of VLA policies (issue 15, Appendix D.3-D.4): credit through the VLA, layer probes, the association."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from predroute.diagnostics import policy_audit as pa
+from predroute.diagnostics.credit import region_masks
+from predroute.diagnostics.credit_cli import audit_terms
+from predroute.errors import UserError
+from predroute.policies.model import build_policy
+from predroute.train.presets import POLICY_PRESETS
+
+SMOKE = POLICY_PRESETS["smoke"].model  # 32 x 32 cameras, 8 x 8 patches: N = 16, depth 2
+
+
+def policy(interface: str, seed: int = 0):
+    return build_policy(dataclasses.replace(SMOKE, interface=interface), seed=seed).eval()
+
+
+@pytest.fixture(scope="module")
+def bank():
+    return pa.frame_bank(size=32, suites=("object",), conditions=("none", "position"), episodes_per_task=1,
+                         frames_per_episode=8, horizon=4, tasks_per_suite=5, seed=3)
+
+
+def obs_batch(bank, rows=slice(0, 6)):
+    n = len(bank.images[rows])
+    obs = {"images": bank.images[rows], "tokens": torch.randint(2, 30, (n, SMOKE.max_lang),
+                                                                 generator=torch.Generator().manual_seed(0)),
+           "state": torch.zeros(n, SMOKE.state_dim), "wrist": bank.wrist[rows]}
+    return obs, bank.images[rows.start + 1:rows.stop + 1]
+
+
+# ----------------------------------------------------------------------------- credit
+
+
+def toy_terms(local: bool):
+    """acts (B, 64, D) on an 8 x 8 grid; 16 targets on a 4 x 4 grid; the loss of region r reads only the
+    tokens of region r (local) or all of them equally (global)."""
+    masks = region_masks(64, 4)  # (16, 64)
+
+    def terms(obs, _future):
+        acts = obs.clone().requires_grad_(True)
+        per_token = (acts ** 2).sum(-1)  # (B, 64)
+        loss = per_token @ masks.T if local else per_token.sum(1, keepdim=True).expand(-1, 16) / 16
+        return acts, loss
+
+    return terms
+
+
+def test_the_credit_share_of_a_purely_local_toy_is_one_and_of_a_global_one_chance():
+    x = torch.randn(3, 64, 5, generator=torch.Generator().manual_seed(1))
+    local = audit_terms(toy_terms(True), [(x, None), (x[:1], None)], grid=4, seed=0)
+    glob = audit_terms(toy_terms(False), [(x, None)], grid=4, seed=0)
+    assert local["share"].shape == (4,)
+    torch.testing.assert_close(local["share"], torch.ones(4, dtype=torch.float64))
+    assert abs(glob["share"].mean().item() - 1 / 16) < 0.03  # gradient norms vary by token, not by region
+    assert local["shuffled"].mean().item() < 0.5  # the shuffled-route reference breaks the locality
+
+
+def test_vla_credit_at_the_prefix_input_and_layers(bank):
+    obs, future = obs_batch(bank)
+    vision = pa.policy_credit(policy("vision"), [(obs, future)], layers=[0, 1, 2])
+    shares = {l: v["same_region_share"] for l, v in vision["layers"].items()}
+    assert all(0.0 <= s <= 1.0 + 1e-9 for s in shares.values()) and vision["n_samples"] == 6
+    # after the last block only the per-token final norm and the token-shared head remain: exactly local
+    assert shares[2] == pytest.approx(1.0, abs=1e-6)
+    assert shares[0] > 0.5  # the residual stream keeps the vision route mostly local at initialization
+    special = pa.policy_credit(policy("special16"), [(obs, future)])  # default layers: 0 and depth - 1
+    assert list(special["layers"]) == [0, 1]
+    assert all(0.0 <= v["same_region_share"] < shares[0] for v in special["layers"].values())
+    with pytest.raises(UserError, match="reaches no special token"):
+        pa.policy_credit(policy("special16"), [(obs, future)], layers=[2])
+    with pytest.raises(UserError, match="'none' policy"):
+        pa.policy_credit(policy("none"), [(obs, future)])
+    with pytest.raises(UserError, match="--layers"):
+        pa.policy_credit(policy("vision"), [(obs, future)], layers=[5])
+
+
+def test_shuffled_target_credit_is_seeded(bank):
+    obs, future = obs_batch(bank)
+    m = policy("vision_shuffled")
+    a, b = (pa.policy_credit(m, [(obs, future)], layers=[0], seed=4) for _ in range(2))
+    assert a == b
+
+
+@pytest.fixture
+def cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path_factory.getbasetemp() / "policy_cache"))
+
+
+def test_audit_credit_cli_on_policy_runs(tmp_path, cache, capsys):
+    from predroute.cli import main
+    from predroute.train.loop import train
+
+    cfg = POLICY_PRESETS["smoke"]
+    runs = {i: train(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, interface=i), steps=2),
+                     tmp_path / i) for i in ("vision", "none")}
+    assert main(["audit", "credit", str(runs["vision"]), "--clips", "6", "--episodes", "2", "--layers", "0", "2",
+                 "--out", str(tmp_path / "out")]) == 0
+    assert "| vision |" in capsys.readouterr().out
+    result = json.loads((tmp_path / "out" / "credit.json").read_text())
+    assert list(result["layers"]) == ["0", "2"] and result["n_samples"] == 6
+    assert result["layers"]["2"]["same_region_share"] == pytest.approx(1.0, abs=1e-6)
+    assert (tmp_path / "out" / "credit.md").is_file()
+    assert main(["audit", "credit", str(runs["none"])]) == 2
+    assert "'none' policy" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- bank and probes
+
+
+def test_bank_is_seeded_paired_and_round_trips(bank, tmp_path):
+    assert set(bank.condition) == {"none", "position"} and sorted(set(bank.group)) == [0, 1, 2, 3, 4]
+    assert bank.images.shape[1:] == (32, 32, 3) and bank.wrist.shape == bank.images.shape
+    assert all(v.shape == (len(bank), 2) for v in bank.targets.values())
+    again = pa.frame_bank(size=32, suites=("object",), conditions=("none", "position"), episodes_per_task=1,
+                          frames_per_episode=8, horizon=4, tasks_per_suite=5, seed=3)
+    assert np.array_equal(again.images, bank.images)
+    # the position condition moves the target away from where the unperturbed episode has it
+    first = {c: bank.targets["object_position"][(bank.condition == c) & (bank.group == 0)][0] for c in ("none", "position")}
+    assert not np.allclose(first["none"], first["position"])
+    back = pa.load_bank(pa.save_bank(bank, tmp_path / "bank.npz"))
+    assert np.array_equal(back.images, bank.images) and np.array_equal(back.suite, bank.suite)
+    assert all(np.array_equal(back.targets[k], bank.targets[k]) for k in pa.POLICY_PROBES)
+    with pytest.raises(UserError, match="suite"):
+        pa.frame_bank(suites=("nowhere",))
+
+
+def test_probes_recover_a_planted_signal_at_its_layer_only(bank):
+    rng = np.random.default_rng(0)
+    n = len(bank)
+    noise = lambda: torch.from_numpy(rng.normal(size=(n, 16, 4)))  # noqa: E731
+    planted = noise()
+    signal = bank.targets["object_displacement"]
+    planted[:, :, :2] = torch.from_numpy(signal / signal.std())[:, None, :]  # every token, unit scale
+    scores = pa.probe_scores({0: noise(), 2: planted}, bank, condition=None)
+    assert scores[2]["object_displacement"] > 0.95
+    assert scores[0]["object_displacement"] < 0.2
+    assert set(scores[0]) == set(pa.POLICY_PROBES)
+    with pytest.raises(UserError, match="condition"):
+        pa.probe_scores({0: noise()}, bank, condition="environment")
+
+
+def test_layer_features_read_the_prefix_at_each_layer(bank):
+    from predroute.models.images import to_model_input
+    from predroute.policies.normalize import quantile_stats
+    from predroute.policies.runner import PolicyRunner
+    from predroute.policies.tokenizer import WordTokenizer
+
+    m = policy("special_full")
+    tok = WordTokenizer.fit(list(bank.instructions), SMOKE.max_lang, SMOKE.vocab_size)
+    runner = PolicyRunner(m, tok, {"actions": quantile_stats(np.eye(7)), "state": quantile_stats(bank.states)})
+    feats = pa.layer_features(runner, bank, layers=[0, 1, 2], batch=16)
+    assert set(feats) == {0, 1, 2} and feats[0].shape == (len(bank), 16, SMOKE.width)
+    with torch.no_grad():
+        first = m.vision_proj(m.vision(to_model_input(bank.images[:4], SMOKE.image_size)))
+    torch.testing.assert_close(feats[0][:4], first)  # layer 0: after the projection, before the prefix
+    assert not torch.allclose(feats[1], feats[2])
+    scores = pa.layer_probes(runner, bank, layers=[0, 2], condition="position")
+    assert set(scores) == {0, 2} and all(np.isfinite(v) for s in scores.values() for v in s.values())
+
+
+# ----------------------------------------------------------------------------- the association
+
+
+def test_association_matches_numpy_and_draws_the_scatter(tmp_path):
+    r2 = [0.30, 0.36, 0.41, 0.45, 0.50, 0.52]
+    success = [40.0, 47.0, 45.0, 55.0, 58.0, 63.0]
+    points = [(f"ckpt{i}", a, b) for i, (a, b) in enumerate(zip(r2, success, strict=True))]
+    out = pa.association(points, tmp_path / "assoc.png", layer=2)
+    assert out["r"] == pytest.approx(np.corrcoef(r2, success)[0, 1])
+    assert out["low"] < out["r"] < out["high"] and out["n"] == 6 and out["layer"] == 2
+    assert (tmp_path / "assoc.png").stat().st_size > 0
+    with pytest.raises(UserError, match="at least 4"):
+        pa.association(points[:3])
