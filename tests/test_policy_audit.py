@@ -95,7 +95,7 @@ def cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path_factory.getbasetemp() / "policy_cache"))
 
 
-def test_audit_credit_cli_on_policy_runs(tmp_path, cache, capsys):
+def test_audit_credit_and_probes_cli_on_policy_runs(tmp_path, cache, capsys, bank):
     from predroute.cli import main
     from predroute.train.loop import train
 
@@ -111,6 +111,14 @@ def test_audit_credit_cli_on_policy_runs(tmp_path, cache, capsys):
     assert (tmp_path / "out" / "credit.md").is_file()
     assert main(["audit", "credit", str(runs["none"])]) == 2
     assert "'none' policy" in capsys.readouterr().err
+    path = pa.save_bank(bank, tmp_path / "bank.npz")
+    assert main(["audit", "probes", str(runs["vision"]), str(runs["none"]), "--bank", str(path), "--layers", "0", "2",
+                 "--out", str(tmp_path / "probes")]) == 0
+    result = json.loads((tmp_path / "probes" / "probes.json").read_text())
+    assert set(result["scores"]) == {str(runs["vision"]), str(runs["none"])} and result["n_frames"] == len(bank)
+    assert set(result["scores"][str(runs["none"])]) == {"0", "2"}
+    assert "object_displacement" in (tmp_path / "probes" / "probes.md").read_text()
+    assert main(["audit", "probes", str(runs["vision"]), "--condition", "sideways"]) == 2
 
 
 # ----------------------------------------------------------------------------- bank and probes

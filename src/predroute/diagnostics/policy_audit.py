@@ -22,6 +22,8 @@ Public API (what `predroute study rq3` calls):
   Ridge probes (`diagnostics.probes.ridge_fit`, `r2_score`, `pooled`) on the main-camera tokens 4x4
   average-pooled; fitted on four of five task groups, scored on the held-out group; `condition`
   chooses the scored frames ("position" by default: Table D.4 is under object-position shift).
+- `predroute audit probes RUN [RUN ...] [--bank BANK.npz] [--layers ...] [--condition position] [--out DIR]`
+  (`audit_probes`): the layer probes of several checkpoints on one bank, as a table.
 - `association(points, path=None, layer=None) -> dict`
   Pearson r with its Fisher interval (`stats.pearson_r`) between displacement R^2 and position-shift
   success over checkpoints [(name, r2, success)], and the scatter plot (`predroute.io.save_figure`).
@@ -38,9 +40,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
+import tyro
 from torch import Tensor
 
 from predroute.errors import UserError
@@ -391,6 +395,79 @@ def layer_probes(policy, bank: FrameBank, layers: Sequence[int] | None = None, c
     """{l: {probe: held-out-task R^2}} of one policy (PolicyRunner or run directory) on the bank
     (Tables D.4, D.5): `layer_features` then `probe_scores`."""
     return probe_scores(layer_features(policy, bank, layers, batch), bank, condition, exclude_suites)
+
+
+def probe_table(scores: dict[str, dict[int, dict[str, float]]]) -> str:
+    """Markdown: one row per (checkpoint, layer), one column per probe, of held-out-task R^2."""
+    head = "| Checkpoint | Layer | " + " | ".join(POLICY_PROBES) + " |\n|---|---:|" + "---:|" * len(POLICY_PROBES)
+    fmt = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"  # noqa: E731
+    rows = [f"| {name} | {'prefix' if int(l) == 0 else l} | " + " | ".join(fmt(s[p]) for p in POLICY_PROBES) + " |"
+            for name, by_layer in scores.items() for l, s in by_layer.items()]
+    return "\n".join([head, *rows]) + "\n"
+
+
+def audit_probes(
+    runs: Annotated[tuple[Path, ...], tyro.conf.Positional],
+    bank: Path | None = None,
+    layers: tuple[int, ...] | None = None,
+    condition: str = "position",
+    episodes_per_task: int = 2,
+    frames_per_episode: int = 8,
+    bank_seed: int = 0,
+    out: Path | None = None,
+    json: bool = False,
+) -> dict:
+    """Held-out-task layer probes of policy runs on one shared frame bank (Appendix D.4, Tables D.4/D.5).
+
+    Args:
+        runs: policy run directories (or RUN/checkpoints/step_N), all probed on the same bank.
+        bank: a frame bank .npz (`save_bank`); built from the first run's data size, wrist camera and
+            horizon h (object displacement after h steps), and written there when missing.
+        layers: prefix layers (0 = the prefix input; default the prefix input and every other layer).
+        condition: the scored frames: none, position, environment or all (Table D.4: position).
+        episodes_per_task: bank episodes per task and condition (a new bank only).
+        frames_per_episode: bank frames per episode (a new bank only).
+        bank_seed: seed of a new bank.
+        out: folder for probes.json and probes.md.
+        json: print the result as one JSON object.
+    """
+    import os
+
+    from predroute.io import atomic_json, atomic_text, check_writable, strict_json
+
+    if not runs:
+        raise UserError("audit probes: expected at least one policy RUN directory")
+    if condition not in (*CONDITIONS, "all"):
+        raise UserError(f"--condition {condition!r}: expected one of {', '.join(CONDITIONS)} or all")
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
+    if out is not None:
+        check_writable(Path(out) / "probes.json")
+    runners = {str(r): _as_runner(r) for r in runs}
+    frames = _bank_for(runs[0], bank, episodes_per_task, frames_per_episode, bank_seed)
+    scores = {name: layer_probes(r, frames, layers, None if condition == "all" else condition)
+              for name, r in runners.items()}
+    result = {"condition": condition, "n_frames": len(frames), "bank": None if bank is None else str(bank),
+              "scores": scores}
+    if out is not None:
+        atomic_json(Path(out) / "probes.json", result)
+        atomic_text(Path(out) / "probes.md", probe_table(scores))
+    print(strict_json(result) if json else probe_table(scores), end="\n" if json else "")
+    return result
+
+
+def _bank_for(run: Path, path: Path | None, episodes_per_task: int, frames_per_episode: int, seed: int) -> FrameBank:
+    """The bank at `path` if it exists; else one built for `run` (its data size, wrist, horizon), saved at path."""
+    from predroute.policies.runner import run_and_weights
+    from predroute.train.presets import load_config
+
+    if path is not None and Path(path).is_file():
+        return load_bank(path)
+    cfg = load_config(run_and_weights(run)[0] / "config.json")
+    frames = frame_bank(cfg.data_size, cfg.model.wrist, episodes_per_task=episodes_per_task,
+                        frames_per_episode=frames_per_episode, horizon=cfg.model.horizon, seed=seed)
+    if path is not None:
+        save_bank(frames, path)
+    return frames
 
 
 # ----------------------------------------------------------------------------- the association
