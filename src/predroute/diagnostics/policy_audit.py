@@ -100,7 +100,9 @@ def credit_batches(run: str | Path, frames_per_suite: int = 60, episodes_per_sui
     from predroute.policies.tokenizer import WordTokenizer
     from predroute.train.presets import PolicyTrainConfig, load_config
 
-    run = Path(run)
+    from predroute.policies.runner import run_and_weights
+
+    run = run_and_weights(run)[0]  # a checkpoint RUN/checkpoints/step_N reads its run's data
     cfg = load_config(run / "config.json")
     if not isinstance(cfg, PolicyTrainConfig):
         raise UserError(f"{run / 'config.json'}: a forecasting run, not a policy run")
