@@ -84,6 +84,35 @@ def test_smoke_study_writes_every_table_and_figure(study):
     assert d1.count("| Object |") == len(VARIANTS) and d1.count("| Spatial |") == len(VARIANTS)
 
 
+def test_diagnostics_write_tables_d3_d4_and_the_association(study):
+    out, _, res = study
+    diag = res["diagnostics"]
+    assert sorted(res["study"]["audited_now"]) == sorted(res["runs"])
+    for v in VARIANTS:
+        for s in SEEDS:
+            record = diag["records"][rq3.run_name(v, s)]
+            assert ("credit" in record) == (v != "none")  # the baseline has no forecast loss to attribute
+            assert set(record["probes"]) == {"0", "2"}  # the prefix input and every other layer (depth 2)
+            assert json.loads((out / "diagnostics" / f"{rq3.run_name(v, s)}.json").read_text())["probes"] == \
+                record["probes"]
+    shares = [diag["records"][rq3.run_name("vision", s)]["credit"]["0"]["same_region_share"] for s in SEEDS]
+    mean, std = seed_summary(shares)
+    row = next(line for line in (out / "table_d3.md").read_text().splitlines() if line.startswith("| Vision-token |"))
+    assert row.split(" | ")[1] == f"{mean:.3f} ± {std:.3f}"
+    assert "Baseline" not in (out / "table_d3.md").read_text()
+    d4 = (out / "table_d4.md").read_text()
+    assert all(rq3.LABELS[v] in d4 for v in VARIANTS) and "object_displacement" in d4
+    assoc = diag["association"]
+    assert assoc["layer"] == 2 and len(assoc["points"]) == len(VARIANTS) * len(SEEDS)
+    position = {rq3.run_name(v, s): np.mean([c["position"] for c in res["runs"][rq3.run_name(v, s)]["success"].values()])
+                for v in VARIANTS for s in SEEDS}
+    assert {p["name"]: p["success"] for p in assoc["points"]} == pytest.approx(position)
+    if "r" in assoc:  # defined unless every run has the same R^2 or the same success
+        assert (out / "association.png").is_file() and -1 <= assoc["r"] <= 1
+        x, y = zip(*[(p["r2"], p["success"]) for p in assoc["points"]], strict=True)
+        assert assoc["r"] == pytest.approx(np.corrcoef(x, y)[0, 1])
+
+
 def test_table_1_is_aggregate_suites_over_seeds(study):
     out, _, res = study
     for v in VARIANTS:
@@ -113,6 +142,7 @@ def test_rerun_reuses_every_run_and_evaluation(study):
                                                  *out.glob("eval/*/records/*.jsonl")]}
     again = rq3.main(**kw)
     assert again["study"]["trained_now"] == [] and again["study"]["evaluated_now"] == []
+    assert again["study"]["audited_now"] == []
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert again["table_1"] == json.loads((out / "results.json").read_text())["table_1"]
 
@@ -124,8 +154,9 @@ def test_a_killed_evaluation_resumes_with_only_its_missing_episodes(study):
     lines = cell.read_text().splitlines(keepends=True)
     cell.write_text("".join(lines[:2]))  # the evaluation "killed" after two episodes of this cell
     (out / "eval" / name / "results.json").unlink()
-    again = rq3.main(**kw)
+    again = rq3.main(**{**kw, "diagnostics": False})
     assert again["study"]["evaluated_now"] == [name] and again["study"]["trained_now"] == []
+    assert "diagnostics" not in again and again["study"]["audited_now"] == []
     assert cell.read_text().splitlines(keepends=True)[:2] == lines[:2] and len(cell.read_text().splitlines()) == len(lines)
     assert again["runs"][name]["success"] == first["runs"][name]["success"]
 

@@ -17,6 +17,9 @@ evaluation (results.json of the same config, no episode left) is read, not rerun
     results.json                git commit, the full configs, per-run results, the Figure D.2 offsets
     summary.png                 success per condition and variant (bars: seed means, dots: seeds)
     anchored_index.png          Figure D.2: special-token-to-patch offsets, native against anchored
+    table_d3.md, table_d4.md    with --diagnostics (`rq3_audit`): credit through the VLA per layer (Table
+    association.png             D.3), layer probes (Table D.4), displacement R^2 vs position-shift success
+    diagnostics/                the probe frame bank and each run's cached diagnostics
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import dataclasses
 import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -61,12 +65,17 @@ def run_config(preset: str, variant: str, seed: int, data: str | None = None):
                                data=None if data is None else str(data))
 
 
-def main(preset: str = "cpu", seeds: tuple[int, ...] = (0, 1, 2), variants: tuple[str, ...] = VARIANTS,
+Variant = Literal["none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled"]
+
+
+def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...] = (0, 1, 2),
+         variants: tuple[Variant, ...] = VARIANTS,
          data: str | None = None, out: str = "runs/rq3", jobs: int = 2, trials: int = 10,
          suites: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None,
-         backend: str = "tabletop", eval_seed: int = 0, videos: int = 0, device: str = "cpu") -> dict:
+         backend: str = "tabletop", eval_seed: int = 0, videos: int = 0, device: str = "cpu",
+         diagnostics: bool = True) -> dict:
     """RQ3: train the six policy variants per seed, evaluate them closed loop, write Table 1, Table D.1
-    and Figure D.2.
+    and Figure D.2; with --diagnostics also Table D.3 (credit), Table D.4 (layer probes) and the association.
 
     Args:
         preset: policy preset: paper (GPU), cpu (about an hour per run on one core), smoke (seconds).
@@ -82,8 +91,11 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0, 1, 2), variants: tupl
         eval_seed: evaluation seed: the same paired episodes for every variant and training seed.
         videos: rollout GIFs per evaluation cell.
         device: where the evaluated policies run (cpu, cuda).
+        diagnostics: credit through the VLA, layer probes and the association for every run
+            (`studies.rq3_audit`; cached per run); --no-diagnostics leaves them out.
     """
     from predroute.eval.evaluate import git_commit
+    from predroute.studies import rq3_audit
 
     check_args(preset, seeds, variants, jobs)
     start = time.perf_counter()
@@ -91,12 +103,13 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0, 1, 2), variants: tupl
     planned = {(v, s): (root / "runs" / run_name(v, s), run_config(preset, v, s, data)) for s in seeds for v in variants}
     trained = train_runs(planned, root, jobs)
     evals, evaluated = evaluate_runs(planned, root, jobs, trials, suites, conditions, backend, eval_seed, videos, device)
+    audit, audited = rq3_audit.audit_runs(planned, root, preset, jobs) if diagnostics else (None, [])
     first_cfg = next(iter(planned.values()))[1]
     offsets = index_offsets(first_cfg.model, training_instructions(first_cfg))
     results = {
         "study": dict(preset=preset, seeds=list(seeds), variants=list(variants), data=data, trials=trials,
                       backend=backend, eval_seed=eval_seed, jobs=jobs, commit=git_commit(),
-                      wall_s=time.perf_counter() - start, trained_now=trained, evaluated_now=evaluated),
+                      wall_s=None, trained_now=trained, evaluated_now=evaluated, audited_now=audited),
         "train_config": {run_name(*k): asdict(cfg) for k, (_, cfg) in planned.items()},
         "eval_config": {run_name(*k): asdict(e["cfg"]) for k, e in evals.items()},
         "runs": {run_name(*k): {"variant": k[0], "seed": k[1], "run": str(planned[k][0]), "eval": str(e["root"]),
@@ -105,6 +118,10 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0, 1, 2), variants: tupl
         "table_1": table_1_columns(evals, variants, seeds),
         "offsets": offsets,
     }
+    if audit is not None:
+        results["diagnostics"] = rq3_audit.write_audit(root, audit, variants, seeds, LABELS,
+                                                       rq3_audit.position_success(evals), first_cfg.model.depth)
+    results["study"]["wall_s"] = time.perf_counter() - start
     write_outputs(root, results, evals, variants, seeds)
     print(f"RQ3 study written to {root}\n\n" + (root / "table_1.md").read_text())
     return results

@@ -1,0 +1,211 @@
+"""The RQ3 study's diagnostics of its policy runs (Appendix D.3, D.4; Section 6's association), through
+`predroute.diagnostics.policy_audit`:
+
+- Table D.3: the same-region share of the forecast-loss gradient at the prefix input and prefix layers
+  (`policy_credit`, on each run's own unperturbed training frames) for every forecasting variant,
+  mean ± std over seeds (chance 1/16);
+- Table D.4: held-out-task ridge probes of the main-camera tokens under object-position shift
+  (`layer_probes`) at every probed layer, on one frame bank shared by every checkpoint
+  (`frame_bank`: unperturbed, position and environment conditions), mean ± std over seeds;
+- the association: Pearson r (Fisher interval) between one layer's object-displacement R^2 and
+  position-shift success over every run of the study (`association`), with its scatter plot.
+
+Per-run results are cached in OUT/diagnostics/<run>.json under the audit scale and the bank's seed,
+so a rerun recomputes nothing; the bank lives in OUT/diagnostics/bank.npz. The bank is drawn from the
+tabletop suites whatever `--data` the policies trained on.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from predroute.errors import UserError
+from predroute.io import atomic_json, atomic_text
+from predroute.stats.aggregate import format_cell, seed_cell
+
+BANK_SEED = 0
+
+
+@dataclass(frozen=True)
+class AuditScale:
+    """How large the diagnostics are at one preset (the paper: 60 frames per suite; a bank of up to
+    3,000 frames per probe)."""
+
+    credit_frames: int  # unperturbed training frames per suite of the credit audit
+    credit_episodes: int  # demonstrations per suite they are drawn from
+    bank_suites: tuple[str, ...]  # tabletop suites of the probe bank
+    bank_tasks: int | None  # tasks per suite (None: all; >= 5 for five held-out task groups)
+    bank_episodes: int  # bank episodes per task and condition
+    bank_frames: int  # bank frames per episode
+
+
+SUITES = ("object", "spatial", "goal", "long")
+SCALES = {"paper": AuditScale(60, 20, SUITES, None, 2, 8), "cpu": AuditScale(60, 20, SUITES, None, 2, 8),
+          "smoke": AuditScale(4, 2, ("object", "spatial"), 5, 1, 3)}
+# Table D.3 of the paper (pi0.5, 18 layers): Prefix, L6, L11, L14, L17
+PAPER_D3 = {"special16": "0.13, 0.10, 0.12, 0.12, 0.08", "special_full": "0.31, 0.43, 0.55, 0.61, 0.29",
+            "anchored_full": "0.55, 0.67, 0.77, 0.80, 0.82", "vision": "0.70, 0.80, 0.88, 0.91, 0.96"}
+# Table D.4 of the paper (final layer, position shift): baseline, special-token M=16, vision-token, shuffled
+PAPER_D4 = {"object_displacement": "0.360, 0.428, 0.504, 0.419", "eef_displacement": "0.738, 0.759, 0.793, 0.765",
+            "object_position": "0.413, 0.450, 0.545, 0.539", "object_to_gripper": "0.508, 0.543, 0.621, 0.613"}
+
+
+def association_layer(depth: int) -> int:
+    """The probed layer nearest two thirds of the depth (the paper's r = 0.82 reads layer 12 of 18)."""
+    from predroute.diagnostics.policy_audit import default_layers
+
+    return min(default_layers(depth), key=lambda layer: (abs(layer - 2 * depth / 3), -layer))
+
+
+def ensure_bank(root: Path, cfg, scale: AuditScale) -> Path:
+    """OUT/diagnostics/bank.npz, built (seeded) at the policies' camera size, wrist and horizon when missing."""
+    from predroute.diagnostics.policy_audit import frame_bank, save_bank
+
+    path = root / "diagnostics" / "bank.npz"
+    if not path.is_file():
+        print(f"RQ3: building the probe frame bank {path}", flush=True)
+        bank = frame_bank(cfg.data_size, cfg.model.wrist, scale.bank_suites, episodes_per_task=scale.bank_episodes,
+                          frames_per_episode=scale.bank_frames, horizon=cfg.model.horizon,
+                          tasks_per_suite=scale.bank_tasks, seed=BANK_SEED)
+        save_bank(bank, path)
+    return path
+
+
+def audit_run(run_dir: str, variant: str, bank: str, scale: AuditScale, cache: str) -> dict:
+    """{"probes": {layer: {probe: R^2}}, "credit": {layer: {...}} (forecasting variants)} of one run,
+    read from `cache` when it was written under the same key."""
+    from predroute.diagnostics.policy_audit import layer_probes, load_bank, policy_credit
+
+    key = {"scale": asdict(scale), "bank_seed": BANK_SEED}
+    cached = read_cached(Path(cache), key)
+    if cached is not None:
+        return cached
+    record = {"probes": layer_probes(run_dir, load_bank(bank), condition="position")}
+    if variant != "none":
+        record["credit"] = policy_credit(run_dir, frames_per_suite=scale.credit_frames,
+                                         episodes_per_suite=scale.credit_episodes, seed=0)["layers"]
+    record = json.loads(json.dumps(_str_keys(record)))
+    atomic_json(Path(cache), {**key, **record})
+    return record
+
+
+def _str_keys(x):
+    return {str(k): _str_keys(v) for k, v in x.items()} if isinstance(x, dict) else x
+
+
+def read_cached(path: Path, key: dict) -> dict | None:
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    return record if {k: record.pop(k, None) for k in key} == json.loads(json.dumps(key)) else None
+
+
+def _audit_logged(log: str, *args) -> dict:
+    from predroute.studies.rq3 import _logged
+
+    return _logged(log, audit_run, *args)
+
+
+def audit_runs(planned: dict, root: Path, preset: str, jobs: int) -> tuple[dict, list[str]]:
+    """({(variant, seed): record}, names audited now) for every planned (variant, seed) -> (run_dir, cfg)."""
+    from predroute.studies.rq3 import run_name
+    from predroute.studies.workers import run_tasks
+
+    scale = SCALES[preset]
+    bank = ensure_bank(root, next(iter(planned.values()))[1], scale)
+    cache = lambda key: root / "diagnostics" / f"{run_name(*key)}.json"  # noqa: E731
+    key = {"scale": asdict(scale), "bank_seed": BANK_SEED}
+    records = {k: read_cached(cache(k), key) for k in planned}
+    todo = {k: (str(root / "logs" / f"{run_name(*k)}.log"), str(d), k[0], str(bank), scale, str(cache(k)))
+            for k, (d, _) in planned.items() if records[k] is None}
+    print(f"RQ3: {len(planned) - len(todo)}/{len(planned)} runs already diagnosed (credit, layer probes); "
+          f"diagnosing {len(todo)}, {jobs} at a time", flush=True)
+    if todo:
+        records.update(run_tasks(_audit_logged, todo, jobs, label="runs diagnosed", name=lambda k: run_name(*k)))
+    return records, [run_name(*k) for k in todo]
+
+
+def _layers(records, field: str) -> list[str]:
+    return sorted({layer for r in records if field in r for layer in r[field]}, key=int)
+
+
+def _layer_label(layer: str) -> str:
+    return "Prefix" if int(layer) == 0 else f"L{layer}"
+
+
+def table_d3(records: dict, variants, seeds, labels: dict) -> str:
+    """Table D.3's layout: same-region share per layer, one row per forecasting variant (mean ± std over seeds)."""
+    rows = [v for v in variants if v != "none"]
+    layers = _layers([records[v, s] for v in rows for s in seeds], "credit")
+    head = "| Interface | " + " | ".join(_layer_label(layer) for layer in layers) + " | Paper (Prefix, L6, L11, L14, L17) |"
+    lines = [head, "|---|" + "---:|" * (len(layers) + 1)]
+    for v in rows:
+        cells = [format_cell(seed_cell([records[v, s]["credit"][layer]["same_region_share"] for s in seeds]))
+                 for layer in layers]
+        lines.append(f"| {labels[v]} | " + " | ".join(cells) + f" | {PAPER_D3.get(v, '--')} |")
+    return ("**Spatial delivery of forecast supervision** (Table D.3 layout): same-region share of the forecast-"
+            f"loss gradient at the prefix input and prefix layers, mean ± std over {len(seeds)} seed(s); chance "
+            "1/16 = 0.0625.\n\n" + "\n".join(lines) + "\n")
+
+
+def table_d4(records: dict, variants, seeds, labels: dict) -> str:
+    """Table D.4's layout (final probed layer, targets x variants) and every probed layer (variants x
+    layers x targets), held-out-task R^2 under object-position shift, mean ± std over seeds."""
+    from predroute.diagnostics.policy_audit import POLICY_PROBES
+
+    layers = _layers([records[v, s] for v in variants for s in seeds], "probes")
+    cell = lambda v, layer, p: format_cell(seed_cell([records[v, s]["probes"][layer][p] for s in seeds]))  # noqa: E731
+    last = layers[-1]
+    lines = [f"**Visual-token probes under object-position shift** (Table D.4 layout, layer {last}, the last "
+             f"probed): held-out-task ridge R², mean ± std over {len(seeds)} seed(s).", "",
+             "| Target | " + " | ".join(labels[v] for v in variants) + " | Paper (baseline, M=16, vision, shuffled) |",
+             "|---|" + "---:|" * (len(variants) + 1)]
+    lines += [f"| {p} | " + " | ".join(cell(v, last, p) for v in variants) + f" | {PAPER_D4[p]} |" for p in POLICY_PROBES]
+    lines += ["", "**Every probed layer** (0 = the prefix input):", "",
+              "| Variant | Layer | " + " | ".join(POLICY_PROBES) + " |", "|---|---:|" + "---:|" * len(POLICY_PROBES)]
+    lines += [f"| {labels[v]} | {_layer_label(layer)} | " + " | ".join(cell(v, layer, p) for p in POLICY_PROBES) + " |"
+              for v in variants for layer in layers]
+    return "\n".join(lines) + "\n"
+
+
+def study_association(records: dict, position_success: dict, layer: int, path: Path) -> dict:
+    """Pearson r of layer `layer`'s object-displacement R^2 against position-shift success over every run
+    (`policy_audit.association`, scatter at `path`); {"undefined": reason} when it has none (fewer than
+    four runs, a constant input)."""
+    from predroute.diagnostics.policy_audit import association
+    from predroute.studies.rq3 import run_name
+
+    points = [(run_name(*k), r["probes"][str(layer)]["object_displacement"], position_success[k])
+              for k, r in records.items()]
+    try:
+        return association(points, path, layer=layer)
+    except UserError as err:
+        path.unlink(missing_ok=True)
+        return {"undefined": str(err), "layer": layer,
+                "points": [{"name": n, "r2": a, "success": b} for n, a, b in points]}
+
+
+def write_audit(root: Path, records: dict, variants, seeds, labels: dict, position_success: dict | None,
+                depth: int) -> dict:
+    """table_d3.md, table_d4.md, association.png; returns {"records", "association"} for results.json."""
+    forecasting = [v for v in variants if v != "none"]
+    if forecasting:
+        atomic_text(root / "table_d3.md", table_d3(records, variants, seeds, labels))
+    atomic_text(root / "table_d4.md", table_d4(records, variants, seeds, labels))
+    assoc = {"undefined": "the study has no position condition"} if position_success is None else \
+        study_association(records, position_success, association_layer(depth), root / "association.png")
+    if "r" in assoc:
+        print(f"RQ3 association (layer {assoc['layer']}): r = {assoc['r']:.2f} [{assoc['low']:.2f}, "
+              f"{assoc['high']:.2f}] over {assoc['n']} runs", flush=True)
+    return {"records": {f"{v}_seed{s}": r for (v, s), r in records.items()}, "association": assoc}
+
+
+def position_success(evals: dict) -> dict | None:
+    """{(variant, seed): position-shift success %, mean over suites}, or None without a position condition."""
+    from predroute.studies.rq3 import condition_means
+
+    if "position" not in next(iter(evals.values()))["cfg"].conditions:
+        return None
+    return {k: condition_means(e["results"]["success"], ["position"])[0] for k, e in evals.items()}
