@@ -16,7 +16,6 @@ rollouts/*.gif (the first `videos` tasks' trial 0 in every cell).
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import threading
 import time
@@ -32,6 +31,7 @@ from predroute.errors import UserError
 from predroute.eval import records as rec
 from predroute.eval.protocol import DEFAULT_IMAGE_SIZE, episode_seed, load_backend
 from predroute.io import atomic_text, json_safe
+from predroute.provenance import git_commit
 
 IDENTITY = ("policy", "backend", "seed", "replan", "image_size", "wrist", "limits")  # must match to resume
 
@@ -260,9 +260,11 @@ class Progress:
     def _line(self) -> str:
         elapsed = time.perf_counter() - self.start
         new = self.done - self.base
-        left = (self.total - self.done) * elapsed / new if new else float("nan")
+        remaining = self.total - self.done
+        left = ("0 s left" if remaining <= 0 else f"~{remaining * elapsed / new:.0f} s left" if new
+                else "time left unknown")
         return (f"eval: {self.done}/{self.total} episodes, success {100 * self.wins / max(self.done, 1):.1f}%, "
-                f"{elapsed:.0f} s elapsed, ~{left:.0f} s left")
+                f"{elapsed:.0f} s elapsed, {left}")
 
     def _loop(self) -> None:
         last = time.perf_counter()
@@ -325,17 +327,18 @@ def run_slurm(tasks: dict, root: Path, options) -> dict:
     return {k: job.result() for k, job in zip(keys, jobs, strict=True)}
 
 
-def git_commit() -> str | None:
-    """The source tree's commit (with '+dirty' when it has uncommitted changes), None outside git."""
-    here = Path(__file__).resolve().parent
-    try:
-        head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return head + ("+dirty" if dirty else "")
+def timing_over_invocations(root: Path, this: dict) -> dict:
+    """The timing of every invocation that ran episodes into `root` (a resumed evaluation has several),
+    appended to `root/timing.jsonl`, and their totals: results.json's times cover the whole evaluation,
+    not only its last (perhaps empty) resume. An invocation killed before its end is not timed (its
+    finished episodes are in the records; `episodes_run` then falls short of `episodes`)."""
+    log = root / "timing.jsonl"
+    runs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.is_file() else []
+    if this["cells_run"]:
+        runs.append(this)
+        atomic_text(log, "".join(json.dumps(json_safe(r)) + "\n" for r in runs))
+    total = {k: sum(r.get(k, 0) for r in runs) for k in ("wall_s", "episodes_run", "env_s", "policy_s", "env_steps")}
+    return {**total, "invocations": len(runs), "this_invocation": this}
 
 
 def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: int) -> dict:
@@ -346,13 +349,14 @@ def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: 
     # in a fixed order, so that intervals do not depend on the order episodes finished in
     records = sorted((r for r in rec.read_all(root) if (r["suite"], r["condition"]) in wanted), key=rec.episode_key)
     name = Path(cfg.policy).name if cfg.policy not in ("expert", "random") else cfg.policy
-    columns = tables.table1_columns(records, seed=cfg.seed)
+    families = tuple(c for c in load_backend(cfg.backend).default_conditions if c != "none")
+    columns = tables.table1_columns(records, seed=cfg.seed, families=families)
     cells = tables.cell_intervals(records, seed=cfg.seed)
     note = (f"Success (%) with 95% episode-bootstrap intervals ({tables.N_BOOT} resamples; Table 1 resamples "
             f"paired (task, trial) units within each suite); {cfg.trials} trials per task, evaluation seed {cfg.seed}, "
             f"backend {cfg.backend}, replan {cfg.replan or 'policy default'}; episode limits (steps): "
             + ", ".join(f"{s} {n}" for s, n in cfg.limits.items()) + ". Retention is a fraction.")
-    atomic_text(root / "table_1.md", tables.table_1(name, columns, note))
+    atomic_text(root / "table_1.md", tables.table_1(name, columns, note, families))
     atomic_text(root / "table_d1.md", tables.table_d1(name, cells, cfg.conditions, note))
     tables.plot_summary(name, cells, cfg.conditions, root / "summary.png")
     results = {
@@ -361,10 +365,12 @@ def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: 
         "cells": {s: {c: iv._asdict() for c, iv in conds.items()} for s, conds in cells.items()},
         "table_1": None if columns is None else {k: iv._asdict() for k, iv in columns.items()},
         "n_boot": tables.N_BOOT,
-        "timing": {"wall_s": wall, "jobs": jobs, "cells_run": len(timing),
-                   "env_s": sum(t["env_s"] for t in timing.values()),
-                   "policy_s": sum(t["policy_s"] for t in timing.values()),
-                   "env_steps": sum(t["steps"] for t in timing.values())},
+        "timing": timing_over_invocations(root, {
+            "wall_s": wall, "jobs": jobs, "cells_run": len(timing),
+            "episodes_run": sum(t.get("episodes", 0) for t in timing.values()),
+            "env_s": sum(t["env_s"] for t in timing.values()),
+            "policy_s": sum(t["policy_s"] for t in timing.values()),
+            "env_steps": sum(t["steps"] for t in timing.values())}),
     }
     results = json_safe(results)
     atomic_text(root / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")

@@ -196,7 +196,7 @@ def credit_part(conds: list[Condition], preset: str, seeds, root: Path, jobs: in
     credit.plot_credit_maps(maps, 5, 4, root / "credit_maps.png", shares)
     credit.plot_region_matrices(mats, root / "region_routing.png", shares)
     return {"study": dict(part="credit", preset=preset, seeds=list(seeds), clips=CREDIT_CLIPS[preset]),
-            "rows": rows}
+            "rows": rows, "provenance": _provenance({f"{name}_seed{s}": c for (name, s), c in tasks.items()})}
 
 
 # ----------------------------------------------------------------------------- trained parts
@@ -214,7 +214,11 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
     planned = [(cond, seed, run_dir_of(root, part, cond, seed, steps), run_config(preset, cond, seed, steps))
                for cond in conds for seed in seeds]
     cache_of = lambda run_dir: root / "diagnostics" / part / f"{run_dir.name}.json"
-    key = {"scale": dataclasses.asdict(scale), "version": RECORD_VERSION}
+    from predroute.diagnostics.decoder import get_decoder_preset
+
+    key = {"scale": dataclasses.asdict(scale), "version": RECORD_VERSION,
+           "decoder": dataclasses.asdict(get_decoder_preset(scale.decoder))}  # a recalibrated preset keeps its name
+    key = json.loads(json.dumps(json_safe(key)))  # as it reads back from the cached record
     copy_equal_runs([(run_dir, cfg) for _, _, run_dir, cfg in planned], reuse_from)
     records = {}  # run_dir -> cached record, or None while it has none
     for cond, _, run_dir, cfg in planned:
@@ -242,7 +246,16 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
         row_key = f"{cond.group}: {cond.name}" if cond.group else cond.name  # row names repeat across groups
         rows[row_key] = {"name": cond.name, "group": cond.group,
                          **{k: seed_stats([p.get(k) for p in per]) for k in METRICS}}
-    return {"study": dict(part=part, preset=preset, seeds=list(seeds), steps=steps), "rows": rows}
+    return {"study": dict(part=part, preset=preset, seeds=list(seeds), steps=steps), "rows": rows,
+            "provenance": _provenance({run_dir.name: cfg for *_, run_dir, cfg in planned}, scale)}
+
+
+def _provenance(cfgs: dict, scale=None) -> dict:
+    """The commit and every run's full TrainConfig (and the diagnostic scale) behind results_<part>.json."""
+    from predroute.provenance import provenance
+
+    extra = {} if scale is None else {"scale": scale}
+    return provenance(runs={name: dataclasses.asdict(cfg) for name, cfg in cfgs.items()}, **extra)
 
 
 def run_condition(part: str, preset: str, cond: Condition, seed: int, run_dir: Path, cfg, cache: Path, key: dict,
