@@ -267,7 +267,7 @@ def plot_summary(results: dict, evals: dict, variants, seeds, conditions, path: 
     from predroute.eval.tables import D1_LABELS
 
     width = 0.8 / len(variants)
-    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(conditions), 3.6))
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.6 + 1.3 * len(conditions)), 3.8))
     for i, v in enumerate(variants):
         per_seed = np.array([condition_means(evals[v, s]["results"]["success"], conditions) for s in seeds])  # (S, C)
         x = np.arange(len(conditions)) + (i - (len(variants) - 1) / 2) * width
