@@ -83,6 +83,30 @@ def test_vla_credit_at_the_prefix_input_and_layers(bank):
         pa.policy_credit(policy("vision"), [(obs, future)], layers=[5])
 
 
+def test_credit_at_a_middle_layer_is_the_derivative_through_that_layer(bank):
+    """The re-rooted layer-1 gradient against a finite difference that perturbs the layer-1 main tokens."""
+    m = policy("special_full")
+    obs, future = obs_batch(bank, slice(0, 2))
+    acts, loss = m.credit_terms(**obs, future=future, layer=1)
+    (grad,) = torch.autograd.grad(loss.sum(), acts)
+    direction = torch.randn(acts.shape, generator=torch.Generator().manual_seed(2), dtype=acts.dtype)
+
+    def total(eps: float) -> float:
+        def tap(at, x):
+            if at != 1:
+                return x
+            n = SMOKE.num_patches
+            return torch.cat((x[:, :n] + eps * direction, x[:, n:]), dim=1)
+        with torch.no_grad():
+            main, _, out, kv, valid, pos = m._encode(obs["images"], obs["tokens"], obs["state"],
+                                                     obs["wrist"], tap)
+            return m.forecast_terms(main, future, out, kv, valid, pos[1])[0].sum().item()
+
+    fd = (total(1e-2) - total(-1e-2)) / 2e-2
+    exact = (grad * direction).sum().item()
+    assert abs(exact) > 1e-3 and fd == pytest.approx(exact, rel=3e-2)  # float32: a layer-0 gradient is 9% off
+
+
 def test_shuffled_target_credit_is_seeded(bank):
     obs, future = obs_batch(bank)
     m = policy("vision_shuffled")
