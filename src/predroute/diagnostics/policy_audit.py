@@ -182,7 +182,7 @@ def audit_policy_run(run: Path, layers, frames_per_suite: int, episodes_per_suit
         check_writable(Path(out) / "credit.json")
     result = {"source": str(run), **policy_credit(run, None, layers, grid, seed, frames_per_suite,
                                                   episodes_per_suite, batch)}
-    table = credit_table(result)
+    table = credit_table({result["interface"]: result})
     if out is not None:
         atomic_json(Path(out) / "credit.json", result)
         atomic_text(Path(out) / "credit.md", table)
@@ -190,17 +190,22 @@ def audit_policy_run(run: Path, layers, frames_per_suite: int, episodes_per_suit
     return result
 
 
-def credit_table(result: dict) -> str:
-    """Markdown row of Table D.3 for one `policy_credit` result: same-region share per layer."""
-    layers = list(result["layers"])
-    head = "| Interface | " + " | ".join("Prefix" if int(l) == 0 else f"L{l}" for l in layers) + " |"
-    rule = "|---|" + "---:|" * len(layers)
+def credit_table(results: dict[str, dict]) -> str:
+    """Markdown Table D.3 (same-region share per layer) and the Table C.1 rank, one row per named
+    `policy_credit` result (the layers of the first; a layer a result lacks prints n/a)."""
+    first = next(iter(results.values()))
+    layers = list(first["layers"])
+    cols = " | ".join("Prefix" if int(l) == 0 else f"L{l}" for l in layers)
     fmt = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"  # noqa: E731
-    row = f"| {result['interface']} | " + " | ".join(fmt(result["layers"][l]["same_region_share"])
-                                                      for l in layers) + " |"
-    rank = "| centered gradient rank | " + " | ".join(fmt(result["layers"][l]["centered_grad_rank"])
-                                                        for l in layers) + " |"
-    return "\n".join((head, rule, row, rank)) + f"\n\nChance {result['chance']:.4f}; {result['n_samples']} samples.\n"
+
+    def rows(key: str) -> list[str]:
+        return [f"| {name} | " + " | ".join(fmt(r["layers"].get(l, {}).get(key)) for l in layers) + " |"
+                for name, r in results.items()]
+
+    rule = "|---|" + "---:|" * len(layers)
+    return "\n".join([f"| Same-region share | {cols} |", rule, *rows("same_region_share"), "",
+                      f"| Centered gradient rank | {cols} |", rule, *rows("centered_grad_rank")]) + \
+        f"\n\nChance {first['chance']:.4f}; samples: {', '.join(str(r['n_samples']) for r in results.values())}.\n"
 
 
 # ----------------------------------------------------------------------------- the frame bank
