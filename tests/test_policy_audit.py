@@ -67,7 +67,7 @@ def test_the_credit_share_of_a_purely_local_toy_is_one_and_of_a_global_one_chanc
 def test_vla_credit_at_the_prefix_input_and_layers(bank):
     obs, future = obs_batch(bank)
     vision = pa.policy_credit(policy("vision"), [(obs, future)], layers=[0, 1, 2])
-    shares = {l: v["same_region_share"] for l, v in vision["layers"].items()}
+    shares = {k: v["same_region_share"] for k, v in vision["layers"].items()}
     assert all(0.0 <= s <= 1.0 + 1e-9 for s in shares.values()) and vision["n_samples"] == 6
     # after the last block only the per-token final norm and the token-shared head remain: exactly local
     assert shares[2] == pytest.approx(1.0, abs=1e-6)

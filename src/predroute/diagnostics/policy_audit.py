@@ -65,8 +65,8 @@ def credit_layers(depth: int) -> tuple[int, ...]:
 
 
 def _check_layers(layers, depth: int, default=default_layers) -> tuple[int, ...]:
-    layers = default(depth) if layers is None else tuple(int(l) for l in layers)
-    bad = [l for l in layers if not 0 <= l <= depth]
+    layers = default(depth) if layers is None else tuple(int(x) for x in layers)
+    bad = [x for x in layers if not 0 <= x <= depth]
     if bad or not layers:
         raise UserError(f"--layers {list(layers)}: expected prefix layers in 0..{depth} (0 = the prefix input)")
     return layers
@@ -97,10 +97,9 @@ def credit_batches(run: str | Path, frames_per_suite: int = 60, episodes_per_sui
     from predroute.data.hdf5 import describe, read_episodes
     from predroute.policies.data import PolicySampler, policy_data_paths
     from predroute.policies.normalize import load_norm_stats
+    from predroute.policies.runner import run_and_weights
     from predroute.policies.tokenizer import WordTokenizer
     from predroute.train.presets import PolicyTrainConfig, load_config
-
-    from predroute.policies.runner import run_and_weights
 
     run = run_and_weights(run)[0]  # a checkpoint RUN/checkpoints/step_N reads its run's data
     cfg = load_config(run / "config.json")
@@ -195,11 +194,11 @@ def credit_table(results: dict[str, dict]) -> str:
     `policy_credit` result (the layers of the first; a layer a result lacks prints n/a)."""
     first = next(iter(results.values()))
     layers = list(first["layers"])
-    cols = " | ".join("Prefix" if int(l) == 0 else f"L{l}" for l in layers)
+    cols = " | ".join("Prefix" if int(x) == 0 else f"L{x}" for x in layers)
     fmt = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"  # noqa: E731
 
     def rows(key: str) -> list[str]:
-        return [f"| {name} | " + " | ".join(fmt(r["layers"].get(l, {}).get(key)) for l in layers) + " |"
+        return [f"| {name} | " + " | ".join(fmt(r["layers"].get(x, {}).get(key)) for x in layers) + " |"
                 for name, r in results.items()]
 
     rule = "|---|" + "---:|" * len(layers)
@@ -339,15 +338,15 @@ def layer_features(policy, bank: FrameBank, layers: Sequence[int] | None = None,
         raise UserError("probes: this policy reads the wrist camera; the frame bank has none (build it with wrist=True)")
     tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions]))
     states = torch.from_numpy(runner.states(bank.states.astype(np.float32)))
-    parts: dict[int, list[Tensor]] = {l: [] for l in layers}
+    parts: dict[int, list[Tensor]] = {x: [] for x in layers}
     model.eval()
     for start in range(0, len(bank), batch):
         sl = slice(start, start + batch)
         out = model.prefix_tokens(bank.images[sl], tokens[sl], states[sl],
                                   bank.wrist[sl] if model.cfg.wrist else None, layers)
-        for l in layers:
-            parts[l].append(out[l].detach().to("cpu", torch.float32))
-    return {l: torch.cat(parts[l]) for l in layers}
+        for x in layers:
+            parts[x].append(out[x].detach().to("cpu", torch.float32))
+    return {x: torch.cat(parts[x]) for x in layers}
 
 
 def probe_scores(features: dict[int, Tensor], bank: FrameBank, condition: str | None = "position",
@@ -408,8 +407,8 @@ def probe_table(scores: dict[str, dict[int, dict[str, float]]]) -> str:
     """Markdown: one row per (checkpoint, layer), one column per probe, of held-out-task R^2."""
     head = "| Checkpoint | Layer | " + " | ".join(POLICY_PROBES) + " |\n|---|---:|" + "---:|" * len(POLICY_PROBES)
     fmt = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"  # noqa: E731
-    rows = [f"| {name} | {'prefix' if int(l) == 0 else l} | " + " | ".join(fmt(s[p]) for p in POLICY_PROBES) + " |"
-            for name, by_layer in scores.items() for l, s in by_layer.items()]
+    rows = [f"| {name} | {'prefix' if int(layer) == 0 else layer} | " + " | ".join(fmt(s[p]) for p in POLICY_PROBES) + " |"
+            for name, by_layer in scores.items() for layer, s in by_layer.items()]
     return "\n".join([head, *rows]) + "\n"
 
 

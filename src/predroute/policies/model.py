@@ -336,7 +336,7 @@ class VLAPolicy(nn.Module):
         """Main-camera tokens {l: (B, N, D)} at prefix layers `layers` (default 0..depth; 0 the prefix
         input, l the output of block l before the final norm), for the layer probes (Appendix D.4)."""
         layers = range(self.cfg.depth + 1) if layers is None else layers
-        bad = [l for l in layers if not 0 <= l <= self.cfg.depth]
+        bad = [x for x in layers if not 0 <= x <= self.cfg.depth]
         if bad:
             raise UserError(f"probes: layers {bad} are outside 0..{self.cfg.depth} (the prefix depth)")
         n, out = self.cfg.num_patches, {}
@@ -347,7 +347,7 @@ class VLAPolicy(nn.Module):
             return x
 
         self._encode(images, tokens, state, wrist, tap)
-        return {l: out[l] for l in layers}
+        return {x: out[x] for x in layers}
 
     @torch.no_grad()
     def update_target(self) -> None:
