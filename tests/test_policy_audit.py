@@ -163,6 +163,11 @@ def test_bank_is_seeded_paired_and_round_trips(bank, tmp_path):
     assert all(np.array_equal(back.targets[k], bank.targets[k]) for k in pa.POLICY_PROBES)
     with pytest.raises(UserError, match="suite"):
         pa.frame_bank(suites=("nowhere",))
+    with pytest.raises(UserError, match="perturb"):
+        pa.frame_bank(conditions=("sideways",))
+    strong = pa.frame_bank(size=32, suites=("object",), conditions=("position:2",), episodes_per_task=1,
+                           frames_per_episode=2, horizon=4, tasks_per_suite=1, seed=3)
+    assert set(strong.condition) == {"position:2"}
 
 
 def test_probes_recover_a_planted_signal_at_its_layer_only(bank):

@@ -244,15 +244,15 @@ def frame_bank(size: int = 64, wrist: bool = True, suites: Sequence[str] = ("obj
     """Build the probe bank once, seeded (Appendix D.4). For every suite, task and episode index, one
     scripted-expert episode per condition from the same seed (the perturbations draw from their own
     streams, so the three conditions share the base scene), `frames_per_episode` frames t drawn
-    without replacement from 0..T-1-horizon. Task group = task_id % n_groups."""
+    without replacement from 0..T-1-horizon. Task group = task_id % n_groups. conditions: "none" or
+    perturbation specs NAME[:MAGNITUDE] (`tabletop.parse_perturbation`; the bank's `condition` keeps
+    the spec as given)."""
     from predroute.data.tabletop import SUITES, generate_episode, parse_perturbation
 
     for name in suites:
         if name not in SUITES:
             raise UserError(f"bank suites: unknown suite {name!r}; expected some of {', '.join(sorted(SUITES))}")
-    for cond in conditions:
-        if cond != "none" and parse_perturbation(cond)[0] is None:
-            raise UserError(f"bank conditions: {cond!r} is not a perturbation")
+    specs = {cond: parse_perturbation(cond) for cond in conditions}  # "position:1.5" -> (name, magnitude)
     rows: list[dict] = []
     for s_idx, suite in enumerate(suites):
         n_tasks = len(SUITES[suite]) if tasks_per_suite is None else min(tasks_per_suite, len(SUITES[suite]))
@@ -260,8 +260,9 @@ def frame_bank(size: int = 64, wrist: bool = True, suites: Sequence[str] = ("obj
             for i in range(episodes_per_task):
                 ep_seed = int(np.random.SeedSequence([seed, s_idx, task, i]).generate_state(1)[0])
                 for cond in conditions:
-                    ep = generate_episode(suite, task, ep_seed, size=size, wrist=wrist,
-                                          perturb=None if cond == "none" else cond)
+                    name, magnitude = specs[cond]
+                    ep = generate_episode(suite, task, ep_seed, size=size, wrist=wrist, perturb=name,
+                                          magnitude=magnitude if name else 1.0)
                     rows += _bank_rows(ep, suite, task % n_groups, cond, horizon, frames_per_episode,
                                        np.random.default_rng([seed, s_idx, task, i, conditions.index(cond)]))
     if not rows:
