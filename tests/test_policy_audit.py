@@ -67,7 +67,7 @@ def test_the_credit_share_of_a_purely_local_toy_is_one_and_of_a_global_one_chanc
 def test_vla_credit_at_the_prefix_input_and_layers(bank):
     obs, future = obs_batch(bank)
     vision = pa.policy_credit(policy("vision"), [(obs, future)], layers=[0, 1, 2])
-    shares = {l: v["same_region_share"] for l, v in vision["layers"].items()}
+    shares = {k: v["same_region_share"] for k, v in vision["layers"].items()}
     assert all(0.0 <= s <= 1.0 + 1e-9 for s in shares.values()) and vision["n_samples"] == 6
     # after the last block only the per-token final norm and the token-shared head remain: exactly local
     assert shares[2] == pytest.approx(1.0, abs=1e-6)
@@ -81,6 +81,30 @@ def test_vla_credit_at_the_prefix_input_and_layers(bank):
         pa.policy_credit(policy("none"), [(obs, future)])
     with pytest.raises(UserError, match="--layers"):
         pa.policy_credit(policy("vision"), [(obs, future)], layers=[5])
+
+
+def test_credit_at_a_middle_layer_is_the_derivative_through_that_layer(bank):
+    """The re-rooted layer-1 gradient against a finite difference that perturbs the layer-1 main tokens."""
+    m = policy("special_full")
+    obs, future = obs_batch(bank, slice(0, 2))
+    acts, loss = m.credit_terms(**obs, future=future, layer=1)
+    (grad,) = torch.autograd.grad(loss.sum(), acts)
+    direction = torch.randn(acts.shape, generator=torch.Generator().manual_seed(2), dtype=acts.dtype)
+
+    def total(eps: float) -> float:
+        def tap(at, x):
+            if at != 1:
+                return x
+            n = SMOKE.num_patches
+            return torch.cat((x[:, :n] + eps * direction, x[:, n:]), dim=1)
+        with torch.no_grad():
+            main, _, out, kv, valid, pos = m._encode(obs["images"], obs["tokens"], obs["state"],
+                                                     obs["wrist"], tap)
+            return m.forecast_terms(main, future, out, kv, valid, pos[1])[0].sum().item()
+
+    fd = (total(1e-2) - total(-1e-2)) / 2e-2
+    exact = (grad * direction).sum().item()
+    assert abs(exact) > 1e-3 and fd == pytest.approx(exact, rel=3e-2)  # float32: a layer-0 gradient is 9% off
 
 
 def test_shuffled_target_credit_is_seeded(bank):
@@ -139,6 +163,11 @@ def test_bank_is_seeded_paired_and_round_trips(bank, tmp_path):
     assert all(np.array_equal(back.targets[k], bank.targets[k]) for k in pa.POLICY_PROBES)
     with pytest.raises(UserError, match="suite"):
         pa.frame_bank(suites=("nowhere",))
+    with pytest.raises(UserError, match="perturb"):
+        pa.frame_bank(conditions=("sideways",))
+    strong = pa.frame_bank(size=32, suites=("object",), conditions=("position:2",), episodes_per_task=1,
+                           frames_per_episode=2, horizon=4, tasks_per_suite=1, seed=3)
+    assert set(strong.condition) == {"position:2"}
 
 
 def test_probes_recover_a_planted_signal_at_its_layer_only(bank):

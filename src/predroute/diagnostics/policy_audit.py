@@ -65,8 +65,8 @@ def credit_layers(depth: int) -> tuple[int, ...]:
 
 
 def _check_layers(layers, depth: int, default=default_layers) -> tuple[int, ...]:
-    layers = default(depth) if layers is None else tuple(int(l) for l in layers)
-    bad = [l for l in layers if not 0 <= l <= depth]
+    layers = default(depth) if layers is None else tuple(int(x) for x in layers)
+    bad = [x for x in layers if not 0 <= x <= depth]
     if bad or not layers:
         raise UserError(f"--layers {list(layers)}: expected prefix layers in 0..{depth} (0 = the prefix input)")
     return layers
@@ -97,10 +97,9 @@ def credit_batches(run: str | Path, frames_per_suite: int = 60, episodes_per_sui
     from predroute.data.hdf5 import describe, read_episodes
     from predroute.policies.data import PolicySampler, policy_data_paths
     from predroute.policies.normalize import load_norm_stats
+    from predroute.policies.runner import run_and_weights
     from predroute.policies.tokenizer import WordTokenizer
     from predroute.train.presets import PolicyTrainConfig, load_config
-
-    from predroute.policies.runner import run_and_weights
 
     run = run_and_weights(run)[0]  # a checkpoint RUN/checkpoints/step_N reads its run's data
     cfg = load_config(run / "config.json")
@@ -182,7 +181,7 @@ def audit_policy_run(run: Path, layers, frames_per_suite: int, episodes_per_suit
         check_writable(Path(out) / "credit.json")
     result = {"source": str(run), **policy_credit(run, None, layers, grid, seed, frames_per_suite,
                                                   episodes_per_suite, batch)}
-    table = credit_table(result)
+    table = credit_table({result["interface"]: result})
     if out is not None:
         atomic_json(Path(out) / "credit.json", result)
         atomic_text(Path(out) / "credit.md", table)
@@ -190,17 +189,22 @@ def audit_policy_run(run: Path, layers, frames_per_suite: int, episodes_per_suit
     return result
 
 
-def credit_table(result: dict) -> str:
-    """Markdown row of Table D.3 for one `policy_credit` result: same-region share per layer."""
-    layers = list(result["layers"])
-    head = "| Interface | " + " | ".join("Prefix" if int(l) == 0 else f"L{l}" for l in layers) + " |"
-    rule = "|---|" + "---:|" * len(layers)
+def credit_table(results: dict[str, dict]) -> str:
+    """Markdown Table D.3 (same-region share per layer) and the Table C.1 rank, one row per named
+    `policy_credit` result (the layers of the first; a layer a result lacks prints n/a)."""
+    first = next(iter(results.values()))
+    layers = list(first["layers"])
+    cols = " | ".join("Prefix" if int(x) == 0 else f"L{x}" for x in layers)
     fmt = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"  # noqa: E731
-    row = f"| {result['interface']} | " + " | ".join(fmt(result["layers"][l]["same_region_share"])
-                                                      for l in layers) + " |"
-    rank = "| centered gradient rank | " + " | ".join(fmt(result["layers"][l]["centered_grad_rank"])
-                                                        for l in layers) + " |"
-    return "\n".join((head, rule, row, rank)) + f"\n\nChance {result['chance']:.4f}; {result['n_samples']} samples.\n"
+
+    def rows(key: str) -> list[str]:
+        return [f"| {name} | " + " | ".join(fmt(r["layers"].get(x, {}).get(key)) for x in layers) + " |"
+                for name, r in results.items()]
+
+    rule = "|---|" + "---:|" * len(layers)
+    return "\n".join([f"| Same-region share | {cols} |", rule, *rows("same_region_share"), "",
+                      f"| Centered gradient rank | {cols} |", rule, *rows("centered_grad_rank")]) + \
+        f"\n\nChance {first['chance']:.4f}; samples: {', '.join(str(r['n_samples']) for r in results.values())}.\n"
 
 
 # ----------------------------------------------------------------------------- the frame bank
@@ -240,15 +244,15 @@ def frame_bank(size: int = 64, wrist: bool = True, suites: Sequence[str] = ("obj
     """Build the probe bank once, seeded (Appendix D.4). For every suite, task and episode index, one
     scripted-expert episode per condition from the same seed (the perturbations draw from their own
     streams, so the three conditions share the base scene), `frames_per_episode` frames t drawn
-    without replacement from 0..T-1-horizon. Task group = task_id % n_groups."""
+    without replacement from 0..T-1-horizon. Task group = task_id % n_groups. conditions: "none" or
+    perturbation specs NAME[:MAGNITUDE] (`tabletop.parse_perturbation`; the bank's `condition` keeps
+    the spec as given)."""
     from predroute.data.tabletop import SUITES, generate_episode, parse_perturbation
 
     for name in suites:
         if name not in SUITES:
             raise UserError(f"bank suites: unknown suite {name!r}; expected some of {', '.join(sorted(SUITES))}")
-    for cond in conditions:
-        if cond != "none" and parse_perturbation(cond)[0] is None:
-            raise UserError(f"bank conditions: {cond!r} is not a perturbation")
+    specs = {cond: parse_perturbation(cond) for cond in conditions}  # "position:1.5" -> (name, magnitude)
     rows: list[dict] = []
     for s_idx, suite in enumerate(suites):
         n_tasks = len(SUITES[suite]) if tasks_per_suite is None else min(tasks_per_suite, len(SUITES[suite]))
@@ -256,8 +260,9 @@ def frame_bank(size: int = 64, wrist: bool = True, suites: Sequence[str] = ("obj
             for i in range(episodes_per_task):
                 ep_seed = int(np.random.SeedSequence([seed, s_idx, task, i]).generate_state(1)[0])
                 for cond in conditions:
-                    ep = generate_episode(suite, task, ep_seed, size=size, wrist=wrist,
-                                          perturb=None if cond == "none" else cond)
+                    name, magnitude = specs[cond]
+                    ep = generate_episode(suite, task, ep_seed, size=size, wrist=wrist, perturb=name,
+                                          magnitude=magnitude if name else 1.0)
                     rows += _bank_rows(ep, suite, task % n_groups, cond, horizon, frames_per_episode,
                                        np.random.default_rng([seed, s_idx, task, i, conditions.index(cond)]))
     if not rows:
@@ -334,15 +339,15 @@ def layer_features(policy, bank: FrameBank, layers: Sequence[int] | None = None,
         raise UserError("probes: this policy reads the wrist camera; the frame bank has none (build it with wrist=True)")
     tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions]))
     states = torch.from_numpy(runner.states(bank.states.astype(np.float32)))
-    parts: dict[int, list[Tensor]] = {l: [] for l in layers}
+    parts: dict[int, list[Tensor]] = {x: [] for x in layers}
     model.eval()
     for start in range(0, len(bank), batch):
         sl = slice(start, start + batch)
         out = model.prefix_tokens(bank.images[sl], tokens[sl], states[sl],
                                   bank.wrist[sl] if model.cfg.wrist else None, layers)
-        for l in layers:
-            parts[l].append(out[l].detach().to("cpu", torch.float32))
-    return {l: torch.cat(parts[l]) for l in layers}
+        for x in layers:
+            parts[x].append(out[x].detach().to("cpu", torch.float32))
+    return {x: torch.cat(parts[x]) for x in layers}
 
 
 def probe_scores(features: dict[int, Tensor], bank: FrameBank, condition: str | None = "position",
@@ -403,8 +408,8 @@ def probe_table(scores: dict[str, dict[int, dict[str, float]]]) -> str:
     """Markdown: one row per (checkpoint, layer), one column per probe, of held-out-task R^2."""
     head = "| Checkpoint | Layer | " + " | ".join(POLICY_PROBES) + " |\n|---|---:|" + "---:|" * len(POLICY_PROBES)
     fmt = lambda v: "n/a" if v is None or v != v else f"{v:.3f}"  # noqa: E731
-    rows = [f"| {name} | {'prefix' if int(l) == 0 else l} | " + " | ".join(fmt(s[p]) for p in POLICY_PROBES) + " |"
-            for name, by_layer in scores.items() for l, s in by_layer.items()]
+    rows = [f"| {name} | {'prefix' if int(layer) == 0 else layer} | " + " | ".join(fmt(s[p]) for p in POLICY_PROBES) + " |"
+            for name, by_layer in scores.items() for layer, s in by_layer.items()]
     return "\n".join([head, *rows]) + "\n"
 
 
