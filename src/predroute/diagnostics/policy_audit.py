@@ -440,10 +440,13 @@ def audit_probes(
     """
     import os
 
+    from predroute.errors import check_number
     from predroute.io import atomic_json, atomic_text, check_writable, strict_json
 
     if not runs:
         raise UserError("audit probes: expected at least one policy RUN directory")
+    for flag, value in (("--episodes-per-task", episodes_per_task), ("--frames-per-episode", frames_per_episode)):
+        check_number(flag, value, low=1, integer=True)
     if condition not in (*CONDITIONS, "all"):
         raise UserError(f"--condition {condition!r}: expected one of {', '.join(CONDITIONS)} or all")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
