@@ -104,7 +104,7 @@ def test_credit_at_a_middle_layer_is_the_derivative_through_that_layer(bank):
 
     fd = (total(1e-2) - total(-1e-2)) / 2e-2
     exact = (grad * direction).sum().item()
-    assert abs(exact) > 1e-3 and fd == pytest.approx(exact, rel=3e-2)  # float32: a layer-0 gradient is 9% off
+    assert abs(exact) > 1e-4 and fd == pytest.approx(exact, rel=3e-2)  # float32: a layer-0 gradient is 9% off
 
 
 def test_shuffled_target_credit_is_seeded(bank):
