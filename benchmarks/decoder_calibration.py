@@ -167,12 +167,11 @@ def format_row(r: dict) -> str:
 
 def write_report(out: Path, rows: list[dict]) -> None:
     """out/table.md (every row) and out/results.json (rows, the commit, the thread count)."""
-    import subprocess
+    from predroute.provenance import git_commit
 
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                                text=True, cwd=Path(__file__).parent).stdout.strip())
+    commit = git_commit() or ""
+    dirty = commit.endswith("+dirty")
+    commit = commit.removesuffix("+dirty")
     atomic_text(out / "table.md", HEADER + "\n" + "\n".join(format_row(r) for r in rows) + "\n")
     atomic_text(out / "results.json", json.dumps(json_safe(
         {"commit": commit, "dirty_worktree": dirty, "threads": torch.get_num_threads(),

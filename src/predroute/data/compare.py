@@ -12,7 +12,6 @@ measured from the renderer's id masks by replaying the recorded actions (LIBERO 
 from __future__ import annotations
 
 import os
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ from predroute.data.clips import clip_starts
 from predroute.data.schema import Episode
 from predroute.diagnostics.decoder import moving_mask
 from predroute.errors import UserError
+from predroute.provenance import git_commit
 
 HORIZON = 24  # the paper's forecast horizon h (Appendix B.1)
 THRESHOLD = 0.08  # the moving-pixel threshold of the decoder diagnostic (Appendix B.3)
@@ -235,16 +235,6 @@ def figure(stats: dict[str, dict], examples: dict[str, np.ndarray], path: Path) 
     out = save_figure(fig, path)
     plt.close(fig)
     return out
-
-
-def git_commit() -> str | None:
-    """The commit of the running code's checkout, if it is one."""
-    try:
-        here = Path(__file__).resolve().parent
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
-                              check=True).stdout.strip() or None
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def source_name(path: str | os.PathLike, taken: list[str]) -> str:

@@ -94,7 +94,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         diagnostics: credit through the VLA, layer probes and the association for every run
             (`studies.rq3_audit`; cached per run); --no-diagnostics leaves them out.
     """
-    from predroute.eval.evaluate import git_commit
+    from predroute.provenance import git_commit
     from predroute.studies import rq3_audit
 
     check_args(preset, seeds, variants, jobs)
