@@ -122,7 +122,6 @@ def study_provenance(runs: dict, scale: DiagnosticScale) -> dict:
     the decoder's and the probes' configs."""
     from predroute.diagnostics.decoder import get_decoder_preset
     from predroute.diagnostics.probes import ProbeConfig
-    from predroute.io import json_safe
     from predroute.provenance import provenance
 
     horizon = next(iter(runs.values()))[1].horizon
@@ -306,7 +305,7 @@ def summarize_study(per_run: dict, study: dict) -> dict:
     seeds = study["seeds"]
     agg: dict = {"decoder": {}, "probes": {}, "rank": {}}
     skipped = {}
-    for (interface, seed), record in per_run.items():
+    for record in per_run.values():
         for what, reason in record.get("skipped", {}).items():
             skipped.setdefault(what, reason)
     for interface in INTERFACES:
