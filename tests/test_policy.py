@@ -278,8 +278,9 @@ def smoke_cfg(**kw) -> PolicyTrainConfig:
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **model_kw), **kw)
 
 
-def test_killed_and_resumed_policy_run_equals_an_uninterrupted_one(tmp_path, cache, monkeypatch):
-    cfg = smoke_cfg(interface="vision", steps=4, checkpoint_every=2)
+@pytest.mark.parametrize("augment_shift", [0, 2])
+def test_killed_and_resumed_policy_run_equals_an_uninterrupted_one(tmp_path, cache, monkeypatch, augment_shift):
+    cfg = smoke_cfg(interface="vision", steps=4, checkpoint_every=2, augment_shift=augment_shift)
     ref = train(cfg, tmp_path / "ref")
     run = tmp_path / "run"
     real = ckpt.save_checkpoint
@@ -330,3 +331,53 @@ def test_learning_curve_has_one_paired_point_per_kept_checkpoint(tmp_path, cache
     seeds = [[json.loads(line)["seed"] for line in sorted((tmp_path / "curve" / d / "records").glob("*.jsonl"))[0]
               .read_text().splitlines()] for d in ("step_0000002", "step_0000004")]
     assert sorted(seeds[0]) == sorted(seeds[1])  # the same episodes at every checkpoint
+
+
+def test_random_shift_moves_the_content_by_the_offset_and_repeats_the_edges():
+    from predroute.policies.data import random_shift
+
+    frames = np.zeros((3, 8, 8, 3), np.uint8)
+    frames[:, 3, 4] = 200  # one bright pixel at (3, 4)
+    frames[:, :, 0] = 50  # a left edge column
+    out = random_shift(frames, np.array([[0, 0], [2, -1], [-3, 3]]), pad=3)
+    assert np.array_equal(out[0], frames[0])
+    assert np.argwhere(out[1, ..., 0] == 200).tolist() == [[5, 3]]
+    assert np.argwhere(out[2, ..., 0] == 200).tolist() == [[0, 7]]
+    assert (out[2, :, :4, 0] == 50).all()  # shifted right by 3: the edge column is repeated
+    assert out.dtype == np.uint8 and out.shape == frames.shape
+
+
+def test_augmented_batches_share_the_main_offset_vary_by_epoch_and_resume_exactly():
+    from predroute.data.schema import Episode
+    from predroute.policies.data import PolicySampler, random_shift
+    from predroute.policies.normalize import compute_norm_stats
+
+    rng = np.random.default_rng(0)
+    cfg = dataclasses.replace(SMOKE, interface="vision")
+    eps = [Episode(agentview=rng.integers(0, 255, (12, 32, 32, 3), dtype=np.uint8),
+                   wrist=rng.integers(0, 255, (12, 32, 32, 3), dtype=np.uint8),
+                   actions=rng.normal(size=(12, 7)).astype(np.float32), instruction=f"pick the thing {i}",
+                   task_id=i, state=rng.normal(size=(12, 7)).astype(np.float32)) for i in range(3)]
+    tok, stats = WordTokenizer.fit([e.instruction for e in eps], cfg.max_lang, cfg.vocab_size), compute_norm_stats(eps)
+    plain = PolicySampler(eps, cfg, tok, stats, seed=1)
+    aug = PolicySampler(eps, cfg, tok, stats, seed=1, augment_shift=3)
+    clips = aug.sample_clips(8)
+    got, ref = aug.batch(clips), plain.batch(clips)
+    off = aug.shift_offsets(clips)
+    assert np.abs(off).max() <= 3 and np.abs(off).sum() > 0
+    assert np.array_equal(got["images"], random_shift(ref["images"], off[:, 0], 3))
+    assert np.array_equal(got["future"], random_shift(ref["future"], off[:, 0], 3))  # the same offset as now
+    assert np.array_equal(got["wrist"], random_shift(ref["wrist"], off[:, 1], 3))
+    assert np.array_equal(got["actions"], ref["actions"]) and np.array_equal(got["state"], ref["state"])
+    state = aug.state_dict()
+    nxt = aug.batch(aug.sample_clips(8))
+    again = PolicySampler(eps, cfg, tok, stats, seed=1, augment_shift=3)
+    again.load_state_dict(state)
+    assert all(np.array_equal(nxt[k], v) for k, v in again.batch(again.sample_clips(8)).items())
+    aug.epoch += 1  # the same rows in another epoch draw other offsets
+    assert not np.array_equal(aug.shift_offsets(clips), off)
+
+
+def test_augment_shift_flag_is_checked():
+    with pytest.raises(UserError, match="augment_shift"):
+        smoke_cfg(augment_shift=-1)

@@ -11,6 +11,12 @@ the policy needs no ground truth).
 main frame at min(t + h, T - 1) for the forecast target, the instruction's tokens, the normalized
 state, and the chunk of the next H normalized actions (the last action repeated past the end: after
 success the expert holds still with the gripper open).
+
+With `augment_shift` = s > 0 every camera frame is translated by a random offset in [-s, s] pixels
+per axis (DrQ's random shift: edge-padded by s, then cropped back). The current and future main
+frames share one offset, so the forecast residual measures motion rather than the shift; the wrist
+frame draws its own. Offsets are seeded by (seed, epoch, episode, t), so a resumed run draws the
+same ones and every DDP rank the same for the same row.
 """
 
 from __future__ import annotations
@@ -59,7 +65,9 @@ def load_policy_episodes(paths: list[Path], cfg) -> list:
 class PolicySampler(ClipSampler):
     """Training batches for `VLAPolicy.forward(**batch)` over every frame of the episodes."""
 
-    def __init__(self, episodes, model_cfg, tokenizer: WordTokenizer, norm_stats: dict, seed: int = 0):
+    def __init__(self, episodes, model_cfg, tokenizer: WordTokenizer, norm_stats: dict, seed: int = 0,
+                 augment_shift: int = 0):
+        self.augment_shift = int(augment_shift)
         rows = np.concatenate([np.stack([np.full(len(ep), i), np.arange(len(ep))], 1)
                                for i, ep in enumerate(episodes)]).astype(np.int64)
         super().__init__(episodes, model_cfg.horizon, seed=seed, rows=rows)
@@ -84,7 +92,32 @@ class PolicySampler(ClipSampler):
         if self.cfg.forecasts:
             future = np.minimum(ts + self.horizon, last)
             out["future"] = np.stack([self.episodes[e].agentview[t] for e, t in zip(eps, future, strict=True)])
+        if self.augment_shift:
+            offsets = self.shift_offsets(clips)  # (B, 2 cameras, 2 axes)
+            for key in ("images", "future"):
+                if key in out:
+                    out[key] = random_shift(out[key], offsets[:, 0], self.augment_shift)
+            if "wrist" in out:
+                out["wrist"] = random_shift(out["wrist"], offsets[:, 1], self.augment_shift)
         return out
+
+    def shift_offsets(self, clips: np.ndarray) -> np.ndarray:
+        """(B, 2, 2) int offsets in [-s, s]: main and wrist camera, (dy, dx), seeded per row and epoch."""
+        s = self.augment_shift
+        return np.stack([np.random.default_rng([self.seed, 0xA06, self.epoch, int(e), int(t)])
+                         .integers(-s, s + 1, size=(2, 2)) for e, t in clips])
+
+
+def random_shift(frames: np.ndarray, offsets: np.ndarray, pad: int) -> np.ndarray:
+    """(B, H, W, C) frames, frame b translated by offsets[b] = (dy, dx) pixels (|d| <= pad), edges
+    repeated: the content at output (y, x) is the input's at (y - dy, x - dx), clamped to the frame."""
+    b, h, w = frames.shape[:3]
+    padded = np.pad(frames, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    out = np.empty_like(frames)
+    for i, (dy, dx) in enumerate(np.asarray(offsets)):
+        y0, x0 = pad - int(dy), pad - int(dx)
+        out[i] = padded[i, y0:y0 + h, x0:x0 + w]
+    return out
 
 
 def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
@@ -103,4 +136,5 @@ def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
         tokenizer.save(run)
         save_norm_stats(stats, run)
     model = build_policy(cfg.model, seed=cfg.seed)
-    return model, PolicySampler(episodes, cfg.model, tokenizer, stats, seed=cfg.seed)
+    return model, PolicySampler(episodes, cfg.model, tokenizer, stats, seed=cfg.seed,
+                                augment_shift=cfg.augment_shift)
