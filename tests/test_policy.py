@@ -381,3 +381,16 @@ def test_augmented_batches_share_the_main_offset_vary_by_epoch_and_resume_exactl
 def test_augment_shift_flag_is_checked():
     with pytest.raises(UserError, match="augment_shift"):
         smoke_cfg(augment_shift=-1)
+
+
+def test_dart_demonstrations_have_their_own_cache_and_refuse_given_data(tmp_path, cache):
+    from predroute.policies.data import policy_data_paths
+    from predroute.train.data import tabletop_cache_path
+
+    assert tabletop_cache_path("object", 10, 32, 0, True) != tabletop_cache_path("object", 10, 32, 0, True, 0.1)
+    assert tabletop_cache_path("object", 10, 32, 0, True, 0.0) == tabletop_cache_path("object", 10, 32, 0, True)
+    (tmp_path / "demos.hdf5").write_bytes(b"")
+    with pytest.raises(UserError, match="--demo-noise"):
+        policy_data_paths(smoke_cfg(demo_noise=0.1, data=str(tmp_path / "demos.hdf5")))
+    with pytest.raises(UserError, match="demo_noise"):
+        smoke_cfg(demo_noise=-1.0)

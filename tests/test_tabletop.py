@@ -276,3 +276,25 @@ def test_gripper_is_drawn_at_its_pose_and_opening():
         rows.append(r.max())
     assert counts[0] > counts[1] + 3  # open fingertips are further apart than closed ones
     assert rows[2] > rows[0] + 3  # lower in the world is lower in the image
+
+
+def test_dart_noise_moves_the_arm_off_the_recorded_actions_and_the_expert_still_succeeds():
+    from predroute.data.tabletop.world import MAX_DELTA
+
+    clean = generate_episode("object", 2, seed=5, size=32)
+    noisy = generate_episode("object", 2, seed=5, size=32, action_noise=0.1)
+    again = generate_episode("object", 2, seed=5, size=32, action_noise=0.1)
+    assert np.array_equal(noisy.actions, again.actions) and np.array_equal(noisy.state, again.state)  # seeded
+    assert clean.meta["success"] and noisy.meta["success"] and noisy.meta["action_noise"] == 0.1
+
+    def residual(ep):  # executed minus recorded translation, metres per step
+        return np.diff(ep.state[:, :3], axis=0) - ep.actions[:-1, :3] * MAX_DELTA
+    assert np.abs(residual(clean)).max() < 1e-6  # clean: the arm does what the labels say
+    r = residual(noisy)
+    assert 0.7 * 0.1 * MAX_DELTA < np.median(np.abs(r)) / 0.6745 < 1.3 * 0.1 * MAX_DELTA  # robust std
+    assert np.abs(noisy.actions[:, :3]).max() <= 1.0 and set(np.unique(noisy.actions[:, 6])) <= {-1.0, 1.0}
+
+
+def test_dart_noise_must_be_a_finite_non_negative_number():
+    with pytest.raises(UserError, match="action_noise"):
+        generate_episode("object", 0, seed=0, size=32, action_noise=-0.1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -39,7 +40,7 @@ def episode_seed(seed: int, index: int) -> int:
 
 
 def _rollouts(suite: str, n: int, size: int, wrist: bool, perturb: str | None, magnitude: float,
-              seed: int) -> Iterator[Episode]:
+              seed: int, action_noise: float = 0.0) -> Iterator[Episode]:
     from tqdm import tqdm
 
     tabletop = _tabletop()
@@ -49,13 +50,14 @@ def _rollouts(suite: str, n: int, size: int, wrist: bool, perturb: str | None, m
         print(f"generate {suite}: {n} episodes", file=sys.stderr, flush=True)
     for i in bar:
         interrupts.check()  # a Ctrl-C that an h5py finalizer swallowed stops here
+        dart = {"action_noise": action_noise} if action_noise else {}
         yield tabletop.generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size, wrist=wrist,
-                                        perturb=perturb, magnitude=magnitude)
+                                        perturb=perturb, magnitude=magnitude, **dart)
 
 
 def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 128,
              perturb: str | None = None, seed: int = 0, wrist: bool = False, compression: str = "lzf",
-             image_convention: str = "opencv", force: bool = False) -> int:
+             image_convention: str = "opencv", force: bool = False, action_noise: float = 0.0) -> int:
     """Generate scripted-expert episodes of the tabletop benchmark into one LIBERO-layout HDF5 file.
 
     Args:
@@ -69,6 +71,8 @@ def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 
         compression: lzf (fast) | gzip (smaller) | none.
         image_convention: opencv (upright) | opengl (upside down, as LIBERO's simulator stores them).
         force: replace an existing --out file (it is kept until the new one is complete).
+        action_noise: DART demonstrations: std of the noise added to the expert's executed translation,
+            in action units (0: clean); the episodes record the expert's own actions.
     """
     tabletop = _tabletop()
     if suite not in tabletop.SUITES:
@@ -84,10 +88,14 @@ def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 
             name, magnitude = tabletop.parse_perturbation(perturb)
         except (ValueError, KeyError) as err:
             raise UserError(f"--perturb {perturb!r}: {err}; expected NAME or NAME:MAGNITUDE") from None
+    if not (math.isfinite(action_noise) and action_noise >= 0):
+        raise UserError(f"--action-noise {action_noise}: expected a finite number >= 0 (action units)")
     check_output_file(Path(out), "--out", force)
     env_args = {"env_name": "predroute_tabletop", "suite": suite, "size": size, "wrist": wrist,
                 "perturb": name, "magnitude": magnitude, "seed": seed, "episodes": episodes}
-    path = write_episodes(out, _rollouts(suite, episodes, size, wrist, name, magnitude, seed),
+    if action_noise:
+        env_args["action_noise"] = action_noise
+    path = write_episodes(out, _rollouts(suite, episodes, size, wrist, name, magnitude, seed, action_noise),
                           image_convention=image_convention, compression=compression, env_args=env_args)
     print(f"wrote {episodes} episodes of suite {suite!r} to {path} ({path.stat().st_size / 2**20:.1f} MiB)")
     return 0

@@ -36,13 +36,17 @@ def policy_data_paths(cfg) -> list[Path]:
     from predroute.train.data import cached_tabletop
 
     if cfg.data is not None:
+        if cfg.demo_noise:
+            raise UserError(f"--demo-noise {cfg.demo_noise}: applies to generated tabletop demonstrations; "
+                            f"--data {cfg.data} is read as it is (drop one of the two)")
         path = Path(cfg.data).expanduser()
         if not path.exists():
             raise UserError(f"--data {cfg.data}: no such file or folder (expected LIBERO-layout HDF5)")
         return [path]
     from predroute.data.tabletop import SUITES
 
-    return [cached_tabletop(s, cfg.demos_per_task * len(SUITES[s]), cfg.data_size, cfg.data_seed, wrist=cfg.model.wrist)
+    return [cached_tabletop(s, cfg.demos_per_task * len(SUITES[s]), cfg.data_size, cfg.data_seed, wrist=cfg.model.wrist,
+                            action_noise=cfg.demo_noise)
             for s in cfg.data_suites]
 
 

@@ -110,6 +110,7 @@ def policy(
     out: OutPath = None,
     demos_per_task: Preset(int, "INT") = None,
     augment_shift: Preset(int, "INT") = None,
+    demo_noise: Preset(float, "FLOAT") = None,
     wrist: Preset(bool, "{True,False}") = None,
     forecast_weight: Preset(float, "FLOAT") = None,
     time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
@@ -140,6 +141,8 @@ def policy(
         out: run directory (default runs/policy-<preset>-<interface>).
         demos_per_task: generated demonstrations per tabletop task.
         augment_shift: random-shift augmentation of the camera frames, in pixels (0: off; DrQ's pad and crop).
+        demo_noise: DART demonstrations: std of the noise on the expert's executed translation, in action
+            units (0: clean demonstrations; the labels are always the expert's own actions).
         wrist: whether the wrist camera enters the prefix (--no-wrist: main camera only).
         forecast_weight: lambda, the weight of the forecast loss added to flow matching.
         time_conditioning: adanorm (pi0.5) | concat (pi0).
@@ -169,7 +172,7 @@ def policy(
                       time_conditioning=time_conditioning)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
-                      demos_per_task=demos_per_task, augment_shift=augment_shift,
+                      demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise,
                       data=None if data is None else str(data))
     cfg = override(cfg, model_over, train_over)
     runs = seed_runs(cfg, seed, seeds, Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}")

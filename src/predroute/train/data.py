@@ -25,16 +25,19 @@ def cache_root() -> Path:
     return Path(os.environ.get("PREDROUTE_CACHE") or Path.home() / ".cache" / "predroute")
 
 
-def tabletop_cache_path(suite: str, episodes: int, size: int, seed: int, wrist: bool = False) -> Path:
+def tabletop_cache_path(suite: str, episodes: int, size: int, seed: int, wrist: bool = False,
+                        action_noise: float = 0.0) -> Path:
     """The cache file of these episodes; keyed by the scene version too, so that a cache written by
-    older scenes (another `SCENE_VERSION`) is never reused."""
+    older scenes (another `SCENE_VERSION`) is never reused, and by the DART noise when there is one."""
     from predroute.data.tabletop.version import SCENE_VERSION
 
-    name = f"{suite}_n{episodes}_s{size}_seed{seed}{'_wrist' if wrist else ''}_v{SCENE_VERSION}.hdf5"
+    dart = f"_dart{action_noise:g}" if action_noise else ""
+    name = f"{suite}_n{episodes}_s{size}_seed{seed}{'_wrist' if wrist else ''}{dart}_v{SCENE_VERSION}.hdf5"
     return cache_root() / "tabletop" / name
 
 
-def generate_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False) -> Iterator[Episode]:
+def generate_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False,
+                      action_noise: float = 0.0) -> Iterator[Episode]:
     """`episodes` scripted-expert episodes, cycling over the suite's tasks (episode i: task i mod K).
 
     Seeds follow `predroute data generate` (`predroute.data.cli.episode_seed`), so the cache holds
@@ -47,18 +50,20 @@ def generate_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bo
         raise UserError(f"TrainConfig.data_suite: unknown suite {suite!r}, expected one of {sorted(SUITES)}")
     n_tasks = len(SUITES[suite])
     for i in tqdm(range(episodes), desc=f"generate tabletop {suite}", unit="episode", disable=None):
-        yield generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size, wrist=wrist)
+        yield generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size, wrist=wrist,
+                               action_noise=action_noise)
 
 
-def cached_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False) -> Path:
+def cached_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False,
+                    action_noise: float = 0.0) -> Path:
     """Path of the cached tabletop file, generating and writing it first when missing (with the wrist
-    camera for the policy's data)."""
+    camera for the policy's data; `action_noise`: DART demonstrations, `generate_episode`)."""
     from predroute.data.hdf5 import write_episodes
 
-    path = tabletop_cache_path(suite, episodes, size, seed, wrist)
+    path = tabletop_cache_path(suite, episodes, size, seed, wrist, action_noise)
     if not path.is_file():
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_episodes(path, generate_tabletop(suite, episodes, size, seed, wrist))
+        write_episodes(path, generate_tabletop(suite, episodes, size, seed, wrist, action_noise))
     return path
 
 

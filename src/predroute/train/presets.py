@@ -105,11 +105,13 @@ class PolicyTrainConfig(TrainConfig):
     data_suites: tuple[str, ...] = ("object", "spatial", "goal", "long")  # tabletop suites generated without --data
     demos_per_task: int = 25  # generated demonstrations per task of each suite
     augment_shift: int = 0  # random-shift augmentation: frames translated by up to this many pixels (0: off)
+    demo_noise: float = 0.0  # DART: std of the noise added to the expert's executed translation (action units)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_number("PolicyTrainConfig.demos_per_task", self.demos_per_task, low=1, integer=True)
         check_number("PolicyTrainConfig.augment_shift", self.augment_shift, low=0, integer=True)
+        check_number("PolicyTrainConfig.demo_noise", self.demo_noise, low=0)
         if not self.data_suites:
             raise UserError("PolicyTrainConfig.data_suites: expected at least one tabletop suite")
 

@@ -14,7 +14,8 @@ from predroute.data.schema import Episode, GroundTruth
 from predroute.data.tabletop.agentview import MainRenderer
 from predroute.data.tabletop.expert import ScriptedExpert
 from predroute.data.tabletop.perturb import apply_perturbation, blur_image, parse_perturbation
-from predroute.data.tabletop.tasks import SPREAD, SUITES, TRUNCATE, Scene, Task, sample_scene
+from predroute.data.tabletop.tasks import (SPREAD, STREAM_DART, SUITE_INDEX, SUITES, TRUNCATE, Scene, Task,
+                                           sample_scene)
 from predroute.data.tabletop.version import SCENE_VERSION
 from predroute.data.tabletop.world import World
 from predroute.data.tabletop.wrist import WristRenderer
@@ -115,11 +116,21 @@ class TabletopEnv:
 
 
 def generate_episode(suite: str, task_id: int, seed: int, size: int = 128, wrist: bool = False,
-                     perturb: str | None = None, magnitude: float = 1.0) -> Episode:
-    """One scripted-expert rollout of task `task_id` of `suite` with ground truth (Appendix B.1 data)."""
+                     perturb: str | None = None, magnitude: float = 1.0, action_noise: float = 0.0) -> Episode:
+    """One scripted-expert rollout of task `task_id` of `suite` with ground truth (Appendix B.1 data).
+
+    action_noise > 0 (DART, Laskey et al. 2017): the environment executes the expert's translation
+    plus Gaussian noise of that std (in action units; 1 = MAX_DELTA metres per step), while the
+    episode records the expert's own action. The expert closes its loop on the state it observes, so
+    the data shows it correcting the drift and retrying missed grasps: recovery states a policy that
+    only saw clean demonstrations never visits. The noise has its own seeded stream.
+    """
+    if not (np.isfinite(action_noise) and action_noise >= 0):
+        raise UserError(f"action_noise: expected a finite number >= 0, got {action_noise}")
     env = TabletopEnv(suite, task_id, size, wrist, perturb, magnitude)
     obs = env.reset(seed)
     expert = ScriptedExpert(env.scene, seed)
+    dart = np.random.default_rng([int(seed), STREAM_DART, SUITE_INDEX[suite], int(task_id)]) if action_noise else None
     frames, wrists, states, actions, gts = [], [], [], [], []
     done = False
     while True:
@@ -132,9 +143,16 @@ def generate_episode(suite: str, task_id: int, seed: int, size: int = 128, wrist
         gts.append(env.ground_truth())
         if done:
             break
-        obs, _, terminated, truncated, _ = env.step(action)
+        executed = action
+        if dart is not None:
+            executed = action.copy()
+            executed[:3] = np.clip(action[:3] + dart.normal(0.0, action_noise, 3), -1.0, 1.0)
+        obs, _, terminated, truncated, _ = env.step(executed)
         done = terminated or truncated
-    return _episode(env, frames, wrists, states, actions, gts)
+    episode = _episode(env, frames, wrists, states, actions, gts)
+    if action_noise:
+        episode.meta["action_noise"] = float(action_noise)
+    return episode
 
 
 def _episode(env: TabletopEnv, frames, wrists, states, actions, gts) -> Episode:
