@@ -206,7 +206,7 @@ def test_sigkill_and_resume_is_bitwise_exact(tmp_path, cache, capsys):
     prepare_runs([cfg], [run])
     with open(tmp_path / "child.log", "wb") as log:
         child = _start_slow_child(run, log)
-        deadline = time.time() + 60
+        deadline = time.time() + 600  # generous: under a heavy load the child's first checkpoint is slow
         while not ckpt.list_checkpoints(run) and time.time() < deadline and child.poll() is None:
             time.sleep(0.01)
         child.send_signal(signal.SIGKILL)

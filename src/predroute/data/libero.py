@@ -173,6 +173,7 @@ class LiberoScene:
             raise UserError(f"task_id {task_id}: out of range for suite {suite!r} (0..{len(names) - 1})")
         self.suite, self.task_id, self.size, self.wrist = suite, int(task_id), int(size), bool(wrist)
         self.camera_obs = bool(camera_obs)
+        self.closed = False  # set by close(); the batch env closes scenes only when its whole batch has ended
         self.task_name = names[self.task_id]
         bddl, _ = _paths(suite, task_id)
         cameras = [CAMERA, WRIST_CAMERA] if wrist else [CAMERA]

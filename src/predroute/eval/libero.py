@@ -118,7 +118,7 @@ class LiberoBatchEnv(EpisodeBatch):
 
     def _close_all(self) -> None:
         for scene in self.episodes:
-            if not getattr(scene, "closed", False):
+            if not scene.closed:
                 scene.close()
 
 
