@@ -394,3 +394,42 @@ def test_dart_demonstrations_have_their_own_cache_and_refuse_given_data(tmp_path
         policy_data_paths(smoke_cfg(demo_noise=0.1, data=str(tmp_path / "demos.hdf5")))
     with pytest.raises(UserError, match="demo_noise"):
         smoke_cfg(demo_noise=-1.0)
+
+
+def test_init_vision_copies_a_forecasting_runs_visual_stream_into_tower_and_target(tmp_path, cache):
+    from safetensors.torch import save_file
+
+    from predroute.models.config import ForecastModelConfig, visual_stream
+    from predroute.policies.model import init_vision_tower
+
+    def fake_run(name: str, **model_kw):  # a forecasting run dir: config.json + final weights
+        mcfg = ForecastModelConfig(**model_kw)
+        vit = visual_stream(mcfg)
+        g = torch.Generator().manual_seed(7)
+        for p in vit.parameters():
+            p.data.copy_(torch.randn(p.shape, generator=g))
+        run = tmp_path / name
+        (run / "final").mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"model": dataclasses.asdict(mcfg)}))
+        save_file({f"encoder.visual.{k}": v.contiguous() for k, v in vit.state_dict().items()},
+                  str(run / "final" / "model.safetensors"))
+        return str(run), vit
+
+    m = model("vision")
+    tower = dict(image_size=SMOKE.image_size, patch_size=SMOKE.patch_size, depth=SMOKE.vision_depth,
+                 width=SMOKE.vision_width, heads=SMOKE.vision_heads, positions="learned")
+    run, vit = fake_run("fits", **tower)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    init_vision_tower(m, run)
+    for k, v in vit.state_dict().items():
+        assert torch.equal(m.vision.state_dict()[k], v) and torch.equal(m.target.encoder.state_dict()[k], v)
+    assert all(torch.equal(v, before[k]) for k, v in m.state_dict().items()
+               if not k.startswith(("vision.", "target.")))  # nothing else moves
+    from predroute.policies.data import policy_data_paths, setup_policy
+
+    cfg = smoke_cfg(interface="vision", init_vision=run)
+    built, _ = setup_policy(cfg, policy_data_paths(cfg), tmp_path / "policy", True)  # the training path
+    assert all(torch.equal(built.vision.state_dict()[k], v) for k, v in vit.state_dict().items())
+    wide, _ = fake_run("wide", **{**tower, "width": 2 * SMOKE.vision_width, "heads": 2})
+    with pytest.raises(UserError, match="does not fit the policy's vision tower"):
+        init_vision_tower(model("none"), wide)

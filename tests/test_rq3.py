@@ -154,11 +154,15 @@ def test_a_killed_evaluation_resumes_with_only_its_missing_episodes(study):
     lines = cell.read_text().splitlines(keepends=True)
     cell.write_text("".join(lines[:2]))  # the evaluation "killed" after two episodes of this cell
     (out / "eval" / name / "results.json").unlink()
+    tables = {t: (out / t).read_text() for t in ("table_d3.md", "table_d4.md")}
     again = rq3.main(**{**kw, "diagnostics": False})
     assert again["study"]["evaluated_now"] == [name] and again["study"]["trained_now"] == []
     assert "diagnostics" not in again and again["study"]["audited_now"] == []
+    assert not any((out / t).exists() for t in tables)  # no audit tables beside a results.json without them
     assert cell.read_text().splitlines(keepends=True)[:2] == lines[:2] and len(cell.read_text().splitlines()) == len(lines)
     assert again["runs"][name]["success"] == first["runs"][name]["success"]
+    full = rq3.main(**kw)  # diagnostics on again: written from the per-run cache, nothing recomputed
+    assert full["study"]["audited_now"] == [] and {t: (out / t).read_text() for t in tables} == tables
 
 
 def test_index_offsets_anchored_constant_native_follow_the_instruction(study):
@@ -184,3 +188,4 @@ def test_bad_arguments_are_one_line_user_errors(tmp_path):
         rq3.main(preset="huge", seeds=(0,), out=str(tmp_path))
     with pytest.raises(UserError, match="--jobs"):
         rq3.main(preset="smoke", seeds=(0,), jobs=0, out=str(tmp_path))
+

@@ -126,7 +126,7 @@ def random_shift(frames: np.ndarray, offsets: np.ndarray, pad: int) -> np.ndarra
 
 def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
     """(model, sampler) of a policy run; rank 0 writes the run's tokenizer.json and norm_stats.json."""
-    from predroute.policies.model import build_policy
+    from predroute.policies.model import build_policy, init_vision_tower
 
     episodes = load_policy_episodes(paths, cfg)
     dims = {ep.state.shape[1] for ep in episodes if ep.state is not None}
@@ -140,5 +140,7 @@ def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
         tokenizer.save(run)
         save_norm_stats(stats, run)
     model = build_policy(cfg.model, seed=cfg.seed)
+    if cfg.init_vision is not None:  # before any checkpoint is loaded over it (a resumed run keeps its own)
+        init_vision_tower(model, cfg.init_vision)
     return model, PolicySampler(episodes, cfg.model, tokenizer, stats, seed=cfg.seed,
                                 augment_shift=cfg.augment_shift)

@@ -39,6 +39,7 @@ z(o_{t+h}) - z(o_t) of the main camera, the motion-weighted l2 of `predroute.obj
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 import torch.nn as nn
@@ -58,6 +59,31 @@ from predroute.targets import EMATarget, region_pool, residual_target
 def build_policy(cfg: PolicyConfig, seed: int | None = None) -> VLAPolicy:
     """VLAPolicy for cfg; with `seed`, the initialization is drawn from it (global RNG untouched)."""
     return seeded_init(lambda: VLAPolicy(cfg), seed)
+
+
+def init_vision_tower(model: VLAPolicy, run_dir: str | Path) -> None:
+    """Start the policy's vision tower (and its EMA target) from the trained visual stream of a
+    forecasting run (`predroute train forecast`, a `study rq1` run): the counterpart of pi0.5 starting
+    from a pretrained VLM. The run's ViT must have the tower's shape (side, patch, depth, width, heads,
+    learned positions); anything else is refused, naming what differs."""
+    from predroute.models.config import load_visual_stream
+
+    stream = load_visual_stream(run_dir)
+    cfg = model.cfg
+    want = dict(image_size=cfg.image_size, patch_size=cfg.patch_size, depth=cfg.vision_depth,
+                width=cfg.vision_width, heads=cfg.vision_heads)
+    have = dict(image_size=stream.image_size, patch_size=stream.patch_size, depth=len(stream.blocks),
+                width=stream.width, heads=stream.heads)
+    mine, theirs = model.vision.state_dict(), stream.state_dict()
+    shapes = {k: tuple(v.shape) for k, v in theirs.items()} == {k: tuple(v.shape) for k, v in mine.items()}
+    if want != have or not shapes:
+        raise UserError(f"--init-vision {run_dir}: its visual stream ({have}, {len(theirs)} tensors) does not "
+                        f"fit the policy's vision tower ({want}, {len(mine)} tensors, learned "
+                        "positions)")
+    with torch.no_grad():
+        model.vision.load_state_dict(theirs)
+        if getattr(model, "target", None) is not None:
+            model.target.encoder.load_state_dict(theirs)
 
 
 def time_embedding(t: Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> Tensor:

@@ -118,13 +118,30 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         "table_1": table_1_columns(evals, variants, seeds),
         "offsets": offsets,
     }
-    if audit is not None:
+    if audit is None:
+        drop_stale_audit(root)
+    else:
         results["diagnostics"] = rq3_audit.write_audit(root, audit, variants, seeds, LABELS,
                                                        rq3_audit.position_success(evals), first_cfg.model.depth)
     results["study"]["wall_s"] = time.perf_counter() - start
     write_outputs(root, results, evals, variants, seeds)
     print(f"RQ3 study written to {root}\n\n" + (root / "table_1.md").read_text())
     return results
+
+
+AUDIT_OUTPUTS = ("table_d3.md", "table_d4.md", "association.png")
+
+
+def drop_stale_audit(root: Path) -> None:
+    """Under --no-diagnostics, remove the audit outputs of an earlier run of this study folder: they
+    would sit beside a results.json without diagnostics. The per-run diagnostics cache stays, so a run
+    with diagnostics rewrites them without recomputing."""
+    stale = [name for name in AUDIT_OUTPUTS if (root / name).exists()]
+    for name in stale:
+        (root / name).unlink()
+    if stale:
+        print(f"--no-diagnostics: removed the earlier {', '.join(stale)} from {root} (rerun with diagnostics "
+              "to write them again from the cached per-run diagnostics)")
 
 
 def check_args(preset: str, seeds, variants, jobs: int) -> None:

@@ -22,6 +22,7 @@ def Preset(kind: type[T], choices: str | None = None) -> type[T | None]:  # noqa
 Seeds = Annotated[tuple[int, ...] | None, tyro.conf.arg(metavar="INT [INT ...]",
                                                        help_behavior_hint="(default: one run, --seed)")]
 DataPath = Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: generated)")]
+RunPath = Annotated[Path | None, tyro.conf.arg(metavar="RUN", help_behavior_hint="(default: random init)")]
 OutPath = Annotated[Path | None, tyro.conf.arg(metavar="PATH", help_behavior_hint="(default: runs/...)")]
 SlurmPartition = Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: the cluster's)")]
 
@@ -111,6 +112,7 @@ def policy(
     demos_per_task: Preset(int, "INT") = None,
     augment_shift: Preset(int, "INT") = None,
     demo_noise: Preset(float, "FLOAT") = None,
+    init_vision: RunPath = None,
     wrist: Preset(bool, "{True,False}") = None,
     forecast_weight: Preset(float, "FLOAT") = None,
     time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
@@ -141,6 +143,8 @@ def policy(
         out: run directory (default runs/policy-<preset>-<interface>).
         demos_per_task: generated demonstrations per tabletop task.
         augment_shift: random-shift augmentation of the camera frames, in pixels (0: off; DrQ's pad and crop).
+        init_vision: a forecasting run directory (`predroute train forecast`, a `study rq1` run) whose
+            trained visual stream initializes the vision tower and its EMA target (default: random).
         demo_noise: DART demonstrations: std of the noise on the expert's executed translation, in action
             units (0: clean demonstrations; the labels are always the expert's own actions).
         wrist: whether the wrist camera enters the prefix (--no-wrist: main camera only).
@@ -173,6 +177,7 @@ def policy(
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
                       demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise,
+                      init_vision=None if init_vision is None else str(Path(init_vision).expanduser().resolve()),
                       data=None if data is None else str(data))
     cfg = override(cfg, model_over, train_over)
     runs = seed_runs(cfg, seed, seeds, Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}")

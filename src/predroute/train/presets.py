@@ -106,6 +106,7 @@ class PolicyTrainConfig(TrainConfig):
     demos_per_task: int = 25  # generated demonstrations per task of each suite
     augment_shift: int = 0  # random-shift augmentation: frames translated by up to this many pixels (0: off)
     demo_noise: float = 0.0  # DART: std of the noise added to the expert's executed translation (action units)
+    init_vision: str | None = None  # a forecasting run whose visual stream initializes the vision tower
 
     def __post_init__(self) -> None:
         super().__post_init__()

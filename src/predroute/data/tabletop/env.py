@@ -14,8 +14,16 @@ from predroute.data.schema import Episode, GroundTruth
 from predroute.data.tabletop.agentview import MainRenderer
 from predroute.data.tabletop.expert import ScriptedExpert
 from predroute.data.tabletop.perturb import apply_perturbation, blur_image, parse_perturbation
-from predroute.data.tabletop.tasks import (SPREAD, STREAM_DART, SUITE_INDEX, SUITES, TRUNCATE, Scene, Task,
-                                           sample_scene)
+from predroute.data.tabletop.tasks import (
+    SPREAD,
+    STREAM_DART,
+    SUITE_INDEX,
+    SUITES,
+    TRUNCATE,
+    Scene,
+    Task,
+    sample_scene,
+)
 from predroute.data.tabletop.version import SCENE_VERSION
 from predroute.data.tabletop.world import World
 from predroute.data.tabletop.wrist import WristRenderer
