@@ -182,7 +182,7 @@ def _same_value(field: str, a, b) -> bool:
     relatively and absolutely is the same run (a relative path resolved against this working folder)."""
     if a == b or not (isinstance(a, str) and isinstance(b, str)):
         return a == b
-    if field == "data":
+    if field in ("data", "init_vision"):
         return Path(a).expanduser().resolve() == Path(b).expanduser().resolve()
     if field == "model.target":
         (ka, _, pa), (kb, _, pb) = a.partition(":"), b.partition(":")
