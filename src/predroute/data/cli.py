@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,7 +22,7 @@ from predroute.data.hdf5 import (
     write_episodes,
 )
 from predroute.data.schema import Episode
-from predroute.errors import UserError
+from predroute.errors import UserError, check_number
 from predroute.io import check_writable
 
 
@@ -50,7 +49,7 @@ def _rollouts(suite: str, n: int, size: int, wrist: bool, perturb: str | None, m
         print(f"generate {suite}: {n} episodes", file=sys.stderr, flush=True)
     for i in bar:
         interrupts.check()  # a Ctrl-C that an h5py finalizer swallowed stops here
-        dart = {"action_noise": action_noise} if action_noise else {}
+        dart = {"action_noise": action_noise} if action_noise else {}  # clean episodes: the call as before
         yield tabletop.generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size, wrist=wrist,
                                         perturb=perturb, magnitude=magnitude, **dart)
 
@@ -88,8 +87,7 @@ def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 
             name, magnitude = tabletop.parse_perturbation(perturb)
         except (ValueError, KeyError) as err:
             raise UserError(f"--perturb {perturb!r}: {err}; expected NAME or NAME:MAGNITUDE") from None
-    if not (math.isfinite(action_noise) and action_noise >= 0):
-        raise UserError(f"--action-noise {action_noise}: expected a finite number >= 0 (action units)")
+    check_number("--action-noise", action_noise, low=0)
     check_output_file(Path(out), "--out", force)
     env_args = {"env_name": "predroute_tabletop", "suite": suite, "size": size, "wrist": wrist,
                 "perturb": name, "magnitude": magnitude, "seed": seed, "episodes": episodes}

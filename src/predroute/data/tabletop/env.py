@@ -27,7 +27,7 @@ from predroute.data.tabletop.tasks import (
 from predroute.data.tabletop.version import SCENE_VERSION
 from predroute.data.tabletop.world import World
 from predroute.data.tabletop.wrist import WristRenderer
-from predroute.errors import UserError
+from predroute.errors import UserError, check_number
 
 STATE_FIELDS = ("eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_opening")
 EEF_AXIS_ANGLE = (np.pi, 0.0, 0.0)  # the gripper always points down (rotation actions are ignored)
@@ -133,8 +133,7 @@ def generate_episode(suite: str, task_id: int, seed: int, size: int = 128, wrist
     the data shows it correcting the drift and retrying missed grasps: recovery states a policy that
     only saw clean demonstrations never visits. The noise has its own seeded stream.
     """
-    if not (np.isfinite(action_noise) and action_noise >= 0):
-        raise UserError(f"action_noise: expected a finite number >= 0, got {action_noise}")
+    check_number("action_noise", action_noise, low=0)
     env = TabletopEnv(suite, task_id, size, wrist, perturb, magnitude)
     obs = env.reset(seed)
     expert = ScriptedExpert(env.scene, seed)
