@@ -2,8 +2,8 @@
 environment steps/s with the same policy, one thread; a full 24-cell, ten-trial evaluation of a `cpu`
 policy in <= 15 minutes on two cores).
 
-    python benchmarks/rollout.py [--run RUN_DIR] [--episodes 100] [--steps 120] [--suite object] [--policies run]
-    python benchmarks/rollout.py --full OUT [--run RUN_DIR] [--trials 10] [--jobs 2]
+    python benchmarks/rollout.py [--run RUN_DIR] [--episodes 100] [--steps 120] [--suite object] [--policies run,run-bf16]
+    python benchmarks/rollout.py --full OUT [--run RUN_DIR] [--trials 10] [--jobs 2] [--precision bf16]
     python benchmarks/rollout.py --lengths 24
 
 Default mode: the same `episodes` episodes (tasks in turn, condition none; 100 is one cell of ten
@@ -13,7 +13,8 @@ episode at a time through the same runner, each capped at `steps` steps; it prin
 and the split of time between policy and environment. Policies: the scripted expert, `tiny-vit` (an
 untrained 4 x 96 ViT from `predroute.models.vit` on the 64 x 64 main camera plus state, producing a
 16-action chunk, replan 8: the cost shape of a `cpu` policy, standing in until one is trained) and,
-with --run, a trained policy (`predroute.policies.load_policy`). --full times a whole evaluation
+with --run, a trained policy (`predroute.policies.load_policy`), `run` in fp32 and `run-bf16` under
+bfloat16 autocast (`eval policy --precision bf16`). --full times a whole evaluation
 (`predroute eval policy`) of tiny-vit or of RUN. --lengths measures the expert's longest episode per
 suite under the six conditions (the basis of `eval.tabletop.EPISODE_LIMITS`).
 """
@@ -72,7 +73,7 @@ def make(name: str, run: str | None, env):
         return TinyViTPolicy()
     from predroute.policies import load_policy
 
-    return load_policy(run)
+    return load_policy(run, precision="bf16" if name == "run-bf16" else "fp32")
 
 
 def measure(name: str, run: str | None, suite: str, episodes: int, steps: int) -> dict:
@@ -115,12 +116,12 @@ def lengths(per_task: int) -> None:
               f"{np.mean(ok):6.1f}  p99 {np.percentile(ok, 99):6.1f}  longest {max(ok):>4d}  1.5x {1.5 * max(ok):6.0f}")
 
 
-def full(out: str, run: str | None, trials: int, jobs: int) -> None:
+def full(out: str, run: str | None, trials: int, jobs: int, precision: str = "fp32") -> None:
     from predroute.eval.evaluate import evaluate, make_config
 
     if run:
         cfg = make_config(run, None, ("object", "spatial", "goal", "long"), CONDITIONS, trials, 0, None,
-                          "tabletop", 0, 2)
+                          "tabletop", 0, 2, precision=precision)
         make_policy = None
     else:
         cfg = replace(make_config(None, "random", ("object", "spatial", "goal", "long"), CONDITIONS, trials, 0,
@@ -130,7 +131,7 @@ def full(out: str, run: str | None, trials: int, jobs: int) -> None:
     res = evaluate(cfg, Path(out), jobs, make_policy)
     wall = time.perf_counter() - start
     t = res["timing"]
-    print(f"full evaluation of {cfg.policy}: {res['episodes']} episodes, {t['env_steps']} env steps, "
+    print(f"full evaluation of {cfg.policy} ({cfg.precision}): {res['episodes']} episodes, {t['env_steps']} env steps, "
           f"{wall:.0f} s wall with --jobs {jobs} (policy {t['policy_s']:.0f} s, env {t['env_s']:.0f} s summed over "
           f"workers); load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
 
@@ -140,34 +141,36 @@ def main() -> None:
     p.add_argument("--run", default=None, help="a trained policy's run directory (also benchmarked)")
     p.add_argument("--suite", default="object")
     p.add_argument("--episodes", type=int, default=100, help="episodes (tasks in turn) per mode; 100 = one cell")
-    p.add_argument("--policies", default="expert,tiny-vit,run", help="which of expert, tiny-vit, run to measure")
+    p.add_argument("--policies", default="expert,tiny-vit,run,run-bf16",
+                   help="which of expert, tiny-vit, run, run-bf16 to measure")
     p.add_argument("--steps", type=int, default=120, help="episode cap for the speed runs")
     p.add_argument("--full", default=None, help="time a whole 24-cell evaluation into this folder instead")
     p.add_argument("--trials", type=int, default=10, help="--full: trials per task")
     p.add_argument("--jobs", type=int, default=2, help="--full: worker processes")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="--full: the policy's precision")
     p.add_argument("--lengths", type=int, default=0, help="measure expert episode lengths (seeds per task)")
     args = p.parse_args()
     torch.set_num_threads(1)
     if args.lengths:
         return lengths(args.lengths)
     if args.full:
-        return full(args.full, args.run, args.trials, args.jobs)
+        return full(args.full, args.run, args.trials, args.jobs, args.precision)
     print(f"threads: 1 (torch {torch.get_num_threads()}, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})  suite "
           f"{args.suite}, condition none, {args.episodes} episodes capped at {args.steps} steps; load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print("steps/s: environment steps per wall second; cpu steps/s: per CPU second of this process (what a busy "
           "machine does not distort); policy / env: CPU seconds inside the policy and the environment")
-    print(f"{'policy':<16}{'mode':<9}{'steps/s':>9}{'cpu st/s':>10}{'wall s':>8}{'cpu s':>7}{'policy s':>9}{'env s':>7}"
+    print(f"{'policy':<22}{'mode':<9}{'steps/s':>9}{'cpu st/s':>10}{'wall s':>8}{'cpu s':>7}{'policy s':>9}{'env s':>7}"
           f"{'calls':>7}{'speedup':>9}{'cpu spd':>8}")
-    names = [n for n in args.policies.split(",") if n in ("expert", "tiny-vit") or (n == "run" and args.run)]
+    names = [n for n in args.policies.split(",") if n in ("expert", "tiny-vit") or (n in ("run", "run-bf16") and args.run)]
     for name in names:
         r = measure(name, args.run, args.suite, args.episodes, args.steps)
-        label = Path(args.run).name if name == "run" else name
+        label = {"run": Path(args.run or "").name, "run-bf16": f"{Path(args.run or '').name} bf16"}.get(name, name)
         for mode in ("batched", "loop"):
             m = r[mode]
             speed = f"{r['batched']['steps_s'] / r['loop']['steps_s']:.1f}x" if mode == "batched" else ""
             cspeed = f"{r['batched']['cpu_steps_s'] / r['loop']['cpu_steps_s']:.1f}x" if mode == "batched" else ""
-            print(f"{label:<16}{mode:<9}{m['steps_s']:>9.0f}{m['cpu_steps_s']:>10.0f}{m['wall']:>8.1f}{m['cpu']:>7.1f}"
+            print(f"{label:<22}{mode:<9}{m['steps_s']:>9.0f}{m['cpu_steps_s']:>10.0f}{m['wall']:>8.1f}{m['cpu']:>7.1f}"
                   f"{m['policy_cpu']:>9.1f}{m['env_cpu']:>7.1f}{m['calls']:>7d}{speed:>9}{cspeed:>8}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 

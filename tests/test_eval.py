@@ -147,6 +147,19 @@ def test_resume_refuses_another_policy(tmp_path):
         evaluate(config("expert", suites=("object",), conditions=("none",)), tmp_path)
 
 
+def test_resume_reads_an_old_config_without_precision_as_fp32(tmp_path):
+    evaluate(config("random", suites=("object",), conditions=("none",)), tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    del saved["precision"]  # written before the field existed
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    again = evaluate(config("random", suites=("object",), conditions=("none",)), tmp_path)
+    assert again["timing"]["this_invocation"]["cells_run"] == 0
+    saved["precision"] = "bf16"  # another precision's records must not be mixed in
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(UserError, match="precision"):
+        evaluate(config("random", suites=("object",), conditions=("none",)), tmp_path)
+
+
 def _scene(condition, task, seed, suite="spatial"):
     env = TabletopBatchEnv(suite, condition, 32)
     env.reset([task], [0], [seed])
@@ -287,6 +300,8 @@ def test_videos_and_outputs(tmp_path):
     (dict(trials=0), "--trials"),
     (dict(replan=0), "--replan"),
     (dict(backend="mujoco"), "--backend"),
+    (dict(precision="fp16"), "--precision"),
+    (dict(policy="expert", precision="bf16"), "scripted"),
 ])
 def test_bad_input_is_one_line_user_error(kw, match):
     with pytest.raises(UserError, match=match):

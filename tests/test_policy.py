@@ -319,6 +319,23 @@ def test_runner_acts_in_env_units_and_batching_does_not_change_an_episode(tmp_pa
         load_policy(tmp_path / "nowhere")
 
 
+def test_bf16_inference_is_close_to_fp32_but_not_the_same_and_leaves_the_weights(tmp_path, cache):
+    run = train(smoke_cfg(interface="none", steps=2), tmp_path / "run")
+    fp32, bf16 = load_policy(run), load_policy(run, precision="bf16")
+    x = batch(fp32.model.cfg)
+    obs = {"agentview": x["images"].numpy(), "wrist": x["wrist"].numpy(), "state": np.zeros((3, 7), np.float32),
+           "instruction": ["pick up the ketchup", "put the bowl on the plate now", "open the drawer"],
+           "seed": np.array([0, 1, 2]), "t": np.array([0, 5, 9])}
+    a, b = fp32.act(obs), bf16.act(obs)
+    assert b.dtype == np.float32 and b.shape == a.shape
+    assert not np.array_equal(a, b)  # autocast really ran: bf16 products round differently
+    np.testing.assert_allclose(b, a, atol=0.05)  # ... but it is the same policy
+    assert all(p.dtype == torch.float32 for p in bf16.model.parameters())
+    np.testing.assert_array_equal(fp32.act(obs), a)  # and the fp32 runner is untouched by it
+    with pytest.raises(UserError, match="precision"):
+        load_policy(run, precision="fp16")
+
+
 def test_learning_curve_has_one_paired_point_per_kept_checkpoint(tmp_path, cache):
     from predroute.eval.curve import learning_curve
 

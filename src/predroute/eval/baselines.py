@@ -31,21 +31,23 @@ class RandomPolicy:
                              len(obs["seed"]), self.horizon, ACTION_DIM)
 
 
-_LOADED: dict[tuple, Policy] = {}  # (run directory, device, replan) -> its policy, loaded once per process
+_LOADED: dict[tuple, Policy] = {}  # (run directory, device, replan, precision) -> its policy, loaded once per process
 
 
-def policy_needs(spec: str, device: str = "cpu", replan: int | None = None) -> tuple[int | None, bool]:
+def policy_needs(spec: str, device: str = "cpu", replan: int | None = None,
+                 precision: str = "fp32") -> tuple[int | None, bool]:
     """(image_size, wrist) the environment must render for policy `spec`."""
     if spec in ("expert", "random"):
         return None, False
-    policy = load_run(spec, device, replan)
+    policy = load_run(spec, device, replan, precision)
     return policy.image_size, bool(policy.wrist)
 
 
-def load_run(run: str, device: str = "cpu", replan: int | None = None) -> Policy:
+def load_run(run: str, device: str = "cpu", replan: int | None = None, precision: str = "fp32") -> Policy:
     """A trained policy from its run directory (`predroute.policies.load_policy`, imported lazily);
     `replan` (--replan) is handed to it, else it keeps its own default."""
-    if (run, device, replan) not in _LOADED:
+    key = (run, device, replan, precision)
+    if key not in _LOADED:
         if not Path(run).is_dir():
             raise UserError(f"RUN {run}: not a directory (expected a trained policy's run directory, or "
                             "--policy expert|random)")
@@ -53,15 +55,16 @@ def load_run(run: str, device: str = "cpu", replan: int | None = None) -> Policy
             from predroute.policies import load_policy
         except ImportError as err:
             raise UserError(f"RUN {run}: this install has no learned-policy loader ({err})") from None
-        _LOADED[run, device, replan] = load_policy(run, device=device, **({} if replan is None else
-                                                                          {"replan": int(replan)}))
-    return _LOADED[run, device, replan]
+        _LOADED[key] = load_policy(run, device=device, precision=precision,
+                                   **({} if replan is None else {"replan": int(replan)}))
+    return _LOADED[key]
 
 
-def open_policy(spec: str, backend: Backend, env: BatchEnv, device: str = "cpu", replan: int | None = None) -> Policy:
+def open_policy(spec: str, backend: Backend, env: BatchEnv, device: str = "cpu", replan: int | None = None,
+                precision: str = "fp32") -> Policy:
     """The policy of `spec` ("expert", "random" or a run directory) for the episodes of `env`."""
     if spec == "expert":
         return backend.expert(env)
     if spec == "random":
         return RandomPolicy()
-    return load_run(spec, device, replan)
+    return load_run(spec, device, replan, precision)

@@ -50,7 +50,8 @@ def step_minutes(run: Path) -> dict[int, float]:
 
 def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
                    suites: tuple[str, ...] = ("object", "spatial", "goal", "long"), seed: int = 0,
-                   out: Path | None = None, jobs: int = 1, replan: int | None = None, every: int = 1) -> dict:
+                   out: Path | None = None, jobs: int = 1, replan: int | None = None, every: int = 1,
+                   precision: str = "fp32") -> dict:
     """Closed-loop success on the unperturbed suites against training time, for every kept checkpoint.
 
     Args:
@@ -62,6 +63,7 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         jobs: cells run at a time, in one-thread worker processes.
         replan: actions of each chunk executed before the policy is asked again (default: the policy's).
         every: evaluate only the checkpoints whose step is a multiple of this (and the final weights).
+        precision: the policy's inference precision (fp32, or bf16 autocast: faster, not bit for bit).
     """
     from predroute.eval.evaluate import evaluate, make_config
     from predroute.provenance import git_commit
@@ -73,26 +75,29 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
     minutes = step_minutes(run)
     points = []
     for step, where in checkpoints(run, every):
-        cfg = make_config(str(where), None, suites, ("none",), trials, seed, replan, "tabletop", 0, 0)
+        cfg = make_config(str(where), None, suites, ("none",), trials, seed, replan, "tabletop", 0, 0,
+                          precision=precision)
         result = evaluate(cfg, root / f"step_{step:07d}", jobs)
         per_suite = {s: result["success"][s]["none"] for s in result["success"]}  # percent
         points.append({"step": step, "minutes": minutes.get(step), "per_suite": per_suite,
                        "mean": sum(per_suite.values()) / len(per_suite)})
-    summary = {"run": str(run), "commit": git_commit(), "trials": trials, "seed": seed, "suites": list(suites), "points": points}
+    summary = {"run": str(run), "commit": git_commit(), "trials": trials, "seed": seed, "suites": list(suites),
+               "precision": precision, "points": points}
     atomic_text(root / "curve.json", json.dumps(json_safe(summary), indent=1, allow_nan=False) + "\n")
-    atomic_text(root / "curve.md", _table(points, suites, trials))
+    atomic_text(root / "curve.md", _table(points, suites, trials, precision))
     _plot(points, suites, root / "curve.png", run.name)
     print((root / "curve.md").read_text())
     return summary
 
 
-def _table(points: list[dict], suites, trials: int) -> str:
+def _table(points: list[dict], suites, trials: int, precision: str = "fp32") -> str:
     head = "| step | train min | " + " | ".join(suites) + " | mean |\n|---:|---:|" + "---:|" * (len(suites) + 1)
     rows = [f"| {p['step']} | {_minutes(p)} | "
             + " | ".join(f"{p['per_suite'][s]:.0f}" for s in suites) + f" | {p['mean']:.1f} |"
             for p in points]
     return (f"Unperturbed closed-loop success (%), {trials} trials per task, the same episodes at every "
-            "checkpoint.\n\n" + head + "\n" + "\n".join(rows) + "\n")
+            "checkpoint" + ("" if precision == "fp32" else f"; policy inference in {precision} autocast")
+            + ".\n\n" + head + "\n" + "\n".join(rows) + "\n")
 
 
 def _minutes(point: dict) -> str:

@@ -33,7 +33,8 @@ from predroute.eval.protocol import DEFAULT_IMAGE_SIZE, episode_seed, load_backe
 from predroute.io import atomic_text, json_safe
 from predroute.provenance import git_commit
 
-IDENTITY = ("policy", "backend", "seed", "replan", "image_size", "wrist", "limits")  # must match to resume
+IDENTITY = ("policy", "backend", "seed", "replan", "image_size", "wrist", "limits", "precision")  # must match to resume
+IDENTITY_DEFAULTS = {"precision": "fp32"}  # what a config.json written before the field existed meant
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,7 @@ class EvalConfig:
     videos: int  # rollout GIFs per cell
     limits: dict  # suite -> episode limit (steps)
     device: str = "cpu"  # where a trained policy runs (cpu | cuda)
+    precision: str = "fp32"  # a trained policy's inference precision (fp32 | bf16 autocast)
 
 
 def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, policy: str | None = None,
@@ -60,7 +62,7 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
                     conditions: tuple[str, ...] | None = None,
                     trials: int = 10, seed: int = 0, out: str = "runs/eval", jobs: int = 1,
                     replan: int | None = None, backend: str = "tabletop", batch: int = 0,
-                    videos: int = 2, device: str = "cpu", launcher: str = "local",
+                    videos: int = 2, device: str = "cpu", precision: str = "fp32", launcher: str = "local",
                     slurm_partition: str | None = None, slurm_timeout_min: int = 240, slurm_gpus: int = 0) -> dict:
     """Closed-loop evaluation of a policy under perturbations: Table 1 and Table D.1 (Section 6).
 
@@ -81,6 +83,9 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
         batch: episodes stepped together (0: all of a cell's).
         videos: rollout GIFs per cell (trial 0 of the first tasks).
         device: where a trained policy runs (cpu, cuda); the environment always runs on the CPU.
+        precision: a trained policy's inference precision: fp32, or bf16 (bfloat16 autocast, about a third
+            faster on CPUs with bf16 matrix units; close to fp32 but not bit for bit, so it is recorded and
+            an evaluation folder holds one precision).
         launcher: local (--jobs worker processes here) or slurm (one submitit job per cell; --out must be
             on a disk the nodes share; this command waits for the jobs and writes the tables).
         slurm_partition: Slurm partition.
@@ -96,9 +101,10 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
     seeds = seed_runs(run) if run is not None else None
     if seeds:  # a multi-seed training folder: every seed into OUT/seed_<s>, then the tables over seeds
         per_seed = [evaluate(make_config(str(d), None, suites, conditions, trials, seed, replan, backend, batch,
-                                         videos, device), Path(out) / d.name, jobs, slurm=slurm) for d in seeds]
+                                         videos, device, precision), Path(out) / d.name, jobs, slurm=slurm)
+                    for d in seeds]
         return write_seed_outputs(Path(run).name, per_seed, Path(out))
-    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos, device)
+    cfg = make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos, device, precision)
     return evaluate(cfg, Path(out), jobs, slurm=slurm)
 
 
@@ -139,7 +145,7 @@ def _split(values: tuple[str, ...]) -> list[str]:
 
 
 def make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos,
-                device: str = "cpu") -> EvalConfig:
+                device: str = "cpu", precision: str = "fp32") -> EvalConfig:
     """Check the command's arguments (one-line UserErrors) and resolve them into an EvalConfig."""
     from predroute.eval.baselines import policy_needs
 
@@ -152,6 +158,11 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
             raise UserError(f"{flag}: expected an integer >= {low}, got {value}")
     if replan is not None and replan < 1:
         raise UserError(f"--replan: expected a positive number of actions per chunk, got {replan}")
+    if precision not in ("fp32", "bf16"):
+        raise UserError(f"--precision: expected fp32 or bf16, got {precision!r}")
+    if policy is not None and precision != "fp32":
+        raise UserError(f"--precision {precision}: only a trained policy (RUN) has an inference precision; "
+                        f"--policy {policy} is scripted")
     env_backend = load_backend(backend)
     suites, conditions = suites or env_backend.suites, conditions or env_backend.default_conditions
     suites_, conds = _split(suites), [env_backend.condition(c) for c in _split(conditions)]
@@ -161,10 +172,10 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
         env_backend.n_tasks(s)  # UserError for an unknown suite
     conds = sorted(dict.fromkeys(conds), key=lambda c: c != "none")
     spec = run if run is not None else policy
-    size, wrist = policy_needs(spec, device, replan)
+    size, wrist = policy_needs(spec, device, replan, precision)
     return EvalConfig(spec, backend, tuple(dict.fromkeys(suites_)), tuple(conds), int(trials), int(seed), replan,
                       int(size or DEFAULT_IMAGE_SIZE), bool(wrist), int(batch), int(videos),
-                      {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)}, device)
+                      {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)}, device, precision)
 
 
 def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, int]]]:
@@ -187,7 +198,7 @@ def check_resume(cfg: EvalConfig, root: Path) -> None:
     if path.exists():
         old = json.loads(path.read_text())
         new = json_safe(asdict(cfg))
-        diff = [k for k in IDENTITY if old.get(k) != new.get(k)]
+        diff = [k for k in IDENTITY if old.get(k, IDENTITY_DEFAULTS.get(k)) != new.get(k)]
         if diff:
             raise UserError(f"{path}: this folder holds an evaluation with other {', '.join(diff)} "
                             f"({', '.join(f'{k}={old.get(k)!r}' for k in diff)}); use another --out")
@@ -211,7 +222,8 @@ def run_cell(cfg: EvalConfig, suite: str, condition: str, todo: list[tuple[int, 
         for start in range(0, len(todo), size):
             part = todo[start:start + size]
             env = backend.make(suite, condition, cfg.image_size, cfg.wrist)
-            make = make_policy or partial(open_policy, cfg.policy, device=cfg.device, replan=cfg.replan)
+            make = make_policy or partial(open_policy, cfg.policy, device=cfg.device, replan=cfg.replan,
+                                             precision=cfg.precision)
             policy = make(backend, env)
             tasks, trials = [t for t, _ in part], [k for _, k in part]
             seeds = [episode_seed(cfg.seed, suite, t, k) for t, k in part]
@@ -354,7 +366,9 @@ def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: 
     cells = tables.cell_intervals(records, seed=cfg.seed)
     note = (f"Success (%) with 95% episode-bootstrap intervals ({tables.N_BOOT} resamples; Table 1 resamples "
             f"paired (task, trial) units within each suite); {cfg.trials} trials per task, evaluation seed {cfg.seed}, "
-            f"backend {cfg.backend}, replan {cfg.replan or 'policy default'}; episode limits (steps): "
+            f"backend {cfg.backend}, replan {cfg.replan or 'policy default'}"
+            + ("" if cfg.precision == "fp32" else f", policy inference in {cfg.precision} autocast")
+            + "; episode limits (steps): "
             + ", ".join(f"{s} {n}" for s, n in cfg.limits.items()) + ". Retention is a fraction.")
     atomic_text(root / "table_1.md", tables.table_1(name, columns, note, families))
     atomic_text(root / "table_d1.md", tables.table_d1(name, cells, cfg.conditions, note))

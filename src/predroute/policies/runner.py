@@ -4,7 +4,9 @@
 `norm_stats.json` and returns a `PolicyRunner`: `act(obs)` tokenizes the instructions, normalizes the
 state, samples one action chunk per live episode in one batched forward (the prefix once, then
 `num_steps` Euler steps of the expert) and returns it in LIBERO's delta end-effector units, clipped to
-[-1, 1]. The flow's initial noise of each episode is drawn from a generator seeded by (episode seed,
+[-1, 1]. `precision="bf16"` runs that forward under bfloat16 autocast (matrix products and attention in
+bf16, norms and the Euler sum in fp32), as openpi serves pi0; it is faster on CPUs with bf16 matrix units
+but not the fp32 policy bit for bit (`docs/results/eval_speed/`), so it is an opt-in of the evaluation. The flow's initial noise of each episode is drawn from a generator seeded by (episode seed,
 step), so a batched rollout and one episode at a time see the same noise (paired evaluation).
 """
 
@@ -19,6 +21,7 @@ from predroute.errors import UserError
 from predroute.policies.normalize import load_norm_stats, normalizers
 from predroute.policies.tokenizer import WordTokenizer
 
+PRECISIONS = ("fp32", "bf16")
 NOISE_STREAM = 0x5EED  # keeps the evaluation noise apart from any other use of the episode seed
 
 
@@ -35,14 +38,17 @@ class PolicyRunner:
     """A VLAPolicy with its tokenizer and norm stats behind the evaluator's `reset` / `act`."""
 
     def __init__(self, model, tokenizer: WordTokenizer, norm_stats: dict, name: str = "policy",
-                 replan: int | None = None, num_steps: int | None = None):
+                 replan: int | None = None, num_steps: int | None = None, precision: str = "fp32"):
         cfg = model.cfg
+        if precision not in PRECISIONS:
+            raise UserError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
         replan = cfg.action_horizon // 2 if replan is None else replan  # 8 of 16 by default
         if not 1 <= replan <= cfg.action_horizon:
             raise UserError(f"replan: expected 1..{cfg.action_horizon} (the action horizon), got {replan}")
         self.model, self.tokenizer = model.eval(), tokenizer
         self.actions, self.states = normalizers(norm_stats)
         self.name, self.replan, self.num_steps = name, int(replan), num_steps
+        self.precision = precision
         self.image_size, self.wrist = cfg.image_size, cfg.wrist
         self.horizon = cfg.action_horizon
 
@@ -60,8 +66,10 @@ class PolicyRunner:
         wrist = obs.get("wrist") if self.wrist else None
         if self.wrist and wrist is None:
             raise UserError("policy: this policy reads the wrist camera; the environment gave none")
-        out = self.model.sample_actions(obs["agentview"], tokens, state, noise, wrist, self.num_steps)
-        actions = self.actions.inverse(out.cpu().numpy().reshape(b, self.horizon, cfg.action_dim))
+        device = next(self.model.parameters()).device.type
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            out = self.model.sample_actions(obs["agentview"], tokens, state, noise, wrist, self.num_steps)
+        actions = self.actions.inverse(out.float().cpu().numpy().reshape(b, self.horizon, cfg.action_dim))
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
 
@@ -95,10 +103,10 @@ def load_model(run_dir: str | Path):
 
 
 def load_policy(run_dir: str | Path, replan: int | None = None, num_steps: int | None = None,
-                device: str = "cpu") -> PolicyRunner:
+                device: str = "cpu", precision: str = "fp32") -> PolicyRunner:
     """The evaluator's policy for a finished run directory (`predroute train policy --out RUN`)."""
     model, _ = load_model(run_dir)
     run, weights = run_and_weights(run_dir)
     name = run.name if weights.parent.name == "final" else f"{run.name}@{weights.parent.name}"
     return PolicyRunner(model.to(device), WordTokenizer.load(run), load_norm_stats(run), name=name,
-                        replan=replan, num_steps=num_steps)
+                        replan=replan, num_steps=num_steps, precision=precision)
