@@ -1,0 +1,131 @@
+"""Open-loop action error of a trained policy on demonstrations it trained on and on unseen ones
+(issue 13: is the `cpu` policy's gap in fitting, in generalizing, or in closing the loop?).
+
+The scripted expert is rolled out again from the training data's own episode seeds (`train`: the
+first --per-task demonstrations of every task, which the policy saw) and from the evaluator's episode
+seeds (`unseen`: trial k of task t of `predroute eval policy --seed 0`, the same initial scenes as the
+closed-loop trials). Every --every steps the policy is asked for a chunk on the expert's own
+observation (teacher forcing: no compounding error), and its first --replan actions are compared with
+the expert's next ones:
+
+- translation error: the L2 norm of the difference of the xyz deltas, in action units (1 = the
+  largest per-step move), split by phase: `reach` before the expert first closes the gripper,
+  `carry` after; beside it the expert's own mean translation norm while reaching, for scale;
+- gripper agreement: the share of actions whose gripper command has the expert's sign.
+
+Small train error with a large unseen error means the policy memorizes rather than localizes; small
+errors on both with closed-loop failures mean compounding error (the regime DART addresses). With
+--records the unseen episodes are split by their closed-loop outcome in an evaluation folder.
+
+    OMP_NUM_THREADS=1 python benchmarks/policy_open_loop.py RUN [--suites object goal] [--per-task 2] \\
+        [--records RUN/curve/step_0008000/records]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+
+def demo_seeds(data_seed: int, suite: str, per_task: int, tasks: int) -> dict[tuple[int, int], int]:
+    """{(task, k): episode seed} of the first `per_task` training demonstrations of each task, as
+    `data generate` (and the policy's data cache) assigns them: episode i is task i % tasks."""
+    from predroute.data.cli import episode_seed
+
+    return {(i % tasks, i // tasks): episode_seed(data_seed, i) for i in range(per_task * tasks)}
+
+
+def errors(policy, ep, every: int, replan: int, seed: int) -> dict:
+    """Per-query errors of `policy` on episode `ep` (teacher forcing)."""
+    T = len(ep)
+    closes = np.flatnonzero(ep.actions[:, 6] > 0)
+    first_close = int(closes[0]) if len(closes) else T
+    ts = np.arange(0, T, every)
+    obs = {"agentview": ep.agentview[ts], "wrist": ep.wrist[ts] if ep.wrist is not None else None,
+           "state": ep.state[ts], "instruction": [ep.instruction] * len(ts),
+           "seed": np.full(len(ts), seed), "t": ts}
+    chunk = policy.act(obs)[:, :replan]  # (Q, replan, 7)
+    idx = np.minimum(ts[:, None] + np.arange(replan), T - 1)
+    expert = ep.actions[idx]  # (Q, replan, 7)
+    trans = np.linalg.norm(chunk[..., :3] - expert[..., :3], axis=-1).mean(1)  # (Q,)
+    grip = (np.sign(chunk[..., 6]) == np.sign(expert[..., 6])).mean(1)
+    reach = ts < first_close
+    return {"reach": trans[reach].tolist(), "carry": trans[~reach].tolist(), "grip": grip.tolist(),
+            "expert_reach": np.linalg.norm(expert[reach][..., :3], axis=-1).mean(1).tolist()}
+
+
+def summarize(rows: list[dict]) -> dict:
+    reach = [x for r in rows for x in r["reach"]]
+    carry = [x for r in rows for x in r["carry"]]
+    grip = [x for r in rows for x in r["grip"]]
+    scale = [x for r in rows for x in r["expert_reach"]]
+    mean = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
+    return {"episodes": len(rows), "reach": mean(reach), "carry": mean(carry), "grip": mean(grip),
+            "expert_reach": mean(scale)}
+
+
+def main() -> None:
+    import torch
+
+    from predroute.data.tabletop import SUITES
+    from predroute.data.tabletop.env import generate_episode
+    from predroute.eval.protocol import episode_seed
+    from predroute.io import atomic_text, json_safe
+    from predroute.policies.runner import load_model, load_policy
+    from predroute.provenance import git_commit
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", help="a policy run directory, or RUN/checkpoints/step_N")
+    p.add_argument("--suites", nargs="+", default=["object", "spatial", "goal", "long"])
+    p.add_argument("--per-task", type=int, default=2, help="train and unseen episodes per task")
+    p.add_argument("--every", type=int, default=8, help="steps between policy queries")
+    p.add_argument("--records", default=None, help="an evaluation's records folder: split unseen by outcome")
+    p.add_argument("--out", default=None, help="write open_loop.json here")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    _, cfg = load_model(args.run)
+    policy = load_policy(args.run)
+    size, wrist = cfg.model.image_size, cfg.model.wrist
+    outcome = {}
+    if args.records:
+        for path in Path(args.records).glob("*__none.jsonl"):
+            for line in path.read_text().splitlines():
+                r = json.loads(line)
+                outcome[(r["suite"], int(r["task"]), int(r["trial"]))] = bool(r["success"])
+    print(f"{args.run}: teacher-forced chunks every {args.every} steps, first {policy.replan} actions scored; "
+          f"{args.per_task} train and {args.per_task} unseen episodes per task")
+    print(f"{'suite':<8}{'episodes':<18}{'n':>4}{'|expert|':>10}{'reach err':>11}{'carry err':>11}{'gripper ok':>12}")
+    table = {}
+    for suite in args.suites:
+        tasks = len(SUITES[suite])
+        groups: dict[str, list[dict]] = {"train": [], "unseen": [], "unseen, success": [], "unseen, failure": []}
+        for (task, _k), seed in demo_seeds(cfg.data_seed, suite, args.per_task, tasks).items():
+            ep = generate_episode(suite, task, seed, size, wrist, action_noise=cfg.demo_noise)
+            groups["train"].append(errors(policy, ep, args.every, policy.replan, seed))
+        for task in range(tasks):
+            for k in range(args.per_task):
+                seed = episode_seed(0, suite, task, k)
+                row = errors(policy, generate_episode(suite, task, seed, size, wrist), args.every, policy.replan, seed)
+                groups["unseen"].append(row)
+                if (suite, task, k) in outcome:
+                    groups["unseen, " + ("success" if outcome[suite, task, k] else "failure")].append(row)
+        table[suite] = {name: summarize(rows) for name, rows in groups.items() if rows}
+        for name, s in table[suite].items():
+            print(f"{suite:<8}{name:<18}{s['episodes']:>4}{s['expert_reach']:>10.3f}{s['reach']:>11.3f}{s['carry']:>11.3f}{s['grip']:>12.3f}")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_text(out / "open_loop.json", json.dumps(json_safe(
+            {"run": args.run, "commit": git_commit(), "per_task": args.per_task, "every": args.every,
+             "replan": policy.replan, "table": table}), indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
