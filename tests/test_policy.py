@@ -319,7 +319,7 @@ def test_runner_acts_in_env_units_and_batching_does_not_change_an_episode(tmp_pa
         load_policy(tmp_path / "nowhere")
 
 
-def test_bf16_inference_is_close_to_fp32_but_not_the_same_and_leaves_the_weights(tmp_path, cache):
+def test_bf16_and_noise_scale_inference_options(tmp_path, cache):
     run = train(smoke_cfg(interface="none", steps=2), tmp_path / "run")
     fp32, bf16 = load_policy(run), load_policy(run, precision="bf16")
     x = batch(fp32.model.cfg)
@@ -334,6 +334,15 @@ def test_bf16_inference_is_close_to_fp32_but_not_the_same_and_leaves_the_weights
     np.testing.assert_array_equal(fp32.act(obs), a)  # and the fp32 runner is untouched by it
     with pytest.raises(UserError, match="precision"):
         load_policy(run, precision="fp16")
+    # noise_scale 0: the deterministic flow, the same chunk whatever the episode's noise seed
+    zero = load_policy(run, noise_scale=0.0)
+    same = {k: np.asarray(v)[[0, 0]] for k, v in obs.items()}
+    same["seed"] = np.array([3, 4])
+    det = zero.act(same)
+    np.testing.assert_array_equal(det[0], det[1])
+    assert not np.array_equal(*fp32.act(same))  # with noise the two seeds differ
+    with pytest.raises(UserError, match="noise_scale"):
+        load_policy(run, noise_scale=-1.0)
 
 
 def test_learning_curve_has_one_paired_point_per_kept_checkpoint(tmp_path, cache):

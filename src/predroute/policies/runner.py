@@ -7,7 +7,8 @@ state, samples one action chunk per live episode in one batched forward (the pre
 [-1, 1]. `precision="bf16"` runs that forward under bfloat16 autocast (matrix products and attention in
 bf16, norms and the Euler sum in fp32), as openpi serves pi0; it is faster on CPUs with bf16 matrix units
 but not the fp32 policy bit for bit (`docs/results/eval_speed/`), so it is an opt-in of the evaluation. The flow's initial noise of each episode is drawn from a generator seeded by (episode seed,
-step), so a batched rollout and one episode at a time see the same noise (paired evaluation).
+step), so a batched rollout and one episode at a time see the same noise (paired evaluation);
+`noise_scale` multiplies it (0: the deterministic flow from zero, a "temperature" benchmarks measure).
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ class PolicyRunner:
     """A VLAPolicy with its tokenizer and norm stats behind the evaluator's `reset` / `act`."""
 
     def __init__(self, model, tokenizer: WordTokenizer, norm_stats: dict, name: str = "policy",
-                 replan: int | None = None, num_steps: int | None = None, precision: str = "fp32"):
+                 replan: int | None = None, num_steps: int | None = None, precision: str = "fp32",
+                 noise_scale: float = 1.0):
         cfg = model.cfg
         if precision not in PRECISIONS:
             raise UserError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -49,6 +51,9 @@ class PolicyRunner:
         self.actions, self.states = normalizers(norm_stats)
         self.name, self.replan, self.num_steps = name, int(replan), num_steps
         self.precision = precision
+        self.noise_scale = float(noise_scale)  # 1: pi0's standard-normal start; 0: a deterministic flow
+        if not self.noise_scale >= 0:
+            raise UserError(f"noise_scale: expected a number >= 0, got {noise_scale}")
         self.image_size, self.wrist = cfg.image_size, cfg.wrist
         self.horizon = cfg.action_horizon
 
@@ -63,6 +68,8 @@ class PolicyRunner:
         tokens = torch.from_numpy(self.tokenizer.encode(list(obs["instruction"])))
         state = torch.from_numpy(self.states(np.asarray(obs["state"], np.float32)))
         noise = episode_noise(obs["seed"], obs["t"], (self.horizon, cfg.action_dim))
+        if self.noise_scale != 1.0:
+            noise = noise * self.noise_scale
         wrist = obs.get("wrist") if self.wrist else None
         if self.wrist and wrist is None:
             raise UserError("policy: this policy reads the wrist camera; the environment gave none")
@@ -103,10 +110,11 @@ def load_model(run_dir: str | Path):
 
 
 def load_policy(run_dir: str | Path, replan: int | None = None, num_steps: int | None = None,
-                device: str = "cpu", precision: str = "fp32") -> PolicyRunner:
+                device: str = "cpu", precision: str = "fp32", noise_scale: float = 1.0) -> PolicyRunner:
     """The evaluator's policy for a finished run directory (`predroute train policy --out RUN`)."""
     model, _ = load_model(run_dir)
     run, weights = run_and_weights(run_dir)
     name = run.name if weights.parent.name == "final" else f"{run.name}@{weights.parent.name}"
     return PolicyRunner(model.to(device), WordTokenizer.load(run), load_norm_stats(run), name=name,
-                        replan=replan, num_steps=num_steps, precision=precision)
+                        replan=replan, num_steps=num_steps, precision=precision,
+                        noise_scale=noise_scale)
