@@ -87,11 +87,12 @@ def main() -> None:
     p.add_argument("--per-task", type=int, default=2, help="train and unseen episodes per task")
     p.add_argument("--every", type=int, default=8, help="steps between policy queries")
     p.add_argument("--records", default=None, help="an evaluation's records folder: split unseen by outcome")
+    p.add_argument("--noise-scale", type=float, default=1.0, help="the flow's initial noise times this (0: deterministic)")
     p.add_argument("--out", default=None, help="write open_loop.json here")
     args = p.parse_args()
     torch.set_num_threads(1)
     _, cfg = load_model(args.run)
-    policy = load_policy(args.run)
+    policy = load_policy(args.run, noise_scale=args.noise_scale)
     size, wrist = cfg.model.image_size, cfg.model.wrist
     outcome = {}
     if args.records:
@@ -100,7 +101,7 @@ def main() -> None:
                 r = json.loads(line)
                 outcome[(r["suite"], int(r["task"]), int(r["trial"]))] = bool(r["success"])
     print(f"{args.run}: teacher-forced chunks every {args.every} steps, first {policy.replan} actions scored; "
-          f"{args.per_task} train and {args.per_task} unseen episodes per task")
+          f"{args.per_task} train and {args.per_task} unseen episodes per task; noise scale {args.noise_scale}")
     print(f"{'suite':<8}{'episodes':<18}{'n':>4}{'|expert|':>10}{'reach err':>11}{'carry err':>11}{'gripper ok':>12}")
     table = {}
     for suite in args.suites:
@@ -124,7 +125,7 @@ def main() -> None:
         out.mkdir(parents=True, exist_ok=True)
         atomic_text(out / "open_loop.json", json.dumps(json_safe(
             {"run": args.run, "commit": git_commit(), "per_task": args.per_task, "every": args.every,
-             "replan": policy.replan, "table": table}), indent=1) + "\n")
+             "replan": policy.replan, "noise_scale": args.noise_scale, "table": table}), indent=1) + "\n")
 
 
 if __name__ == "__main__":
