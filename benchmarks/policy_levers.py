@@ -11,7 +11,9 @@ is in OUT/runs/<variant>/curve/.
     OMP_NUM_THREADS=1 python benchmarks/policy_levers.py --out runs/levers --jobs 2 \
         --variants base aug4 dart005 --steps 8000 --every 1000 --trials 2
 
-A variant is a name from VARIANTS; `base` is the `cpu` preset itself. Training time depends on the
+A variant is a name from VARIANTS; `base` is the `cpu` preset itself. NAME_initvision is variant NAME
+with its vision tower started from --init-vision (a forecasting run's visual stream), so
+`--variants base base_initvision --init-vision RUN` puts both curves in one table. Training time depends on the
 load of the machine: the table gives minutes and seconds per step as the runs logged them.
 """
 
@@ -33,9 +35,20 @@ VARIANTS = {  # name -> (model fields, PolicyTrainConfig fields) changed from th
 }
 
 
+INIT_SUFFIX = "_initvision"
+
+
+def split_variant(name: str) -> tuple[str, bool]:
+    """"base_initvision" -> ("base", True); "aug4" -> ("aug4", False)."""
+    return (name[: -len(INIT_SUFFIX)], True) if name.endswith(INIT_SUFFIX) else (name, False)
+
+
 def variant_config(name: str, steps: int, seed: int, init_vision: str | None = None, preset: str = "cpu"):
+    """The config of variant `name`; a NAME_initvision variant starts its tower from `init_vision`."""
     from predroute.train.presets import get_policy_preset
 
+    name, uses_init = split_variant(name)
+    init_vision = init_vision if uses_init else None
     model_kw, train_kw = VARIANTS[name]
     cfg = get_policy_preset(preset)
     keep = max(1, steps // cfg.checkpoint_every)
@@ -56,7 +69,7 @@ def train_and_curve(name: str, steps: int, seed: int, root: str, every: int, tri
 
     torch.set_num_threads(1)
     cfg = variant_config(name, steps, seed, init_vision, preset)
-    run = Path(root) / "runs" / (name if init_vision is None else f"{name}_initvision")
+    run = Path(root) / "runs" / name
     train(cfg, run)
     curve = learning_curve(run.resolve(), trials=trials, every=every)  # one policy path however the run is reached
     log = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
@@ -107,7 +120,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--every", type=int, default=1000, help="evaluate the checkpoints at multiples of this step")
     ap.add_argument("--trials", type=int, default=2, help="episodes per task at each checkpoint")
-    ap.add_argument("--init-vision", default=None, help="a forecasting run whose visual stream starts every variant")
+    ap.add_argument("--init-vision", default=None,
+                    help="a forecasting run whose visual stream starts the NAME_initvision variants")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--preset", default="cpu", help="the preset the variants change (smoke: a quick check)")
     args = ap.parse_args()
@@ -116,9 +130,15 @@ def main() -> None:
     from predroute.provenance import provenance
     from predroute.studies.workers import run_tasks
 
-    unknown = [v for v in args.variants if v not in VARIANTS]
+    unknown = [v for v in args.variants if split_variant(v)[0] not in VARIANTS]
     if unknown:
-        raise SystemExit(f"--variants: unknown {unknown}; expected some of {sorted(VARIANTS)}")
+        raise SystemExit(f"--variants: unknown {unknown}; expected some of {sorted(VARIANTS)}, each optionally "
+                         f"with {INIT_SUFFIX}")
+    with_init = [v for v in args.variants if split_variant(v)[1]]
+    if with_init and args.init_vision is None:
+        raise SystemExit(f"--variants {' '.join(with_init)}: need --init-vision RUN (a forecasting run)")
+    if args.init_vision is not None and not with_init:
+        raise SystemExit(f"--init-vision: applies to NAME{INIT_SUFFIX} variants; none is in --variants")
     tasks = {v: (v, args.steps, args.seed, args.out, args.every, args.trials, args.init_vision, args.preset)
              for v in args.variants}
     try:
@@ -130,7 +150,9 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_json(out / "levers.json", {"rows": [rows[v] for v in args.variants],
-                                      "provenance": provenance(variants={v: VARIANTS[v] for v in args.variants})},
+                                      "provenance": provenance(variants={v: VARIANTS[split_variant(v)[0]]
+                                                                         for v in args.variants},
+                                                               init_vision=args.init_vision)},
                 indent=1)
     plot([rows[v] for v in args.variants], out / "levers.png", args.trials)
     atomic_text(out / "levers.md", f"Unperturbed closed-loop success (%) of `{args.preset}` policy variants over the "
