@@ -148,6 +148,7 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
                 device: str = "cpu", precision: str = "fp32") -> EvalConfig:
     """Check the command's arguments (one-line UserErrors) and resolve them into an EvalConfig."""
     from predroute.eval.baselines import policy_needs
+    from predroute.policies.config import PRECISIONS
 
     if (run is None) == (policy is None):
         raise UserError("RUN / --policy: give either a trained policy's run directory or --policy expert|random")
@@ -158,8 +159,8 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
             raise UserError(f"{flag}: expected an integer >= {low}, got {value}")
     if replan is not None and replan < 1:
         raise UserError(f"--replan: expected a positive number of actions per chunk, got {replan}")
-    if precision not in ("fp32", "bf16"):
-        raise UserError(f"--precision: expected fp32 or bf16, got {precision!r}")
+    if precision not in PRECISIONS:
+        raise UserError(f"--precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
     if policy is not None and precision != "fp32":
         raise UserError(f"--precision {precision}: only a trained policy (RUN) has an inference precision; "
                         f"--policy {policy} is scripted")

@@ -5,9 +5,10 @@
 state, samples one action chunk per live episode in one batched forward (the prefix once, then
 `num_steps` Euler steps of the expert) and returns it in LIBERO's delta end-effector units, clipped to
 [-1, 1]. `precision="bf16"` runs that forward under bfloat16 autocast (matrix products and attention in
-bf16, norms and the Euler sum in fp32), as openpi serves pi0; it is faster on CPUs with bf16 matrix units
-but not the fp32 policy bit for bit (`docs/results/eval_speed/`), so it is an opt-in of the evaluation. The flow's initial noise of each episode is drawn from a generator seeded by (episode seed,
-step), so a batched rollout and one episode at a time see the same noise (paired evaluation);
+bf16, norms and the Euler sum in fp32), as openpi serves pi0; it is faster on CPUs with bf16 matrix
+units but not the fp32 policy bit for bit (`docs/results/eval_speed/`), so it is an opt-in of the
+evaluation. The flow's initial noise of each episode is drawn from a generator seeded by (episode
+seed, step), so a batched rollout and one episode at a time see the same noise (paired evaluation);
 `noise_scale` multiplies it (0: the deterministic flow from zero, a "temperature" benchmarks measure).
 """
 
@@ -18,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from predroute.errors import UserError
+from predroute.errors import UserError, check_number
+from predroute.policies.config import PRECISIONS
 from predroute.policies.normalize import load_norm_stats, normalizers
 from predroute.policies.tokenizer import WordTokenizer
 
-PRECISIONS = ("fp32", "bf16")
 NOISE_STREAM = 0x5EED  # keeps the evaluation noise apart from any other use of the episode seed
 
 
@@ -50,10 +51,9 @@ class PolicyRunner:
         self.model, self.tokenizer = model.eval(), tokenizer
         self.actions, self.states = normalizers(norm_stats)
         self.name, self.replan, self.num_steps = name, int(replan), num_steps
-        self.precision = precision
+        check_number("noise_scale", noise_scale, low=0)
+        self.precision, self.device_type = precision, next(model.parameters()).device.type
         self.noise_scale = float(noise_scale)  # 1: pi0's standard-normal start; 0: a deterministic flow
-        if not self.noise_scale >= 0:
-            raise UserError(f"noise_scale: expected a number >= 0, got {noise_scale}")
         self.image_size, self.wrist = cfg.image_size, cfg.wrist
         self.horizon = cfg.action_horizon
 
@@ -73,8 +73,7 @@ class PolicyRunner:
         wrist = obs.get("wrist") if self.wrist else None
         if self.wrist and wrist is None:
             raise UserError("policy: this policy reads the wrist camera; the environment gave none")
-        device = next(self.model.parameters()).device.type
-        with torch.autocast(device, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+        with torch.autocast(self.device_type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             out = self.model.sample_actions(obs["agentview"], tokens, state, noise, wrist, self.num_steps)
         actions = self.actions.inverse(out.float().cpu().numpy().reshape(b, self.horizon, cfg.action_dim))
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
