@@ -17,6 +17,18 @@ Small train error with a large unseen error means the policy memorizes rather th
 errors on both with closed-loop failures mean compounding error (the regime DART addresses). With
 --records the unseen episodes are split by their closed-loop outcome in an evaluation folder.
 
+The expert's own floor (--floor K). The expert draws per-episode parameters (speed, waypoint
+jitter, hover height, grasp offsets, a smooth action noise) that no single observation reveals, so
+even a perfect policy cannot predict its next actions exactly. At every reach query, K re-seeded
+experts are started on a copy of the world in the recorded expert's own approach segment
+(`ScriptedExpert(skip=...)`), and their next --replan actions are compared with the recorded ones,
+split into the `approach` (to a jittered point above the object) and the `final` approach (onto the
+hover point, then the descent):
+- `one draw`: the mean error of one re-seeded expert, the error of a policy that samples the
+  expert's own distribution;
+- `mean of K`: the error of the mean of the K draws, near the best deterministic predictor;
+- `policy`: the policy's error on those same queries, like for like.
+
     OMP_NUM_THREADS=1 python benchmarks/policy_open_loop.py RUN [--suites object goal] [--per-task 2] \\
         [--records RUN/curve/step_0008000/records]
 """
@@ -32,6 +44,8 @@ import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+from predroute.data.tabletop.expert import ScriptedExpert  # noqa: E402
 
 
 def demo_seeds(data_seed: int, suite: str, per_task: int, tasks: int) -> dict[tuple[int, int], int]:
@@ -61,14 +75,96 @@ def errors(policy, ep, every: int, replan: int, seed: int) -> dict:
             "expert_reach": np.linalg.norm(expert[reach][..., :3], axis=-1).mean(1).tolist()}
 
 
+class SegmentExpert(ScriptedExpert):
+    """The scripted expert, counting its waypoint segments (`segment`: 1 the approach, 2 onto the
+    hover point, 3 the descent, then the grasp and the rest). Counting draws nothing."""
+
+    def __init__(self, scene, seed: int, skip: int = 0):
+        super().__init__(scene, seed, skip)
+        self.segment = skip
+
+    def _goto(self, *args, **kwargs):
+        self.segment += 1
+        yield from super()._goto(*args, **kwargs)
+
+
+PHASES = {"approach": (1,), "final": (2, 3)}
+
+
+def floor_queries(suite: str, task: int, seed: int, every: int, replan: int, draws: int,
+                  action_noise: float = 0.0) -> dict:
+    """The expert floor of one episode (see the module docstring), on the world alone (no rendering):
+    {"t": reach query steps, "segment": the recorded expert's segment there, "recorded": (Q, replan,
+    7), "draws": (Q, K, replan, 7)}. Re-seeded experts use seeds above 2^32, which no demonstration
+    or evaluation trial uses."""
+    import copy
+
+    from predroute.data.tabletop.env import TabletopEnv
+
+    if not 1 <= draws <= 1000:
+        raise SystemExit(f"--floor: expected 1 to 1000 re-seeded experts, got {draws}")
+    if action_noise:
+        raise SystemExit("--floor: DART-noised demonstrations are not supported (the replay needs the noise)")
+    env = TabletopEnv(suite, task, 16, False)
+    env.reset(seed)
+    world, expert = env.world, SegmentExpert(env.scene, seed)
+    actions, segments, starts = [], [], {}
+    while len(actions) < env.max_steps and not world.success():
+        if len(actions) % every == 0:
+            starts[len(actions)] = copy.deepcopy(world)
+        actions.append(expert.act(world))
+        segments.append(expert.segment)
+        world.step(actions[-1])
+    actions = np.asarray(actions)
+    closes = np.flatnonzero(actions[:, 6] > 0)
+    first_close = int(closes[0]) if len(closes) else len(actions)
+    ts = np.asarray([q for q in starts if q < first_close and q + replan <= len(actions) and segments[q] <= 3], int)
+    out = np.zeros((len(ts), draws, replan, 7), np.float32)
+    for i, q in enumerate(ts):
+        for j in range(draws):
+            w = copy.deepcopy(starts[q])
+            other = SegmentExpert(env.scene, 2**32 + seed * 1000 + j, skip=segments[q] - 1)
+            for r in range(replan):
+                out[i, j, r] = other.act(w)
+                w.step(out[i, j, r])
+    recorded = actions[ts[:, None] + np.arange(replan)] if len(ts) else np.zeros((0, replan, 7), np.float32)
+    return {"t": ts, "segment": np.asarray(segments)[ts], "recorded": recorded, "draws": out}
+
+
+def floor_errors(policy, ep, fq: dict, seed: int) -> dict:
+    """{phase: {"one", "mean", "policy": per-query translation errors}} on the reach queries `fq` of
+    episode `ep`: one re-seeded expert, the mean of the draws, and the policy."""
+    ts = fq["t"]
+    out = {phase: {"one": [], "mean": [], "policy": []} for phase in PHASES}
+    if not len(ts):
+        return out
+    np.testing.assert_allclose(fq["recorded"], ep.actions[ts[:, None] + np.arange(fq["recorded"].shape[1])],
+                               atol=1e-6, err_msg="the world-only replay must reproduce the demonstration")
+    rec, draws = fq["recorded"][..., :3], fq["draws"][..., :3]
+    obs = {"agentview": ep.agentview[ts], "wrist": ep.wrist[ts] if ep.wrist is not None else None,
+           "state": ep.state[ts], "instruction": [ep.instruction] * len(ts), "seed": np.full(len(ts), seed), "t": ts}
+    chunk = policy.act(obs)[:, :rec.shape[1], :3]
+    scores = {"one": np.linalg.norm(draws - rec[:, None], axis=-1).mean(-1).mean(1),
+              "mean": np.linalg.norm(draws.mean(1) - rec, axis=-1).mean(-1),
+              "policy": np.linalg.norm(chunk - rec, axis=-1).mean(-1)}
+    for phase, segs in PHASES.items():
+        sel = np.isin(fq["segment"], segs)
+        out[phase] = {k: v[sel].tolist() for k, v in scores.items()}
+    return out
+
+
 def summarize(rows: list[dict]) -> dict:
     reach = [x for r in rows for x in r["reach"]]
     carry = [x for r in rows for x in r["carry"]]
     grip = [x for r in rows for x in r["grip"]]
     scale = [x for r in rows for x in r["expert_reach"]]
     mean = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
-    return {"episodes": len(rows), "reach": mean(reach), "carry": mean(carry), "grip": mean(grip),
-            "expert_reach": mean(scale)}
+    out = {"episodes": len(rows), "reach": mean(reach), "carry": mean(carry), "grip": mean(grip),
+           "expert_reach": mean(scale)}
+    if rows and "floor" in rows[0]:
+        out["floor"] = {phase: {**{k: mean([x for r in rows for x in r["floor"][phase][k]]) for k in ("one", "mean", "policy")},
+                                "queries": sum(len(r["floor"][phase]["one"]) for r in rows)} for phase in PHASES}
+    return out
 
 
 def main() -> None:
@@ -88,6 +184,8 @@ def main() -> None:
     p.add_argument("--every", type=int, default=8, help="steps between policy queries")
     p.add_argument("--records", default=None, help="an evaluation's records folder: split unseen by outcome")
     p.add_argument("--noise-scale", type=float, default=1.0, help="the flow's initial noise times this (0: deterministic)")
+    p.add_argument("--floor", type=int, default=0, metavar="K",
+                   help="also measure the expert's own floor with K re-seeded experts (0: off)")
     p.add_argument("--out", default=None, help="write open_loop.json here")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -103,29 +201,40 @@ def main() -> None:
     print(f"{args.run}: teacher-forced chunks every {args.every} steps, first {policy.replan} actions scored; "
           f"{args.per_task} train and {args.per_task} unseen episodes per task; noise scale {args.noise_scale}")
     print(f"{'suite':<8}{'episodes':<18}{'n':>4}{'|expert|':>10}{'reach err':>11}{'carry err':>11}{'gripper ok':>12}")
+    def score(ep, suite, task, seed):
+        row = errors(policy, ep, args.every, policy.replan, seed)
+        if args.floor:
+            fq = floor_queries(suite, task, seed, args.every, policy.replan, args.floor, cfg.demo_noise)
+            row["floor"] = floor_errors(policy, ep, fq, seed)
+        return row
+
     table = {}
     for suite in args.suites:
         tasks = len(SUITES[suite])
         groups: dict[str, list[dict]] = {"train": [], "unseen": [], "unseen, success": [], "unseen, failure": []}
         for (task, _k), seed in demo_seeds(cfg.data_seed, suite, args.per_task, tasks).items():
             ep = generate_episode(suite, task, seed, size, wrist, action_noise=cfg.demo_noise)
-            groups["train"].append(errors(policy, ep, args.every, policy.replan, seed))
+            groups["train"].append(score(ep, suite, task, seed))
         for task in range(tasks):
             for k in range(args.per_task):
                 seed = episode_seed(0, suite, task, k)
-                row = errors(policy, generate_episode(suite, task, seed, size, wrist), args.every, policy.replan, seed)
+                row = score(generate_episode(suite, task, seed, size, wrist), suite, task, seed)
                 groups["unseen"].append(row)
                 if (suite, task, k) in outcome:
                     groups["unseen, " + ("success" if outcome[suite, task, k] else "failure")].append(row)
         table[suite] = {name: summarize(rows) for name, rows in groups.items() if rows}
         for name, s in table[suite].items():
             print(f"{suite:<8}{name:<18}{s['episodes']:>4}{s['expert_reach']:>10.3f}{s['reach']:>11.3f}{s['carry']:>11.3f}{s['grip']:>12.3f}")
+            for phase, f in s.get("floor", {}).items():
+                print(f"{'':<10}{phase + ':':<10}{f['queries']:>4} queries, expert floor: one draw {f['one']:.3f}, "
+                      f"mean of {args.floor} {f['mean']:.3f}; policy {f['policy']:.3f}")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         atomic_text(out / "open_loop.json", json.dumps(json_safe(
             {"run": args.run, "commit": git_commit(), "per_task": args.per_task, "every": args.every,
-             "replan": policy.replan, "noise_scale": args.noise_scale, "table": table}), indent=1) + "\n")
+             "replan": policy.replan, "noise_scale": args.noise_scale, "floor_draws": args.floor,
+             "table": table}), indent=1) + "\n")
 
 
 if __name__ == "__main__":

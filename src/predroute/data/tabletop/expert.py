@@ -19,9 +19,16 @@ TOL = 0.003  # waypoint reached (metres)
 
 
 class ScriptedExpert:
-    """`act(world) -> (7,) float32`; deterministic given (scene, seed) and the world it observes."""
+    """`act(world) -> (7,) float32`; deterministic given (scene, seed) and the world it observes.
 
-    def __init__(self, scene: Scene, seed: int):
+    `skip` (0, 1 or 2) starts the plan later: the first pick's first `skip` approach segments (to a
+    jittered point above the object, then to the hover point over it) are left out, so an expert
+    started mid-approach continues where a demonstration is (the open-loop benchmark's floor)."""
+
+    def __init__(self, scene: Scene, seed: int, skip: int = 0):
+        if skip not in (0, 1, 2):
+            raise ValueError(f"skip: expected 0, 1 or 2 approach segments, got {skip!r}")
+        self.skip = skip
         rng = np.random.default_rng([int(seed), STREAM_EXPERT, SUITE_INDEX[scene.suite], scene.task_id])
         self.rng = rng
         self.speed = rng.uniform(0.0075, 0.0125)  # metres per step at cruise
@@ -84,8 +91,11 @@ class ScriptedExpert:
             gz = base[2] + np.clip(self.grasp_frac[i] * body.height, 0.012, body.height - 0.012)
             gz = max(gz, FINGER_BELOW + 0.004)
             top = base[2] + body.height + self.hover
-            yield from self._goto(world, [gxy[0], gxy[1], max(top, world.eef[2] * 0.6 + top * 0.4)], False)
-            yield from self._goto(world, [gxy[0], gxy[1], top], False, jitter=False)
+            skip = self.skip if (i, attempt) == (0, 0) else 0
+            if skip < 1:
+                yield from self._goto(world, [gxy[0], gxy[1], max(top, world.eef[2] * 0.6 + top * 0.4)], False)
+            if skip < 2:
+                yield from self._goto(world, [gxy[0], gxy[1], top], False, jitter=False)
             yield from self._goto(world, [gxy[0], gxy[1], gz], False, jitter=False)
             yield from self._hold(True, 7)
             if world.grasped == k:
