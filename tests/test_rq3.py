@@ -165,6 +165,19 @@ def test_a_killed_evaluation_resumes_with_only_its_missing_episodes(study):
     assert full["study"]["audited_now"] == [] and {t: (out / t).read_text() for t in tables} == tables
 
 
+def test_bf16_evaluations_are_their_own_and_reuse_the_trained_runs(study, tmp_path):
+    import shutil
+
+    out, kw, first = study
+    shutil.copytree(out / "runs", tmp_path / "runs")
+    bf16 = rq3.main(**{**kw, "out": str(tmp_path), "precision": "bf16", "diagnostics": False})
+    names = sorted(rq3.run_name(v, s) for s in SEEDS for v in VARIANTS)
+    assert bf16["study"]["trained_now"] == [] and sorted(bf16["study"]["evaluated_now"]) == names
+    assert bf16["study"]["precision"] == "bf16" and first["study"]["precision"] == "fp32"
+    assert {c["precision"] for c in bf16["eval_config"].values()} == {"bf16"}
+    assert {c["precision"] for c in first["eval_config"].values()} == {"fp32"}
+
+
 def test_index_offsets_anchored_constant_native_follow_the_instruction(study):
     _, _, res = study
     cfg = POLICY_PRESETS["smoke"].model

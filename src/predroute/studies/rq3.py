@@ -73,7 +73,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
          data: str | None = None, out: str = "runs/rq3", jobs: int = 2, trials: int = 10,
          suites: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None,
          backend: str = "tabletop", eval_seed: int = 0, videos: int = 0, device: str = "cpu",
-         diagnostics: bool = True) -> dict:
+         precision: Literal["fp32", "bf16"] = "fp32", diagnostics: bool = True) -> dict:
     """RQ3: train the six policy variants per seed, evaluate them closed loop, write Table 1, Table D.1
     and Figure D.2; with --diagnostics also Table D.3 (credit), Table D.4 (layer probes) and the association.
 
@@ -91,6 +91,8 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         eval_seed: evaluation seed: the same paired episodes for every variant and training seed.
         videos: rollout GIFs per evaluation cell.
         device: where the evaluated policies run (cpu, cuda).
+        precision: policy inference of the evaluations: fp32, or bf16 autocast (faster on CPUs with
+            bf16 matrix units; part of each evaluation's identity, so switching re-evaluates).
         diagnostics: credit through the VLA, layer probes and the association for every run
             (`studies.rq3_audit`; cached per run); --no-diagnostics leaves them out.
     """
@@ -102,13 +104,14 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
     root = Path(out)
     planned = {(v, s): (root / "runs" / run_name(v, s), run_config(preset, v, s, data)) for s in seeds for v in variants}
     trained = train_runs(planned, root, jobs)
-    evals, evaluated = evaluate_runs(planned, root, jobs, trials, suites, conditions, backend, eval_seed, videos, device)
+    evals, evaluated = evaluate_runs(planned, root, jobs, trials, suites, conditions, backend, eval_seed, videos, device,
+                                     precision)
     audit, audited = rq3_audit.audit_runs(planned, root, preset, jobs) if diagnostics else (None, [])
     first_cfg = next(iter(planned.values()))[1]
     offsets = index_offsets(first_cfg.model, training_instructions(first_cfg))
     results = {
         "study": dict(preset=preset, seeds=list(seeds), variants=list(variants), data=data, trials=trials,
-                      backend=backend, eval_seed=eval_seed, jobs=jobs, commit=git_commit(),
+                      backend=backend, eval_seed=eval_seed, precision=precision, jobs=jobs, commit=git_commit(),
                       wall_s=None, trained_now=trained, evaluated_now=evaluated, audited_now=audited),
         "train_config": {run_name(*k): asdict(cfg) for k, (_, cfg) in planned.items()},
         "eval_config": {run_name(*k): asdict(e["cfg"]) for k, e in evals.items()},
@@ -214,7 +217,7 @@ def finished_evaluation(cfg, eval_root: Path) -> dict | None:
 
 
 def evaluate_runs(planned: dict, root: Path, jobs: int, trials: int, suites, conditions, backend: str,
-                  eval_seed: int, videos: int, device: str) -> tuple[dict, list[str]]:
+                  eval_seed: int, videos: int, device: str, precision: str = "fp32") -> tuple[dict, list[str]]:
     """({(variant, seed): {"cfg", "root", "results"}}, names evaluated now): every run's evaluation,
     read where finished, else run (or resumed through its records) `jobs` at a time."""
     from predroute.eval.evaluate import make_config
@@ -222,7 +225,8 @@ def evaluate_runs(planned: dict, root: Path, jobs: int, trials: int, suites, con
 
     evals, todo = {}, {}
     for key, (run_dir, _) in planned.items():
-        cfg = make_config(str(run_dir), None, suites, conditions, trials, eval_seed, None, backend, 0, videos, device)
+        cfg = make_config(str(run_dir), None, suites, conditions, trials, eval_seed, None, backend, 0, videos, device,
+                          precision)
         eval_root = root / "eval" / run_name(*key)
         evals[key] = {"cfg": cfg, "root": eval_root, "results": finished_evaluation(cfg, eval_root)}
         if evals[key]["results"] is None:
