@@ -31,6 +31,7 @@ VARIANTS = {  # name -> (model fields, PolicyTrainConfig fields) changed from th
     "lr1e-3": ({}, {"lr": 1e-3}),
     "nowrist": ({"wrist": False}, {}),  # main camera only: a shorter prefix, a faster step
     "demos50": ({}, {"demos_per_task": 50}),
+    "history8": ({"state_history": 8}, {}),  # the state's change over the last 8 steps (= replan)
     "vision": ({"interface": "vision"}, {}),  # the forecasting variant beside the baseline
 }
 

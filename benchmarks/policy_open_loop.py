@@ -56,16 +56,23 @@ def demo_seeds(data_seed: int, suite: str, per_task: int, tasks: int) -> dict[tu
     return {(i % tasks, i // tasks): episode_seed(data_seed, i) for i in range(per_task * tasks)}
 
 
+def teacher_obs(policy, ep, ts: np.ndarray, seed: int) -> dict:
+    """The policy's batched obs at steps ts of the expert's episode (the state k steps before too,
+    for a policy with state_history k)."""
+    k = getattr(getattr(policy, "model", None), "cfg", None)
+    k = getattr(k, "state_history", 0)
+    return {"agentview": ep.agentview[ts], "wrist": ep.wrist[ts] if ep.wrist is not None else None,
+            "state": ep.state[ts], "state_before": ep.state[np.maximum(ts - k, 0)],
+            "instruction": [ep.instruction] * len(ts), "seed": np.full(len(ts), seed), "t": ts}
+
+
 def errors(policy, ep, every: int, replan: int, seed: int) -> dict:
     """Per-query errors of `policy` on episode `ep` (teacher forcing)."""
     T = len(ep)
     closes = np.flatnonzero(ep.actions[:, 6] > 0)
     first_close = int(closes[0]) if len(closes) else T
     ts = np.arange(0, T, every)
-    obs = {"agentview": ep.agentview[ts], "wrist": ep.wrist[ts] if ep.wrist is not None else None,
-           "state": ep.state[ts], "instruction": [ep.instruction] * len(ts),
-           "seed": np.full(len(ts), seed), "t": ts}
-    chunk = policy.act(obs)[:, :replan]  # (Q, replan, 7)
+    chunk = policy.act(teacher_obs(policy, ep, ts, seed))[:, :replan]  # (Q, replan, 7)
     idx = np.minimum(ts[:, None] + np.arange(replan), T - 1)
     expert = ep.actions[idx]  # (Q, replan, 7)
     trans = np.linalg.norm(chunk[..., :3] - expert[..., :3], axis=-1).mean(1)  # (Q,)
@@ -141,9 +148,7 @@ def floor_errors(policy, ep, fq: dict, seed: int) -> dict:
     np.testing.assert_allclose(fq["recorded"], ep.actions[ts[:, None] + np.arange(fq["recorded"].shape[1])],
                                atol=1e-6, err_msg="the world-only replay must reproduce the demonstration")
     rec, draws = fq["recorded"][..., :3], fq["draws"][..., :3]
-    obs = {"agentview": ep.agentview[ts], "wrist": ep.wrist[ts] if ep.wrist is not None else None,
-           "state": ep.state[ts], "instruction": [ep.instruction] * len(ts), "seed": np.full(len(ts), seed), "t": ts}
-    chunk = policy.act(obs)[:, :rec.shape[1], :3]
+    chunk = policy.act(teacher_obs(policy, ep, ts, seed))[:, :rec.shape[1], :3]
     scores = {"one": np.linalg.norm(draws - rec[:, None], axis=-1).mean(-1).mean(1),
               "mean": np.linalg.norm(draws.mean(1) - rec, axis=-1).mean(-1),
               "policy": np.linalg.norm(chunk - rec, axis=-1).mean(-1)}

@@ -459,3 +459,75 @@ def test_init_vision_copies_a_forecasting_runs_visual_stream_into_tower_and_targ
     wide, _ = fake_run("wide", **{**tower, "width": 2 * SMOKE.vision_width, "heads": 2})
     with pytest.raises(UserError, match="does not fit the policy's vision tower"):
         init_vision_tower(model("none"), wide)
+
+
+def test_state_history_sampler_runner_memory_and_replan(tmp_path, cache):
+    from predroute.policies.data import PolicySampler
+    from predroute.policies.normalize import with_history
+
+    run = train(smoke_cfg(interface="none", steps=2, state_history=2), tmp_path / "run")
+    with pytest.raises(UserError, match="replan"):
+        load_policy(run, replan=3)  # it reads the state 2 steps back, so it replans every 2
+    policy = load_policy(run, replan=2)
+    assert policy.model.state_proj.in_features == 14
+    # the sampler: [state_t, state_t - state_{max(t - 2, 0)}], normalized
+    from predroute.policies.data import load_policy_episodes, policy_data_paths
+    from predroute.policies.normalize import compute_norm_stats
+    from predroute.policies.tokenizer import WordTokenizer
+
+    cfg = load_config(run / "config.json")
+    eps = load_policy_episodes(policy_data_paths(cfg), cfg)[:2]
+    sampler = PolicySampler(eps, cfg.model, WordTokenizer.fit([e.instruction for e in eps], 24, 512),
+                            compute_norm_stats(eps))
+    rows = np.array([[0, 0], [0, 1], [0, 5], [1, 7]])
+    got = sampler.batch(rows)["state"]
+    norm = sampler.states
+    want = np.stack([with_history(norm[e][t], norm[e][max(t - 2, 0)]) for e, t in rows])
+    np.testing.assert_array_equal(got, want)
+    assert not got[0, 7:].any() and np.abs(got[2, 7:]).max() > 0  # no change at t = 0; a change at t = 5
+    # the runner remembers each episode's previous state: a call at t=2 equals passing it explicitly
+    x = batch(policy.model.cfg, b=2)
+    s0, s2 = np.full((2, 7), 0.1, np.float32), np.full((2, 7), 0.3, np.float32)
+    base = {"agentview": x["images"].numpy(), "wrist": x["wrist"].numpy(), "instruction": ["pick up the bowl"] * 2,
+            "seed": np.array([5, 6])}
+    policy.reset(base["seed"])
+    policy.act({**base, "state": s0, "t": np.array([0, 0])})
+    remembered = policy.act({**base, "state": s2, "t": np.array([2, 2])})
+    explicit = load_policy(run, replan=2).act({**base, "state": s2, "state_before": s0, "t": np.array([2, 2])})
+    np.testing.assert_array_equal(remembered, explicit)
+    other = load_policy(run, replan=2).act({**base, "state": s2, "state_before": s2, "t": np.array([2, 2])})
+    assert not np.array_equal(remembered, other)  # the model reads the change
+    with pytest.raises(UserError, match="every 2 steps"):
+        policy.act({**base, "state": s2, "t": np.array([5, 5])})
+    policy.reset(base["seed"])
+    with pytest.raises(UserError, match="without its state"):
+        policy.act({**base, "state": s2, "t": np.array([4, 4])})
+    with pytest.raises(UserError, match="state_history"):
+        smoke_cfg(state_history=-1)
+    # closed loop: the evaluator's rollout drives the memory; batched equals one episode at a time
+    from predroute.eval.protocol import episode_seed
+    from predroute.eval.runner import rollout
+    from predroute.eval.tabletop import TabletopBatchEnv
+
+    class Recording:  # the runner, keeping every chunk it returned under (episode seed, step)
+        def __init__(self):
+            self.inner, self.chunks = load_policy(run, replan=2), {}
+            self.name, self.replan = "recording", 2
+
+        def reset(self, seeds):
+            self.inner.reset(seeds)
+
+        def act(self, obs):
+            out = self.inner.act(obs)
+            self.chunks.update({(int(s), int(t)): c for s, t, c in zip(obs["seed"], obs["t"], out, strict=True)})
+            return out
+
+    seeds = [episode_seed(0, "object", t, 0) for t in (0, 1)]
+    both = Recording()
+    rollout(TabletopBatchEnv("object", "none", 32, True, max_steps=9), both, [0, 1], [0, 0], seeds)
+    for task, seed in zip((0, 1), seeds, strict=True):
+        alone = Recording()
+        rollout(TabletopBatchEnv("object", "none", 32, True, max_steps=9), alone, [task], [0], [seed])
+        assert sorted(t for s, t in alone.chunks) == [0, 2, 4, 6, 8]
+        for key, chunk in alone.chunks.items():
+            np.testing.assert_allclose(both.chunks[key], chunk, atol=1e-5)

@@ -338,7 +338,8 @@ def layer_features(policy, bank: FrameBank, layers: Sequence[int] | None = None,
     if model.cfg.wrist and bank.wrist is None:
         raise UserError("probes: this policy reads the wrist camera; the frame bank has none (build it with wrist=True)")
     tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions]))
-    states = torch.from_numpy(runner.states(bank.states.astype(np.float32)))
+    # a state_history policy reads the bank's frames as episode starts (no change of state yet)
+    states = torch.from_numpy(runner.state_inputs({"state": bank.states, "state_before": bank.states}))
     parts: dict[int, list[Tensor]] = {x: [] for x in layers}
     model.eval()
     for start in range(0, len(bank), batch):

@@ -31,6 +31,7 @@ class PolicyConfig:
     max_lang: int = 24  # language tokens per instruction (padded; longer instructions are cut)
     wrist: bool = True  # the eye-in-hand camera enters the prefix
     state_dim: int = 7  # proprioceptive state (eef xyz, axis-angle, gripper opening)
+    state_history: int = 0  # k > 0: the state token also reads the state's change over the last k steps
     action_dim: int = 7  # LIBERO delta end-effector actions
     action_horizon: int = 16  # H: actions per chunk
     time_conditioning: str = "adanorm"  # "adanorm" (pi0.5) | "concat" (pi0)
@@ -62,6 +63,8 @@ class PolicyConfig:
         for name in ("mlp_ratio", "rope_base"):
             if not math.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise UserError(f"PolicyConfig.{name}: expected a finite number > 0, got {getattr(self, name)}")
+        if not isinstance(self.state_history, int) or self.state_history < 0:
+            raise UserError(f"PolicyConfig.state_history: expected an integer >= 0 (steps; 0: off), got {self.state_history!r}")
         for name in ("action_horizon", "num_steps", "horizon", "max_lang", "depth", "vision_depth", "width",
                      "heads", "vision_width", "vision_heads", "expert_width", "image_size", "patch_size",
                      "vocab_size", "state_dim", "action_dim", "regions"):
@@ -71,6 +74,11 @@ class PolicyConfig:
     @property
     def num_patches(self) -> int:
         return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def state_inputs(self) -> int:
+        """Width of the state token's input: the state, and with `state_history` its change (`with_history`)."""
+        return self.state_dim * (2 if self.state_history else 1)
 
     @property
     def forecasts(self) -> bool:

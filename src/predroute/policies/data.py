@@ -10,7 +10,8 @@ the policy needs no ground truth).
 `ClipSampler` it extends) and returns the model's keyword inputs: the main and wrist frames at t, the
 main frame at min(t + h, T - 1) for the forecast target, the instruction's tokens, the normalized
 state, and the chunk of the next H normalized actions (the last action repeated past the end: after
-success the expert holds still with the gripper open).
+success the expert holds still with the gripper open). With `state_history` k the state is
+`with_history(state_t, state_{max(t - k, 0)})`.
 
 With `augment_shift` = s > 0 every camera frame is translated by a random offset in [-s, s] pixels
 per axis (DrQ's random shift: edge-padded by s, then cropped back). The current and future main
@@ -27,7 +28,7 @@ import numpy as np
 
 from predroute.data.clips import ClipSampler
 from predroute.errors import UserError
-from predroute.policies.normalize import compute_norm_stats, normalizers, save_norm_stats
+from predroute.policies.normalize import compute_norm_stats, normalizers, save_norm_stats, with_history
 from predroute.policies.tokenizer import WordTokenizer
 
 
@@ -91,6 +92,9 @@ class PolicySampler(ClipSampler):
             "state": np.stack([self.states[e][t] for e, t in clips]),
             "actions": np.stack([self.actions[e][c] for e, c in zip(eps, chunk, strict=True)]),
         }
+        if self.cfg.state_history:
+            before = np.maximum(ts - self.cfg.state_history, 0)
+            out["state"] = with_history(out["state"], np.stack([self.states[e][t] for e, t in zip(eps, before, strict=True)]))
         if self.cfg.wrist:
             out["wrist"] = np.stack([self.episodes[e].wrist[t] for e, t in clips])
         if self.cfg.forecasts:

@@ -25,7 +25,9 @@ The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`
 - State: one prefix token, a linear projection of the normalized proprioceptive state. pi0.5 writes the
   state as discretized text tokens of its pretrained vocabulary; a model trained from scratch on CPU
   has no such vocabulary to reuse, and a projection keeps sub-millimetre precision that 256 bins over
-  the workspace (about 2 mm) would lose, where grasp success turns on millimetres.
+  the workspace (about 2 mm) would lose, where grasp success turns on millimetres. With
+  `state_history` k > 0 (off by default, and not in pi0.5) the token also reads the state's change over
+  the last k steps, a one-number memory of the motion (`normalize.with_history`).
 
 Prediction interfaces (`INTERFACES`), all through `predroute.interfaces`, `targets` and `objective`:
 `none` (no forecast parameters), `special16` (16 tokens, 4x4 region-pooled targets), `special_full`
@@ -176,7 +178,7 @@ class VLAPolicy(nn.Module):
         w, we, head_dim = cfg.width, cfg.expert_width, cfg.width // cfg.heads
         self.vision_proj = Linear(cfg.vision_width, w)
         self.lang_embed = nn.Embedding(cfg.vocab_size, w)
-        self.state_proj = Linear(cfg.state_dim, w)
+        self.state_proj = Linear(cfg.state_inputs, w)
         self.blocks = nn.ModuleList(Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(w)
         adanorm = cfg.time_conditioning == "adanorm"
@@ -211,7 +213,7 @@ class VLAPolicy(nn.Module):
                      ) -> tuple[Tensor, Tensor, Tensor, int]:
         """-> (tokens x (B, Lp, D), valid (B, Lp) bool, main image tokens (B, N, D), D_visual valid count).
 
-        images / wrist float (B, 3, S, S); tokens (B, L) int64 (0 = padding); state (B, state_dim)
+        images / wrist float (B, 3, S, S); tokens (B, L) int64 (0 = padding); state (B, cfg.state_inputs)
         normalized. The main image tokens are the policy's vision tokens (the credit site of Table D.3).
         """
         b, n = images.shape[0], self.cfg.num_patches
@@ -351,7 +353,7 @@ class VLAPolicy(nn.Module):
         """-> (flow-matching loss + lambda L_fut, loss_dict) for one training batch.
 
         images / wrist / future: uint8 (B, S, S, 3) main camera at t, wrist camera at t, main camera at
-        t + h; tokens (B, L) int64; state (B, state_dim) and actions (B, H, action_dim) normalized.
+        t + h; tokens (B, L) int64; state (B, cfg.state_inputs) and actions (B, H, action_dim) normalized.
         """
         main, _, out, kv, valid, pos = self._encode(images, tokens, state, wrist)
         action_loss = self.flow_loss(actions.to(main.device), kv, valid, pos[2])

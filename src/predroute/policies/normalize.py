@@ -72,3 +72,11 @@ def normalizers(stats: dict) -> tuple[Normalizer, Normalizer]:
     """(actions, state) normalizers of saved statistics."""
     return (Normalizer(stats["actions"]["q01"], stats["actions"]["q99"]),
             Normalizer(stats["state"]["q01"], stats["state"]["q99"]))
+
+
+def with_history(now: np.ndarray, before: np.ndarray) -> np.ndarray:
+    """The state token's input of a policy with `state_history` k: the normalized state now and its
+    change since k steps before, (..., 2 * state_dim). At an episode's start `before` is `now` itself,
+    so the change is 0; training clamps t - k at the episode's first step the same way."""
+    now, before = np.asarray(now, np.float32), np.asarray(before, np.float32)
+    return np.concatenate([now, now - before], axis=-1)

@@ -10,6 +10,11 @@ units but not the fp32 policy bit for bit (`docs/results/eval_speed/`), so it is
 evaluation. The flow's initial noise of each episode is drawn from a generator seeded by (episode
 seed, step), so a batched rollout and one episode at a time see the same noise (paired evaluation);
 `noise_scale` multiplies it (0: the deterministic flow from zero, a "temperature" benchmarks measure).
+
+A policy trained with `state_history` k also reads the state k steps earlier. The runner remembers
+each episode's state from its previous call (keyed by episode seed; `reset` forgets it), so it must
+replan every k steps; an episode's first call uses its own state (no change yet). Callers that hold
+the earlier state themselves (teacher forcing) pass it as obs["state_before"].
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import torch
 
 from predroute.errors import UserError, check_number
 from predroute.policies.config import PRECISIONS
-from predroute.policies.normalize import load_norm_stats, normalizers
+from predroute.policies.normalize import load_norm_stats, normalizers, with_history
 from predroute.policies.tokenizer import WordTokenizer
 
 NOISE_STREAM = 0x5EED  # keeps the evaluation noise apart from any other use of the episode seed
@@ -56,9 +61,41 @@ class PolicyRunner:
         self.noise_scale = float(noise_scale)  # 1: pi0's standard-normal start; 0: a deterministic flow
         self.image_size, self.wrist = cfg.image_size, cfg.wrist
         self.horizon = cfg.action_horizon
+        if cfg.state_history and self.replan != cfg.state_history:
+            raise UserError(f"replan {self.replan}: this policy reads the state {cfg.state_history} steps back "
+                            f"(state_history), so it replans every {cfg.state_history} steps")
+        self._before: dict[int, tuple[int, np.ndarray]] = {}  # episode seed -> (step, raw state)
 
-    def reset(self, seeds: np.ndarray) -> None:  # stateless between calls: nothing to reset
-        return None
+    def reset(self, seeds: np.ndarray) -> None:
+        """New episodes: forget the remembered states of these seeds (state_history only)."""
+        for seed in np.asarray(seeds).reshape(-1).tolist():
+            self._before.pop(int(seed), None)
+
+    def state_inputs(self, obs: dict) -> np.ndarray:
+        """(B, state_inputs) normalized state token inputs, with the history a state_history policy reads."""
+        now = np.asarray(obs["state"], np.float32)
+        k = self.model.cfg.state_history
+        if not k:
+            return self.states(now)
+        if "state_before" in obs:
+            before = np.asarray(obs["state_before"], np.float32)
+        else:
+            before = np.empty_like(now)
+            for i, (seed, t) in enumerate(zip(np.asarray(obs["seed"]).tolist(), np.asarray(obs["t"]).tolist(),
+                                              strict=True)):
+                step, state = self._before.get(int(seed), (None, None))
+                if int(t) == 0 or step is None:
+                    if int(t) != 0:
+                        raise UserError(f"policy: episode seed {seed} at step {t} without its state {k} steps "
+                                        "before (the runner sees every episode from step 0, or obs['state_before'])")
+                    state = now[i]
+                elif int(t) - step != k:
+                    raise UserError(f"policy: episode seed {seed} called at steps {step} and {t}; this policy "
+                                    f"reads the state {k} steps back, so it must be called every {k} steps")
+                before[i] = state
+            for seed, t, state in zip(np.asarray(obs["seed"]).tolist(), np.asarray(obs["t"]).tolist(), now, strict=True):
+                self._before[int(seed)] = (int(t), state.copy())
+        return with_history(self.states(now), self.states(before))
 
     @torch.inference_mode()
     def act(self, obs: dict) -> np.ndarray:
@@ -66,7 +103,7 @@ class PolicyRunner:
         cfg = self.model.cfg
         b = len(obs["instruction"])
         tokens = torch.from_numpy(self.tokenizer.encode(list(obs["instruction"])))
-        state = torch.from_numpy(self.states(np.asarray(obs["state"], np.float32)))
+        state = torch.from_numpy(self.state_inputs(obs))
         noise = episode_noise(obs["seed"], obs["t"], (self.horizon, cfg.action_dim))
         if self.noise_scale != 1.0:
             noise = noise * self.noise_scale

@@ -114,6 +114,7 @@ def policy(
     demo_noise: Preset(float, "FLOAT") = None,
     init_vision: RunPath = None,
     wrist: Preset(bool, "{True,False}") = None,
+    state_history: Preset(int, "INT") = None,
     forecast_weight: Preset(float, "FLOAT") = None,
     time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
     steps: Preset(int, "INT") = None,
@@ -148,6 +149,8 @@ def policy(
         demo_noise: DART demonstrations: std of the noise on the expert's executed translation, in action
             units (0: clean demonstrations; the labels are always the expert's own actions).
         wrist: whether the wrist camera enters the prefix (--no-wrist: main camera only).
+        state_history: k > 0: the state token also reads the state's change over the last k steps (a
+            memory of the motion; the policy then replans every k steps). 0: off, as in pi0.5.
         forecast_weight: lambda, the weight of the forecast loss added to flow matching.
         time_conditioning: adanorm (pi0.5) | concat (pi0).
         steps: optimizer steps.
@@ -172,7 +175,7 @@ def policy(
     from predroute.train.presets import get_policy_preset
 
     cfg = get_policy_preset(preset)
-    model_over = dict(interface=interface, wrist=wrist, forecast_weight=forecast_weight,
+    model_over = dict(interface=interface, wrist=wrist, state_history=state_history, forecast_weight=forecast_weight,
                       time_conditioning=time_conditioning)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
