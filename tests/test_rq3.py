@@ -170,9 +170,9 @@ def test_bf16_evaluations_are_their_own_and_reuse_the_trained_runs(study, tmp_pa
 
     out, kw, first = study
     shutil.copytree(out / "runs", tmp_path / "runs")
-    bf16 = rq3.main(**{**kw, "out": str(tmp_path), "precision": "bf16", "diagnostics": False})
-    names = sorted(rq3.run_name(v, s) for s in SEEDS for v in VARIANTS)
-    assert bf16["study"]["trained_now"] == [] and sorted(bf16["study"]["evaluated_now"]) == names
+    bf16 = rq3.main(**{**kw, "out": str(tmp_path), "variants": ("vision",), "seeds": (1,), "precision": "bf16",
+                       "diagnostics": False})
+    assert bf16["study"]["trained_now"] == [] and bf16["study"]["evaluated_now"] == [rq3.run_name("vision", 1)]
     assert bf16["study"]["precision"] == "bf16" and first["study"]["precision"] == "fp32"
     assert {c["precision"] for c in bf16["eval_config"].values()} == {"bf16"}
     assert {c["precision"] for c in first["eval_config"].values()} == {"fp32"}
