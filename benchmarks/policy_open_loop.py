@@ -59,8 +59,7 @@ def demo_seeds(data_seed: int, suite: str, per_task: int, tasks: int) -> dict[tu
 def teacher_obs(policy, ep, ts: np.ndarray, seed: int) -> dict:
     """The policy's batched obs at steps ts of the expert's episode (the state k steps before too,
     for a policy with state_history k)."""
-    k = getattr(getattr(policy, "model", None), "cfg", None)
-    k = getattr(k, "state_history", 0)
+    k = policy.model.cfg.state_history if hasattr(policy, "model") else 0  # a scripted stand-in has none
     return {"agentview": ep.agentview[ts], "wrist": ep.wrist[ts] if ep.wrist is not None else None,
             "state": ep.state[ts], "state_before": ep.state[np.maximum(ts - k, 0)],
             "instruction": [ep.instruction] * len(ts), "seed": np.full(len(ts), seed), "t": ts}

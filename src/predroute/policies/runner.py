@@ -80,21 +80,19 @@ class PolicyRunner:
         if "state_before" in obs:
             before = np.asarray(obs["state_before"], np.float32)
         else:
-            before = np.empty_like(now)
-            for i, (seed, t) in enumerate(zip(np.asarray(obs["seed"]).tolist(), np.asarray(obs["t"]).tolist(),
-                                              strict=True)):
-                step, state = self._before.get(int(seed), (None, None))
-                if int(t) == 0 or step is None:
-                    if int(t) != 0:
-                        raise UserError(f"policy: episode seed {seed} at step {t} without its state {k} steps "
-                                        "before (the runner sees every episode from step 0, or obs['state_before'])")
-                    state = now[i]
-                elif int(t) - step != k:
+            seeds, steps = np.asarray(obs["seed"]).tolist(), np.asarray(obs["t"]).tolist()
+            before = now.copy()  # an episode's first call: no change yet
+            for i, (seed, t) in enumerate(zip(seeds, steps, strict=True)):
+                if int(t) == 0:
+                    continue
+                if int(seed) not in self._before:
+                    raise UserError(f"policy: episode seed {seed} at step {t} without its state {k} steps "
+                                    "before (the runner sees every episode from step 0, or obs['state_before'])")
+                step, before[i] = self._before[int(seed)]
+                if int(t) - step != k:
                     raise UserError(f"policy: episode seed {seed} called at steps {step} and {t}; this policy "
                                     f"reads the state {k} steps back, so it must be called every {k} steps")
-                before[i] = state
-            for seed, t, state in zip(np.asarray(obs["seed"]).tolist(), np.asarray(obs["t"]).tolist(), now, strict=True):
-                self._before[int(seed)] = (int(t), state.copy())
+            self._before.update({int(seed): (int(t), state.copy()) for seed, t, state in zip(seeds, steps, now, strict=True)})
         return with_history(self.states(now), self.states(before))
 
     @torch.inference_mode()
