@@ -32,6 +32,7 @@ VARIANTS = {  # name -> (model fields, PolicyTrainConfig fields) changed from th
     "nowrist": ({"wrist": False}, {}),  # main camera only: a shorter prefix, a faster step
     "demos50": ({}, {"demos_per_task": 50}),
     "history8": ({"state_history": 8}, {}),  # the state's change over the last 8 steps (= replan)
+    "sincos": ({"vision_positions": "sincos"}, {}),  # fixed 2-D sine-cosine patch positions in the vision tower
     "vision": ({"interface": "vision"}, {}),  # the forecasting variant beside the baseline
 }
 

@@ -531,3 +531,37 @@ def test_state_history_sampler_runner_memory_and_replan(tmp_path, cache):
         assert sorted(t for s, t in alone.chunks) == [0, 2, 4, 6, 8]
         for key, chunk in alone.chunks.items():
             np.testing.assert_allclose(both.chunks[key], chunk, atol=1e-5)
+
+
+def test_sincos_positions_encode_row_and_column_and_are_not_trained(tmp_path, cache):
+    from predroute.models.vit import sincos_positions
+
+    g, w = 4, 16
+    table = sincos_positions(g, w)[0].view(g, g, w)  # (row, column, channel)
+    half = w // 2
+    for r in range(g):  # the first half is the row's alone, the second the column's alone
+        assert torch.equal(table[r, :, :half], table[r, :1, :half].expand(g, half))
+        assert torch.equal(table[:, r, half:], table[:1, r, half:].expand(g, half))
+    assert len({tuple(v.tolist()) for v in table.view(-1, w)}) == g * g  # every patch its own code
+    assert torch.allclose(table[2, 3, 0], torch.tensor(np.sin(2.0), dtype=torch.float32))  # frequency 1
+    assert torch.allclose(table[2, 3, half + w // 4], torch.tensor(np.cos(3.0), dtype=torch.float32))
+
+    m = model("none", vision_positions="sincos")
+    assert m.vision.pos_embed is None and not any("pos" in k for k, _ in m.named_parameters())
+    assert not any("pos_table" in k for k in m.state_dict())  # rebuilt, never saved
+    b = batch(m.cfg)
+    x = m.vision.embed(b["images"].permute(0, 3, 1, 2).float() / 255)
+    y = m.vision.embed(b["images"].permute(0, 3, 1, 2).float() / 255) - m.vision.pos_table
+    flat = model("none").vision  # same content, learned positions zeroed: the difference is the table
+    flat.patch_embed.load_state_dict(m.vision.patch_embed.state_dict())
+    with torch.no_grad():
+        flat.pos_embed.zero_()
+    assert torch.allclose(y, flat.embed(b["images"].permute(0, 3, 1, 2).float() / 255), atol=1e-6)
+    assert not torch.allclose(x, y)
+
+    run = train(smoke_cfg(interface="none", steps=2, vision_positions="sincos"), tmp_path / "run")
+    runner = load_policy(run)  # rebuilt from the config: the same table, the same chunks
+    assert torch.equal(runner.model.vision.pos_table, sincos_positions(SMOKE.image_size // SMOKE.patch_size,
+                                                                       SMOKE.vision_width))
+    with pytest.raises(UserError, match="vision_positions"):
+        PolicyConfig(vision_positions="rope")

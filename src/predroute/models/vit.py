@@ -1,7 +1,7 @@
 """The controlled ViT of RQ1/RQ2 (Appendix B.1, Table B.1; Appendix C.3), in plain PyTorch.
 
 `VisionTransformer` is the visual stream: patch embedding, pre-norm blocks, final norm, with
-learned absolute positions or 1-D RoPE. `TwoStreamEncoder` adds an optional second stream of extra
+learned absolute positions, fixed 2-D sine-cosine ones (MAE's) or 1-D RoPE. `TwoStreamEncoder` adds an optional second stream of extra
 query tokens (the special tokens of `predroute.interfaces`; this module does not know what they
 are for) that reads the patch keys and values in every block:
 
@@ -160,6 +160,21 @@ def init_weights(module: nn.Module) -> None:
             nn.init.zeros_(m.bias)
 
 
+def sincos_positions(grid: int, width: int, base: float = 10000.0) -> Tensor:
+    """(1, grid^2, width) fixed 2-D sine-cosine positions of a raster of patches (MAE's): the first half
+    of the channels encodes the patch's row, the second its column, each as [sin, cos] of width / 4
+    frequencies base^(-i / (width / 4))."""
+    quarter = width // 4
+    freq = base ** -(torch.arange(quarter, dtype=torch.float64) / quarter)
+    rows, cols = torch.meshgrid(torch.arange(grid, dtype=torch.float64), torch.arange(grid, dtype=torch.float64),
+                                indexing="ij")
+    halves = []
+    for coord in (rows.reshape(-1), cols.reshape(-1)):
+        angle = coord[:, None] * freq[None]
+        halves += [angle.sin(), angle.cos()]
+    return torch.cat(halves, dim=1).float()[None]
+
+
 class VisionTransformer(nn.Module):
     """The visual stream E_theta_v: image (B, 3, S, S) in [0, 1] -> final-normed patch tokens (B, N, D)."""
 
@@ -172,7 +187,14 @@ class VisionTransformer(nn.Module):
         self.positions, self.rope_base = positions, rope_base
         # Patchify + Linear is the stride-p convolution without the im2col detour.
         self.patch_embed = Linear(3 * patch_size * patch_size, width)
+        if positions not in ("learned", "sincos", "rope"):
+            raise ValueError(f"positions: expected learned, sincos or rope, got {positions!r}")
+        if positions == "sincos" and width % 4:
+            raise ValueError(f"positions=sincos: width {width} must be a multiple of 4 (sin, cos of rows and columns)")
         self.pos_embed = nn.Parameter(torch.zeros(1, self.num_patches, width)) if positions == "learned" else None
+        # sincos: fixed, not trained, and rebuilt rather than saved (a checkpoint holds no table)
+        self.register_buffer("pos_table", sincos_positions(self.grid, width) if positions == "sincos" else None,
+                             persistent=False)
         self.blocks = nn.ModuleList(Block(width, heads, mlp_ratio) for _ in range(depth))
         self.norm = nn.LayerNorm(width)
         init_weights(self)
@@ -198,7 +220,11 @@ class VisionTransformer(nn.Module):
         patches = x.permute(0, 2, 3, 1).reshape(b, g, p, g, p, 3).permute(0, 1, 3, 2, 4, 5).reshape(b, g * g, -1)
         weight = self.patch_embed.weight.view(self.width, 3, p, p).permute(0, 2, 3, 1).reshape(self.width, -1)
         tokens = linear(patches, weight, self.patch_embed.bias)
-        return tokens.add_(self.pos_embed) if self.pos_embed is not None else tokens
+        if self.pos_embed is not None:
+            tokens.add_(self.pos_embed)
+        elif self.pos_table is not None:
+            tokens.add_(self.pos_table)
+        return tokens
 
     def forward(self, x: Tensor) -> Tensor:  # (B, 3, H, W) -> (B, N, D)
         h = self.embed(x)

@@ -21,6 +21,7 @@ class PolicyConfig:
     vision_depth: int = 4  # vision-tower blocks
     vision_width: int = 96  # vision-tower width; also the forecast target dimension
     vision_heads: int = 2  # vision-tower heads
+    vision_positions: str = "learned"  # vision-tower patch positions: "learned" (absolute) | "sincos" (fixed 2-D)
     width: int = 128  # prefix transformer ("VLM") width
     depth: int = 4  # prefix transformer blocks; the action expert has the same depth
     heads: int = 4  # attention heads of prefix and expert (they share head size for joint attention)
@@ -54,6 +55,10 @@ class PolicyConfig:
             raise UserError(f"PolicyConfig: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.width % self.heads or (self.width // self.heads) % 2:
             raise UserError(f"PolicyConfig: width {self.width} must split into {self.heads} heads of even size (RoPE)")
+        if self.vision_positions not in ("learned", "sincos"):
+            raise UserError(f"PolicyConfig.vision_positions: got {self.vision_positions!r}, expected learned or sincos")
+        if self.vision_positions == "sincos" and self.vision_width % 4:
+            raise UserError(f"PolicyConfig: vision_positions=sincos needs vision_width a multiple of 4, got {self.vision_width}")
         if self.vision_width % self.vision_heads:
             raise UserError(f"PolicyConfig: vision_width {self.vision_width} must split into {self.vision_heads} heads")
         if not math.isfinite(self.forecast_weight) or self.forecast_weight < 0:

@@ -7,7 +7,7 @@ The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`
     suffix  = H noisy action tokens (the action expert, flow matching)
 
 - Vision tower: the project's ViT (`models.vit.VisionTransformer`, learned absolute positions as in
-  SigLIP), one set of weights for both cameras, each output projected to the prefix width.
+  SigLIP, or with `vision_positions="sincos"` fixed 2-D sine-cosine ones), one set of weights for both cameras, each output projected to the prefix width.
 - Prefix transformer (the "VLM"): bidirectional attention over the valid prefix tokens, 1-D RoPE at
   positions `cumsum(valid) - 1`, so padding and a masked camera do not advance the index (openpi's
   `embed_prefix` / `make_att_2d_masks` convention).
@@ -67,21 +67,20 @@ def init_vision_tower(model: VLAPolicy, run_dir: str | Path) -> None:
     """Start the policy's vision tower (and its EMA target) from the trained visual stream of a
     forecasting run (`predroute train forecast`, a `study rq1` run): the counterpart of pi0.5 starting
     from a pretrained VLM. The run's ViT must have the tower's shape (side, patch, depth, width, heads,
-    learned positions); anything else is refused, naming what differs."""
+    positions); anything else is refused, naming what differs."""
     from predroute.models.config import load_visual_stream
 
     stream = load_visual_stream(run_dir)
     cfg = model.cfg
     want = dict(image_size=cfg.image_size, patch_size=cfg.patch_size, depth=cfg.vision_depth,
-                width=cfg.vision_width, heads=cfg.vision_heads)
+                width=cfg.vision_width, heads=cfg.vision_heads, positions=cfg.vision_positions)
     have = dict(image_size=stream.image_size, patch_size=stream.patch_size, depth=len(stream.blocks),
-                width=stream.width, heads=stream.heads)
+                width=stream.width, heads=stream.heads, positions=stream.positions)
     mine, theirs = model.vision.state_dict(), stream.state_dict()
     shapes = {k: tuple(v.shape) for k, v in theirs.items()} == {k: tuple(v.shape) for k, v in mine.items()}
     if want != have or not shapes:
         raise UserError(f"--init-vision {run_dir}: its visual stream ({have}, {len(theirs)} tensors) does not "
-                        f"fit the policy's vision tower ({want}, {len(mine)} tensors, learned "
-                        "positions)")
+                        f"fit the policy's vision tower ({want}, {len(mine)} tensors)")
     with torch.no_grad():
         model.vision.load_state_dict(theirs)
         if getattr(model, "target", None) is not None:
@@ -174,7 +173,7 @@ class VLAPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.vision = VisionTransformer(cfg.image_size, cfg.patch_size, cfg.vision_depth, cfg.vision_width,
-                                        cfg.vision_heads, "learned", cfg.mlp_ratio)
+                                        cfg.vision_heads, cfg.vision_positions, cfg.mlp_ratio)
         w, we, head_dim = cfg.width, cfg.expert_width, cfg.width // cfg.heads
         self.vision_proj = Linear(cfg.vision_width, w)
         self.lang_embed = nn.Embedding(cfg.vocab_size, w)

@@ -115,6 +115,7 @@ def policy(
     init_vision: RunPath = None,
     wrist: Preset(bool, "{True,False}") = None,
     state_history: Preset(int, "INT") = None,
+    vision_positions: Preset(Literal["learned", "sincos"], "{learned,sincos}") = None,
     forecast_weight: Preset(float, "FLOAT") = None,
     time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
     steps: Preset(int, "INT") = None,
@@ -151,6 +152,8 @@ def policy(
         wrist: whether the wrist camera enters the prefix (--no-wrist: main camera only).
         state_history: k > 0: the state token also reads the state's change over the last k steps (a
             memory of the motion; the policy then replans every k steps). 0: off, as in pi0.5.
+        vision_positions: the vision tower's patch positions: learned (absolute, as in SigLIP) | sincos
+            (fixed 2-D sine-cosine, MAE's: each patch's row and column from the first step).
         forecast_weight: lambda, the weight of the forecast loss added to flow matching.
         time_conditioning: adanorm (pi0.5) | concat (pi0).
         steps: optimizer steps.
@@ -175,7 +178,8 @@ def policy(
     from predroute.train.presets import get_policy_preset
 
     cfg = get_policy_preset(preset)
-    model_over = dict(interface=interface, wrist=wrist, state_history=state_history, forecast_weight=forecast_weight,
+    model_over = dict(interface=interface, wrist=wrist, state_history=state_history,
+                      vision_positions=vision_positions, forecast_weight=forecast_weight,
                       time_conditioning=time_conditioning)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
