@@ -1,5 +1,5 @@
 """Where a trained policy's closed-loop episodes fail (issue 13): did it grasp anything, the right
-object, and how close did the gripper come to the target?
+object, how close did the gripper come to the target, and where did it start to descend?
 
 Rolls out trial k of every task of the given suites, one episode at a time through the same
 `PolicyRunner` and paired episode seeds as `predroute eval policy` (so its successes are that
@@ -7,27 +7,40 @@ evaluation's), and reads the simulator's privileged state at every step: the bod
 done, and the gripper's closest horizontal approach to the first stage's object. Prints one JSON line
 per episode and a table per suite; writes `failures.json` and `failures.md` into --out.
 
+The descent point is where the gripper first comes within 2 cm above the target's top before
+anything is grasped: where the policy has decided the object is. Its horizontal distance to the
+target is compared with a blind policy's, one that descends on the task's mean placement of the
+target (`Task.means`) whatever the image shows: that blind error is the target's placement offset
+(2 cm per axis in training). A descent error above the blind one means the policy localizes the
+object worse than ignoring the image would. `--episodes train` starts from the scenes of the first
+--trials training demonstrations of each task instead (`data generate`'s episode seeds), so the
+two can be told apart: failing on scenes it trained on is not a generalization gap.
+
     OMP_NUM_THREADS=1 python benchmarks/policy_failures.py runs/policy-cpu-none --out runs/failures \
-        --suites object spatial goal long --trials 1
+        --suites object spatial goal long --trials 1 [--episodes train]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
+DESCENT = 0.02  # the descent starts when the gripper is this far above the target's top (metres)
 
-def episode(policy, suite: str, task: int, trial: int, seed: int, limit: int) -> dict:
+
+def episode(policy, suite: str, task: int, trial: int, ep_seed: int, limit: int) -> dict:
     from predroute.data.tabletop import TabletopEnv
-    from predroute.eval.protocol import episode_seed
 
     env = TabletopEnv(suite, task, policy.image_size, policy.wrist)
-    ep_seed = episode_seed(seed, suite, task, trial)
     obs = env.reset(ep_seed)
     target = env.scene.goals[0].obj
+    mean_xy = np.asarray(env.task.means[target], np.float64)
+    offset = float(np.linalg.norm(env.world.centers()[target][:2] - mean_xy))
+    descent = None  # (to the target, to its mean placement) when the descent starts
     held, closest, stages, t, chunk, success = set(), np.inf, 0, 0, [], False
     while t < limit and not success:
         if not chunk:
@@ -41,25 +54,36 @@ def episode(policy, suite: str, task: int, trial: int, seed: int, limit: int) ->
         world = env.world
         if world.grasped >= 0:
             held.add(int(world.grasped))
-        closest = min(closest, float(np.linalg.norm(world.centers()[target][:2] - world.eef[:2])))
+        centre = world.centers()[target]
+        closest = min(closest, float(np.linalg.norm(centre[:2] - world.eef[:2])))
+        top = world.base[target][2] + world.bodies[target].height
+        if descent is None and not held and world.eef[2] < top + DESCENT:
+            descent = (float(np.linalg.norm(centre[:2] - world.eef[:2])), float(np.linalg.norm(mean_xy - world.eef[:2])))
         stages = max(stages, info["stages_done"])
-    return {"suite": suite, "task": task, "trial": trial, "success": bool(success), "steps": t,
+    nan = float("nan")
+    return {"suite": suite, "task": task, "trial": trial, "seed": int(ep_seed), "success": bool(success), "steps": t,
             "grasped_any": bool(held), "grasped_target": target in held, "grasped_other": bool(held - {target}),
-            "closest_mm": closest * 1000, "stages_done": stages}
+            "closest_mm": closest * 1000, "stages_done": stages,
+            "descent_mm": descent[0] * 1000 if descent else nan, "descent_to_mean_mm": descent[1] * 1000 if descent else nan,
+            "offset_mm": offset * 1000}
 
 
 def summary(rows: list[dict], suites) -> str:
     lines = ["| suite | episodes | success | failures | grasped nothing | grasped another object | held the target, "
-             "not done | closest approach, failures (median mm) | closest approach, successes (median mm) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "not done | closest approach, failures (median mm) | closest approach, successes (median mm) "
+             "| descent point to the target (median mm) | a blind descent on the mean placement (median mm) "
+             "| episodes descending farther off than blind |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for suite in [*suites, "all"]:
         r = [x for x in rows if suite in ("all", x["suite"])]
         fail = [x for x in r if not x["success"]]
         ok = [x for x in r if x["success"]]
-        med = (lambda xs: f"{np.median([x['closest_mm'] for x in xs]):.1f}" if xs else "-")
+        med = (lambda xs, key="closest_mm": f"{np.nanmedian([x[key] for x in xs]):.1f}" if xs else "-")
+        worse = sum(x["descent_mm"] > x["offset_mm"] for x in r)  # a NaN (never descended) counts as not
         lines.append(f"| {suite} | {len(r)} | {len(ok)} | {len(fail)} | {sum(not x['grasped_any'] for x in fail)} | "
                      f"{sum(x['grasped_other'] for x in fail)} | "
-                     f"{sum(x['grasped_target'] and not x['grasped_other'] for x in fail)} | {med(fail)} | {med(ok)} |")
+                     f"{sum(x['grasped_target'] and not x['grasped_other'] for x in fail)} | {med(fail)} | {med(ok)} | "
+                     f"{med(r, 'descent_mm')} | {med(r, 'offset_mm')} | {worse} of {len(r)} |")
     return "\n".join(lines)
 
 
@@ -70,10 +94,13 @@ def main() -> None:
     ap.add_argument("--suites", nargs="+", default=["object", "spatial", "goal", "long"])
     ap.add_argument("--trials", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed (as `eval policy --seed`)")
+    ap.add_argument("--episodes", choices=("unseen", "train"), default="unseen",
+                    help="unseen: the evaluation's paired scenes; train: the first training demonstrations' scenes")
     args = ap.parse_args()
     import torch
 
     from predroute.data.tabletop import SUITES
+    from predroute.eval.protocol import episode_seed
     from predroute.eval.tabletop import BACKEND
     from predroute.io import atomic_json, atomic_text
     from predroute.policies.runner import load_policy
@@ -81,20 +108,35 @@ def main() -> None:
 
     torch.set_num_threads(1)
     policy = load_policy(args.run)
+    if args.episodes == "train":
+        sys.path.insert(0, str(Path(__file__).parent))
+        from policy_open_loop import demo_seeds  # benchmarks/, next to this script
+
+        from predroute.train.presets import load_config
+
+        data_seed = load_config(Path(args.run) / "config.json").data_seed
     rows = []
     for suite in args.suites:
-        for task in range(len(SUITES[suite])):
+        tasks = len(SUITES[suite])
+        train_seeds = demo_seeds(data_seed, suite, args.trials, tasks) if args.episodes == "train" else {}
+        for task in range(tasks):
             for trial in range(args.trials):
-                rows.append(episode(policy, suite, task, trial, args.seed, BACKEND.max_steps(suite)))
+                seed = train_seeds[task, trial] if train_seeds else episode_seed(args.seed, suite, task, trial)
+                rows.append(episode(policy, suite, task, trial, seed, BACKEND.max_steps(suite)))
                 print(json.dumps(rows[-1]), flush=True)
     text = summary(rows, args.suites)
     print(text)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_json(out / "failures.json", {"run": str(args.run), "episodes": rows, "provenance": provenance()}, indent=1)
-    atomic_text(out / "failures.md", f"Closed-loop episodes of `{args.run}` (trials 0..{args.trials - 1} of every task, "
-                f"evaluation seed {args.seed}), by how they failed. 'Closest approach' is the gripper's smallest "
-                f"horizontal distance to the first stage's object.\n\n{text}\n")
+    which = (f"the scenes of training demonstrations 0..{args.trials - 1} of every task" if args.episodes == "train"
+             else f"trials 0..{args.trials - 1} of every task, evaluation seed {args.seed}")
+    atomic_json(out / "failures.json", {"run": str(args.run), "episodes_from": args.episodes, "episodes": rows,
+                                        "provenance": provenance()}, indent=1)
+    atomic_text(out / "failures.md", f"Closed-loop episodes of `{args.run}` ({which}), by how they failed. "
+                f"'Closest approach' is the gripper's smallest horizontal distance to the first stage's object. "
+                f"The descent point is where the gripper first comes within {DESCENT * 100:.0f} cm above that "
+                f"object's top, before any grasp; a blind descent on the task's mean placement of the object "
+                f"misses by the object's placement offset.\n\n{text}\n")
 
 
 if __name__ == "__main__":
