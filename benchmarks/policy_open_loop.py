@@ -28,6 +28,10 @@ hover point, then the descent):
   expert's own distribution;
 - `mean of K`: the error of the mean of the K draws, near the best deterministic predictor;
 - `policy`: the policy's error on those same queries, like for like.
+The translation error is dominated by speed: the expert's cruise speed varies by +-25% per episode,
+which no frame shows. The aiming error (`lateral_mm`) keeps only where the chunk's path ends to the
+side of the recorded one, in mm: a policy that localizes the object badly shows there, beside the
+re-seeded experts' aiming floor (their waypoint jitter).
 
     OMP_NUM_THREADS=1 python benchmarks/policy_open_loop.py RUN [--suites object goal] [--per-task 2] \\
         [--records RUN/curve/step_0008000/records]
@@ -46,6 +50,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from predroute.data.tabletop.expert import ScriptedExpert  # noqa: E402
+from predroute.data.tabletop.world import MAX_DELTA  # noqa: E402
 
 
 def demo_seeds(data_seed: int, suite: str, per_task: int, tasks: int) -> dict[tuple[int, int], int]:
@@ -65,13 +70,19 @@ def teacher_obs(policy, ep, ts: np.ndarray, seed: int) -> dict:
             "instruction": [ep.instruction] * len(ts), "seed": np.full(len(ts), seed), "t": ts}
 
 
-def errors(policy, ep, every: int, replan: int, seed: int) -> dict:
-    """Per-query errors of `policy` on episode `ep` (teacher forcing)."""
+def policy_chunks(policy, ep, every: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ts, chunks): the policy's action chunk at every `every`-th step of the expert's episode `ep`
+    (teacher forcing), one batched call; both the plain errors and the floor score these chunks."""
+    ts = np.arange(0, len(ep), every)
+    return ts, policy.act(teacher_obs(policy, ep, ts, seed))
+
+
+def errors(ep, ts: np.ndarray, chunks: np.ndarray, replan: int) -> dict:
+    """Per-query errors of the policy's chunks (`policy_chunks`) on episode `ep`."""
     T = len(ep)
     closes = np.flatnonzero(ep.actions[:, 6] > 0)
     first_close = int(closes[0]) if len(closes) else T
-    ts = np.arange(0, T, every)
-    chunk = policy.act(teacher_obs(policy, ep, ts, seed))[:, :replan]  # (Q, replan, 7)
+    chunk = chunks[:, :replan]  # (Q, replan, 7)
     idx = np.minimum(ts[:, None] + np.arange(replan), T - 1)
     expert = ep.actions[idx]  # (Q, replan, 7)
     trans = np.linalg.norm(chunk[..., :3] - expert[..., :3], axis=-1).mean(1)  # (Q,)
@@ -137,20 +148,38 @@ def floor_queries(suite: str, task: int, seed: int, every: int, replan: int, dra
     return {"t": ts, "segment": np.asarray(segments)[ts], "recorded": recorded, "draws": out}
 
 
-def floor_errors(policy, ep, fq: dict, seed: int) -> dict:
-    """{phase: {"one", "mean", "policy": per-query translation errors}} on the reach queries `fq` of
-    episode `ep`: one re-seeded expert, the mean of the draws, and the policy."""
-    ts = fq["t"]
-    out = {phase: {"one": [], "mean": [], "policy": []} for phase in PHASES}
-    if not len(ts):
+def lateral_mm(chunk: np.ndarray, recorded: np.ndarray) -> np.ndarray:
+    """How far (mm) a chunk's horizontal path ends to the side of the recorded one's: the component of
+    the difference of their summed xy displacements across the recorded direction. Speed differences
+    (along the path) do not count, so this is the aiming error. (..., replan, >=2) -> (...)."""
+    d_rec = recorded[..., :2].sum(-2) * MAX_DELTA * 1000
+    diff = chunk[..., :2].sum(-2) * MAX_DELTA * 1000 - d_rec
+    u = d_rec / np.maximum(np.linalg.norm(d_rec, axis=-1, keepdims=True), 1e-9)
+    return np.abs(diff[..., 0] * u[..., 1] - diff[..., 1] * u[..., 0])
+
+
+def floor_errors(ep, fq: dict, ts: np.ndarray, chunks: np.ndarray) -> dict:
+    """{phase: {"one", "mean", "policy": per-query translation errors; "lateral_one", "lateral_mean",
+    "lateral_policy": the same queries' aiming errors in mm (`lateral_mm`)}} on the reach queries `fq`
+    of episode `ep`: one re-seeded expert, the mean of the draws, and the policy's chunks
+    (`policy_chunks`, asked at steps `ts`, which hold every query step)."""
+    q = fq["t"]
+    keys = ("one", "mean", "policy", "lateral_one", "lateral_mean", "lateral_policy")
+    out = {phase: {k: [] for k in keys} for phase in PHASES}
+    if not len(q):
         return out
-    np.testing.assert_allclose(fq["recorded"], ep.actions[ts[:, None] + np.arange(fq["recorded"].shape[1])],
+    np.testing.assert_allclose(fq["recorded"], ep.actions[q[:, None] + np.arange(fq["recorded"].shape[1])],
                                atol=1e-6, err_msg="the world-only replay must reproduce the demonstration")
+    rows = np.searchsorted(ts, q)
+    assert np.array_equal(ts[np.minimum(rows, len(ts) - 1)], q), "every floor query must be a policy query"
     rec, draws = fq["recorded"][..., :3], fq["draws"][..., :3]
-    chunk = policy.act(teacher_obs(policy, ep, ts, seed))[:, :rec.shape[1], :3]
+    chunk = chunks[rows, :rec.shape[1], :3]
     scores = {"one": np.linalg.norm(draws - rec[:, None], axis=-1).mean(-1).mean(1),
               "mean": np.linalg.norm(draws.mean(1) - rec, axis=-1).mean(-1),
-              "policy": np.linalg.norm(chunk - rec, axis=-1).mean(-1)}
+              "policy": np.linalg.norm(chunk - rec, axis=-1).mean(-1),
+              "lateral_one": lateral_mm(draws, rec[:, None]).mean(1),
+              "lateral_mean": lateral_mm(draws.mean(1), rec),
+              "lateral_policy": lateral_mm(chunk, rec)}
     for phase, segs in PHASES.items():
         sel = np.isin(fq["segment"], segs)
         out[phase] = {k: v[sel].tolist() for k, v in scores.items()}
@@ -166,7 +195,8 @@ def summarize(rows: list[dict]) -> dict:
     out = {"episodes": len(rows), "reach": mean(reach), "carry": mean(carry), "grip": mean(grip),
            "expert_reach": mean(scale)}
     if rows and "floor" in rows[0]:
-        out["floor"] = {phase: {**{k: mean([x for r in rows for x in r["floor"][phase][k]]) for k in ("one", "mean", "policy")},
+        keys = ("one", "mean", "policy", "lateral_one", "lateral_mean", "lateral_policy")
+        out["floor"] = {phase: {**{k: mean([x for r in rows for x in r["floor"][phase][k]]) for k in keys},
                                 "queries": sum(len(r["floor"][phase]["one"]) for r in rows)} for phase in PHASES}
     return out
 
@@ -206,10 +236,11 @@ def main() -> None:
           f"{args.per_task} train and {args.per_task} unseen episodes per task; noise scale {args.noise_scale}")
     print(f"{'suite':<8}{'episodes':<18}{'n':>4}{'|expert|':>10}{'reach err':>11}{'carry err':>11}{'gripper ok':>12}")
     def score(ep, suite, task, seed):
-        row = errors(policy, ep, args.every, policy.replan, seed)
+        ts, chunks = policy_chunks(policy, ep, args.every, seed)  # asked once, scored twice
+        row = errors(ep, ts, chunks, policy.replan)
         if args.floor:
             fq = floor_queries(suite, task, seed, args.every, policy.replan, args.floor, cfg.demo_noise)
-            row["floor"] = floor_errors(policy, ep, fq, seed)
+            row["floor"] = floor_errors(ep, fq, ts, chunks)
         return row
 
     table = {}
@@ -231,7 +262,9 @@ def main() -> None:
             print(f"{suite:<8}{name:<18}{s['episodes']:>4}{s['expert_reach']:>10.3f}{s['reach']:>11.3f}{s['carry']:>11.3f}{s['grip']:>12.3f}")
             for phase, f in s.get("floor", {}).items():
                 print(f"{'':<10}{phase + ':':<10}{f['queries']:>4} queries, expert floor: one draw {f['one']:.3f}, "
-                      f"mean of {args.floor} {f['mean']:.3f}; policy {f['policy']:.3f}")
+                      f"mean of {args.floor} {f['mean']:.3f}; policy {f['policy']:.3f}; aiming (mm over "
+                      f"{policy.replan} steps): one draw {f['lateral_one']:.1f}, mean {f['lateral_mean']:.1f}, "
+                      f"policy {f['lateral_policy']:.1f}")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -73,6 +73,19 @@ def test_expert_floor_is_zero_only_for_the_recorded_expert():
         def act(self, obs):
             return ep.actions[np.minimum(obs["t"][:, None] + np.arange(16), len(ep) - 1)]
 
-    scores = open_loop.floor_errors(Replay(), ep, fq, 123)
+    ts, chunks = open_loop.policy_chunks(Replay(), ep, 8, 123)
+    scores = open_loop.floor_errors(ep, fq, ts, chunks)
     assert max(scores["approach"]["policy"] + scores["final"]["policy"]) < 1e-6
+    assert max(scores["approach"]["lateral_policy"]) < 1e-3
     assert min(scores["approach"]["one"]) > 0
+
+
+def test_aiming_error_ignores_speed_and_measures_the_sideways_miss():
+    rec = np.zeros((1, 8, 3), np.float32)
+    rec[0, :, 0] = 0.2  # 8 steps along +x: 80 mm
+    faster = rec * 1.5  # the same aim at another speed: no aiming error, a translation error
+    assert open_loop.lateral_mm(faster, rec)[0] < 1e-6
+    aside = rec.copy()
+    aside[0, :, 1] = 0.05  # 8 x 0.05 x 50 mm = 20 mm to the side
+    np.testing.assert_allclose(open_loop.lateral_mm(aside, rec), [20.0], rtol=1e-5)
+    np.testing.assert_allclose(open_loop.lateral_mm(-aside, rec), [20.0], rtol=1e-5)  # either side
