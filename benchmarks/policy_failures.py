@@ -18,6 +18,10 @@ two can be told apart: failing on scenes it trained on is not a generalization g
 
     OMP_NUM_THREADS=1 python benchmarks/policy_failures.py runs/policy-cpu-none --out runs/failures \
         --suites object spatial goal long --trials 1 [--episodes train]
+    python benchmarks/policy_failures.py --plot descent.png runs/failures/failures.json [more failures.json]
+
+--plot draws, from finished runs of this script, each episode's descent error against the blind one
+(above the diagonal: farther off than a policy that ignores the image).
 """
 
 from __future__ import annotations
@@ -87,16 +91,55 @@ def summary(rows: list[dict], suites) -> str:
     return "\n".join(lines)
 
 
+def plot_descent(files: list[str], path: str) -> None:
+    """Descent error against the blind descent's, one panel per failures.json, successes marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from predroute.io import save_figure
+
+    fig, axes = plt.subplots(1, len(files), figsize=(4.2 * len(files), 4), squeeze=False)
+    for ax, f in zip(axes[0], files, strict=True):
+        doc = json.loads(Path(f).read_text())
+        rows = [r for r in doc["episodes"] if np.isfinite(r["descent_mm"])]
+        top = max([r["descent_mm"] for r in rows] + [r["offset_mm"] for r in rows] + [1.0]) * 1.05
+        for ok, colour, label in ((False, "tab:red", "failure"), (True, "tab:green", "success")):
+            sel = [r for r in rows if r["success"] == ok]
+            ax.scatter([r["offset_mm"] for r in sel], [r["descent_mm"] for r in sel], s=14, c=colour, label=label)
+        ax.plot([0, top], [0, top], "k--", lw=1, label="as far off as blind")
+        worse = sum(r["descent_mm"] > r["offset_mm"] for r in rows)
+        ax.set_title(f"{doc.get('episodes_from', 'unseen')} scenes: {worse} of {len(rows)} above", fontsize=10)
+        ax.set_xlabel("blind descent on the mean placement: miss (mm)")
+        ax.set_ylabel("policy's descent point: miss (mm)")
+        ax.set_xlim(0, top)
+        ax.set_ylim(0, top)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("run", help="a policy run directory (or RUN/checkpoints/step_N)")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("run", nargs="?", help="a policy run directory (or RUN/checkpoints/step_N)")
+    ap.add_argument("--out", help="folder for failures.json and failures.md")
+    ap.add_argument("--plot", nargs="+", metavar=("PNG", "FAILURES_JSON"),
+                    help="draw the descent figure PNG from finished failures.json files, and stop")
     ap.add_argument("--suites", nargs="+", default=["object", "spatial", "goal", "long"])
     ap.add_argument("--trials", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed (as `eval policy --seed`)")
     ap.add_argument("--episodes", choices=("unseen", "train"), default="unseen",
                     help="unseen: the evaluation's paired scenes; train: the first training demonstrations' scenes")
     args = ap.parse_args()
+    if args.plot:
+        if len(args.plot) < 2:
+            ap.error("--plot: expected an output PNG, then one or more failures.json files")
+        plot_descent(args.plot[1:], args.plot[0])
+        return
+    if not args.run or not args.out:
+        ap.error("a policy run directory and --out are required (or --plot)")
     import torch
 
     from predroute.data.tabletop import SUITES

@@ -31,7 +31,8 @@ hover point, then the descent):
 The translation error is dominated by speed: the expert's cruise speed varies by +-25% per episode,
 which no frame shows. The aiming error (`lateral_mm`) keeps only where the chunk's path ends to the
 side of the recorded one, in mm: a policy that localizes the object badly shows there, beside the
-re-seeded experts' aiming floor (their waypoint jitter).
+re-seeded experts' aiming floor (their waypoint jitter). It is scored in the approach only: in the
+final approach the expert's horizontal path over a chunk is a few mm, so "sideways" is undefined.
 
     OMP_NUM_THREADS=1 python benchmarks/policy_open_loop.py RUN [--suites object goal] [--per-task 2] \\
         [--records RUN/curve/step_0008000/records]
@@ -106,6 +107,8 @@ class SegmentExpert(ScriptedExpert):
 
 
 PHASES = {"approach": (1,), "final": (2, 3)}
+PHASE_KEYS = {"approach": ("one", "mean", "policy", "lateral_one", "lateral_mean", "lateral_policy"),
+              "final": ("one", "mean", "policy")}
 
 
 def floor_queries(suite: str, task: int, seed: int, every: int, replan: int, draws: int,
@@ -159,13 +162,12 @@ def lateral_mm(chunk: np.ndarray, recorded: np.ndarray) -> np.ndarray:
 
 
 def floor_errors(ep, fq: dict, ts: np.ndarray, chunks: np.ndarray) -> dict:
-    """{phase: {"one", "mean", "policy": per-query translation errors; "lateral_one", "lateral_mean",
-    "lateral_policy": the same queries' aiming errors in mm (`lateral_mm`)}} on the reach queries `fq`
-    of episode `ep`: one re-seeded expert, the mean of the draws, and the policy's chunks
-    (`policy_chunks`, asked at steps `ts`, which hold every query step)."""
+    """{phase: {"one", "mean", "policy": per-query translation errors}} on the reach queries `fq` of
+    episode `ep`: one re-seeded expert, the mean of the draws, and the policy's chunks (`policy_chunks`,
+    asked at steps `ts`, which hold every query step); the approach also has "lateral_one",
+    "lateral_mean" and "lateral_policy", the same queries' aiming errors in mm (`lateral_mm`)."""
     q = fq["t"]
-    keys = ("one", "mean", "policy", "lateral_one", "lateral_mean", "lateral_policy")
-    out = {phase: {k: [] for k in keys} for phase in PHASES}
+    out = {phase: {k: [] for k in PHASE_KEYS[phase]} for phase in PHASES}
     if not len(q):
         return out
     np.testing.assert_allclose(fq["recorded"], ep.actions[q[:, None] + np.arange(fq["recorded"].shape[1])],
@@ -182,7 +184,7 @@ def floor_errors(ep, fq: dict, ts: np.ndarray, chunks: np.ndarray) -> dict:
               "lateral_policy": lateral_mm(chunk, rec)}
     for phase, segs in PHASES.items():
         sel = np.isin(fq["segment"], segs)
-        out[phase] = {k: v[sel].tolist() for k, v in scores.items()}
+        out[phase] = {k: scores[k][sel].tolist() for k in PHASE_KEYS[phase]}
     return out
 
 
@@ -195,8 +197,7 @@ def summarize(rows: list[dict]) -> dict:
     out = {"episodes": len(rows), "reach": mean(reach), "carry": mean(carry), "grip": mean(grip),
            "expert_reach": mean(scale)}
     if rows and "floor" in rows[0]:
-        keys = ("one", "mean", "policy", "lateral_one", "lateral_mean", "lateral_policy")
-        out["floor"] = {phase: {**{k: mean([x for r in rows for x in r["floor"][phase][k]]) for k in keys},
+        out["floor"] = {phase: {**{k: mean([x for r in rows for x in r["floor"][phase][k]]) for k in PHASE_KEYS[phase]},
                                 "queries": sum(len(r["floor"][phase]["one"]) for r in rows)} for phase in PHASES}
     return out
 
@@ -261,10 +262,10 @@ def main() -> None:
         for name, s in table[suite].items():
             print(f"{suite:<8}{name:<18}{s['episodes']:>4}{s['expert_reach']:>10.3f}{s['reach']:>11.3f}{s['carry']:>11.3f}{s['grip']:>12.3f}")
             for phase, f in s.get("floor", {}).items():
+                aim = (f"; aiming (mm over {policy.replan} steps): one draw {f['lateral_one']:.1f}, mean "
+                       f"{f['lateral_mean']:.1f}, policy {f['lateral_policy']:.1f}" if "lateral_one" in f else "")
                 print(f"{'':<10}{phase + ':':<10}{f['queries']:>4} queries, expert floor: one draw {f['one']:.3f}, "
-                      f"mean of {args.floor} {f['mean']:.3f}; policy {f['policy']:.3f}; aiming (mm over "
-                      f"{policy.replan} steps): one draw {f['lateral_one']:.1f}, mean {f['lateral_mean']:.1f}, "
-                      f"policy {f['lateral_policy']:.1f}")
+                      f"mean of {args.floor} {f['mean']:.3f}; policy {f['policy']:.3f}{aim}")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -2,6 +2,7 @@
 against a blind descent on the task's mean placement. Two scripted stand-ins pin the geometry down."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ class Goto:
         return a
 
 
-def test_descent_point_of_a_sighted_and_a_blind_stand_in():
+def test_descent_point_of_a_sighted_and_a_blind_stand_in(tmp_path):
     suite, task, seed = "object", 2, 11
     env = TabletopEnv(suite, task, 16)
     env.reset(seed)
@@ -56,3 +57,8 @@ def test_descent_point_of_a_sighted_and_a_blind_stand_in():
     assert abs(astray["descent_mm"] - 2 * offset) < 2.5
     row = failures.summary([sighted, astray], [suite]).splitlines()[2]
     assert row.endswith("| 1 of 2 |")  # only the stand-in aiming past the mean descends farther off than blind
+
+    path = tmp_path / "failures.json"
+    path.write_text(json.dumps({"episodes_from": "unseen", "episodes": [sighted, blind, astray]}))
+    failures.plot_descent([str(path)], str(tmp_path / "descent.png"))
+    assert (tmp_path / "descent.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
