@@ -14,14 +14,18 @@ target (`Task.means`) whatever the image shows: that blind error is the target's
 (2 cm per axis in training). A descent error above the blind one means the policy localizes the
 object worse than ignoring the image would. `--episodes train` starts from the scenes of the first
 --trials training demonstrations of each task instead (`data generate`'s episode seeds), so the
-two can be told apart: failing on scenes it trained on is not a generalization gap.
+two can be told apart: failing on scenes it trained on is not a generalization gap. The slope says
+how much the descent point follows the object: least squares of (descent point - mean placement) on
+(object - mean placement), both horizontal axes pooled. 1 is a policy that goes where the object is,
+0 one that goes to the same place wherever the object is (blind, or guided by something else).
 
     OMP_NUM_THREADS=1 python benchmarks/policy_failures.py runs/policy-cpu-none --out runs/failures \
         --suites object spatial goal long --trials 1 [--episodes train]
     python benchmarks/policy_failures.py --plot descent.png runs/failures/failures.json [more failures.json]
 
 --plot draws, from finished runs of this script, each episode's descent error against the blind one
-(above the diagonal: farther off than a policy that ignores the image).
+(above the diagonal: farther off than a policy that ignores the image), and the descent point's
+offset from the mean placement against the object's (on the diagonal: it follows the object).
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ def episode(policy, suite: str, task: int, trial: int, ep_seed: int, limit: int)
     target = env.scene.goals[0].obj
     mean_xy = np.asarray(env.task.means[target], np.float64)
     offset = float(np.linalg.norm(env.world.centers()[target][:2] - mean_xy))
-    descent = None  # (to the target, to its mean placement) when the descent starts
+    descent = None  # (to the target, to its mean placement, the gripper's xy, the target's xy) when the descent starts
     held, closest, stages, t, chunk, success = set(), np.inf, 0, 0, [], False
     while t < limit and not success:
         if not chunk:
@@ -62,22 +66,35 @@ def episode(policy, suite: str, task: int, trial: int, ep_seed: int, limit: int)
         closest = min(closest, float(np.linalg.norm(centre[:2] - world.eef[:2])))
         top = world.base[target][2] + world.bodies[target].height
         if descent is None and not held and world.eef[2] < top + DESCENT:
-            descent = (float(np.linalg.norm(centre[:2] - world.eef[:2])), float(np.linalg.norm(mean_xy - world.eef[:2])))
+            descent = (float(np.linalg.norm(centre[:2] - world.eef[:2])), float(np.linalg.norm(mean_xy - world.eef[:2])),
+                       world.eef[:2].tolist(), centre[:2].tolist())
         stages = max(stages, info["stages_done"])
     nan = float("nan")
     return {"suite": suite, "task": task, "trial": trial, "seed": int(ep_seed), "success": bool(success), "steps": t,
             "grasped_any": bool(held), "grasped_target": target in held, "grasped_other": bool(held - {target}),
             "closest_mm": closest * 1000, "stages_done": stages,
             "descent_mm": descent[0] * 1000 if descent else nan, "descent_to_mean_mm": descent[1] * 1000 if descent else nan,
-            "offset_mm": offset * 1000}
+            "offset_mm": offset * 1000, "mean_xy": mean_xy.tolist(),
+            "descent_xy": descent[2] if descent else None, "target_xy": descent[3] if descent else None}
+
+
+def follow_slope(rows: list[dict]) -> float:
+    """Least-squares slope of (descent point - mean placement) on (target - mean placement), both axes
+    pooled, over the episodes that descended: 1 follows the object, 0 ignores where it is."""
+    rows = [r for r in rows if r.get("descent_xy") is not None]
+    if not rows:
+        return float("nan")
+    m = np.array([r["mean_xy"] for r in rows])
+    x, y = (np.array([r["target_xy"] for r in rows]) - m).ravel(), (np.array([r["descent_xy"] for r in rows]) - m).ravel()
+    return float(x @ y / (x @ x)) if x @ x > 0 else float("nan")
 
 
 def summary(rows: list[dict], suites) -> str:
     lines = ["| suite | episodes | success | failures | grasped nothing | grasped another object | held the target, "
              "not done | closest approach, failures (median mm) | closest approach, successes (median mm) "
              "| descent point to the target (median mm) | a blind descent on the mean placement (median mm) "
-             "| episodes descending farther off than blind |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| episodes descending farther off than blind | slope: descent point on object placement |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for suite in [*suites, "all"]:
         r = [x for x in rows if suite in ("all", x["suite"])]
         fail = [x for x in r if not x["success"]]
@@ -87,12 +104,13 @@ def summary(rows: list[dict], suites) -> str:
         lines.append(f"| {suite} | {len(r)} | {len(ok)} | {len(fail)} | {sum(not x['grasped_any'] for x in fail)} | "
                      f"{sum(x['grasped_other'] for x in fail)} | "
                      f"{sum(x['grasped_target'] and not x['grasped_other'] for x in fail)} | {med(fail)} | {med(ok)} | "
-                     f"{med(r, 'descent_mm')} | {med(r, 'offset_mm')} | {worse} of {len(r)} |")
+                     f"{med(r, 'descent_mm')} | {med(r, 'offset_mm')} | {worse} of {len(r)} | {follow_slope(r):.2f} |")
     return "\n".join(lines)
 
 
 def plot_descent(files: list[str], path: str) -> None:
-    """Descent error against the blind descent's, one panel per failures.json, successes marked."""
+    """Per failures.json, two panels: the descent error against the blind descent's (successes marked),
+    and the descent point's offset from the mean placement against the object's (both axes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -100,21 +118,38 @@ def plot_descent(files: list[str], path: str) -> None:
 
     from predroute.io import save_figure
 
-    fig, axes = plt.subplots(1, len(files), figsize=(4.2 * len(files), 4), squeeze=False)
-    for ax, f in zip(axes[0], files, strict=True):
+    fig, axes = plt.subplots(2, len(files), figsize=(4.2 * len(files), 8), squeeze=False)
+    for col, f in enumerate(files):
         doc = json.loads(Path(f).read_text())
         rows = [r for r in doc["episodes"] if np.isfinite(r["descent_mm"])]
+        where = doc.get("episodes_from", "unseen")
+        ax = axes[0, col]
         top = max([r["descent_mm"] for r in rows] + [r["offset_mm"] for r in rows] + [1.0]) * 1.05
         for ok, colour, label in ((False, "tab:red", "failure"), (True, "tab:green", "success")):
             sel = [r for r in rows if r["success"] == ok]
             ax.scatter([r["offset_mm"] for r in sel], [r["descent_mm"] for r in sel], s=14, c=colour, label=label)
         ax.plot([0, top], [0, top], "k--", lw=1, label="as far off as blind")
         worse = sum(r["descent_mm"] > r["offset_mm"] for r in rows)
-        ax.set_title(f"{doc.get('episodes_from', 'unseen')} scenes: {worse} of {len(rows)} above", fontsize=10)
+        ax.set_title(f"{where} scenes: {worse} of {len(rows)} above", fontsize=10)
         ax.set_xlabel("blind descent on the mean placement: miss (mm)")
         ax.set_ylabel("policy's descent point: miss (mm)")
-        ax.set_xlim(0, top)
-        ax.set_ylim(0, top)
+        ax.set(xlim=(0, top), ylim=(0, top))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        ax = axes[1, col]
+        rows = [r for r in rows if r.get("descent_xy") is not None]
+        m = np.array([r["mean_xy"] for r in rows]).reshape(-1, 2)
+        x = (np.array([r["target_xy"] for r in rows]).reshape(-1, 2) - m) * 1000
+        y = (np.array([r["descent_xy"] for r in rows]).reshape(-1, 2) - m) * 1000
+        for axis, colour in ((0, "tab:blue"), (1, "tab:orange")):
+            ax.scatter(x[:, axis], y[:, axis], s=12, c=colour, label=f"{'xy'[axis]} axis")
+        lim = max(np.abs(np.r_[x.ravel(), y.ravel(), 1.0]).max() * 1.05, 1.0)
+        ax.plot([-lim, lim], [-lim, lim], "k--", lw=1, label="follows the object (slope 1)")
+        ax.axhline(0, color="grey", lw=1, label="blind (slope 0)")
+        ax.set_title(f"{where} scenes: slope {follow_slope(rows):.2f}", fontsize=10)
+        ax.set_xlabel("object placement - task mean (mm)")
+        ax.set_ylabel("descent point - task mean (mm)")
+        ax.set(xlim=(-lim, lim), ylim=(-lim, lim))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
