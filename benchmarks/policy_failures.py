@@ -78,22 +78,40 @@ def episode(policy, suite: str, task: int, trial: int, ep_seed: int, limit: int)
             "descent_xy": descent[2] if descent else None, "target_xy": descent[3] if descent else None}
 
 
+def _offsets(rows: list[dict]) -> np.ndarray:
+    """(n, 4) per descended episode: target - mean placement (x, y), descent point - mean placement (x, y)."""
+    rows = [r for r in rows if r.get("descent_xy") is not None]
+    m = np.array([r["mean_xy"] for r in rows]).reshape(-1, 2)
+    return np.concatenate([np.array([r["target_xy"] for r in rows]).reshape(-1, 2) - m,
+                           np.array([r["descent_xy"] for r in rows]).reshape(-1, 2) - m], axis=1)
+
+
+def _slope(v: np.ndarray) -> float:
+    x, y = v[:, :2].ravel(), v[:, 2:].ravel()
+    return float(x @ y / (x @ x)) if x @ x > 0 else float("nan")
+
+
 def follow_slope(rows: list[dict]) -> float:
     """Least-squares slope of (descent point - mean placement) on (target - mean placement), both axes
     pooled, over the episodes that descended: 1 follows the object, 0 ignores where it is."""
-    rows = [r for r in rows if r.get("descent_xy") is not None]
-    if not rows:
-        return float("nan")
-    m = np.array([r["mean_xy"] for r in rows])
-    x, y = (np.array([r["target_xy"] for r in rows]) - m).ravel(), (np.array([r["descent_xy"] for r in rows]) - m).ravel()
-    return float(x @ y / (x @ x)) if x @ x > 0 else float("nan")
+    return _slope(_offsets(rows))
+
+
+def follow_slope_ci(rows: list[dict], seed: int = 0):
+    """`follow_slope` with its 95% bootstrap interval over episodes (`predroute.stats.bootstrap_ci`)."""
+    from predroute.stats import bootstrap_ci
+
+    v = _offsets(rows)
+    if len(v) < 2:
+        return follow_slope(rows), float("nan"), float("nan")
+    return bootstrap_ci(v, statistic=_slope, n_boot=2000, seed=seed)
 
 
 def summary(rows: list[dict], suites) -> str:
     lines = ["| suite | episodes | success | failures | grasped nothing | grasped another object | held the target, "
              "not done | closest approach, failures (median mm) | closest approach, successes (median mm) "
              "| descent point to the target (median mm) | a blind descent on the mean placement (median mm) "
-             "| episodes descending farther off than blind | slope: descent point on object placement |",
+             "| episodes descending farther off than blind | slope: descent point on object placement [95% CI] |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for suite in [*suites, "all"]:
         r = [x for x in rows if suite in ("all", x["suite"])]
@@ -104,7 +122,8 @@ def summary(rows: list[dict], suites) -> str:
         lines.append(f"| {suite} | {len(r)} | {len(ok)} | {len(fail)} | {sum(not x['grasped_any'] for x in fail)} | "
                      f"{sum(x['grasped_other'] for x in fail)} | "
                      f"{sum(x['grasped_target'] and not x['grasped_other'] for x in fail)} | {med(fail)} | {med(ok)} | "
-                     f"{med(r, 'descent_mm')} | {med(r, 'offset_mm')} | {worse} of {len(r)} | {follow_slope(r):.2f} |")
+                     f"{med(r, 'descent_mm')} | {med(r, 'offset_mm')} | {worse} of {len(r)} | "
+                     "{:.2f} [{:.2f}, {:.2f}] |".format(*follow_slope_ci(r)))
     return "\n".join(lines)
 
 
@@ -162,6 +181,7 @@ def main() -> None:
     ap.add_argument("--out", help="folder for failures.json and failures.md")
     ap.add_argument("--plot", nargs="+", metavar=("PNG", "FAILURES_JSON"),
                     help="draw the descent figure PNG from finished failures.json files, and stop")
+    ap.add_argument("--summarize", metavar="DIR", help="rewrite DIR/failures.md from DIR/failures.json, and stop")
     ap.add_argument("--suites", nargs="+", default=["object", "spatial", "goal", "long"])
     ap.add_argument("--trials", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed (as `eval policy --seed`)")
@@ -172,6 +192,14 @@ def main() -> None:
         if len(args.plot) < 2:
             ap.error("--plot: expected an output PNG, then one or more failures.json files")
         plot_descent(args.plot[1:], args.plot[0])
+        return
+    if args.summarize:
+        from predroute.io import atomic_text
+
+        doc = json.loads((Path(args.summarize) / "failures.json").read_text())
+        suites = list(dict.fromkeys(r["suite"] for r in doc["episodes"]))
+        atomic_text(Path(args.summarize) / "failures.md", report(doc, summary(doc["episodes"], suites)))
+        print(summary(doc["episodes"], suites))
         return
     if not args.run or not args.out:
         ap.error("a policy run directory and --out are required (or --plot)")
@@ -206,15 +234,23 @@ def main() -> None:
     print(text)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    which = (f"the scenes of training demonstrations 0..{args.trials - 1} of every task" if args.episodes == "train"
-             else f"trials 0..{args.trials - 1} of every task, evaluation seed {args.seed}")
-    atomic_json(out / "failures.json", {"run": str(args.run), "episodes_from": args.episodes, "episodes": rows,
-                                        "provenance": provenance()}, indent=1)
-    atomic_text(out / "failures.md", f"Closed-loop episodes of `{args.run}` ({which}), by how they failed. "
-                f"'Closest approach' is the gripper's smallest horizontal distance to the first stage's object. "
-                f"The descent point is where the gripper first comes within {DESCENT * 100:.0f} cm above that "
-                f"object's top, before any grasp; a blind descent on the task's mean placement of the object "
-                f"misses by the object's placement offset.\n\n{text}\n")
+    doc = {"run": str(args.run), "episodes_from": args.episodes, "trials": args.trials, "seed": args.seed,
+           "episodes": rows, "provenance": provenance()}
+    atomic_json(out / "failures.json", doc, indent=1)
+    atomic_text(out / "failures.md", report(doc, text))
+
+
+def report(doc: dict, text: str) -> str:
+    """failures.md: what the episodes were, what the columns mean, the table."""
+    n = int(doc.get("trials", 1 + max(r["trial"] for r in doc["episodes"])))
+    which = (f"the scenes of training demonstrations 0..{n - 1} of every task" if doc.get("episodes_from") == "train"
+             else f"trials 0..{n - 1} of every task, evaluation seed {doc.get('seed', 0)}")
+    return (f"Closed-loop episodes of `{doc['run']}` ({which}), by how they failed. "
+            f"'Closest approach' is the gripper's smallest horizontal distance to the first stage's object. "
+            f"The descent point is where the gripper first comes within {DESCENT * 100:.0f} cm above that "
+            f"object's top, before any grasp; a blind descent on the task's mean placement of the object "
+            f"misses by the object's placement offset. The slope is that of (descent point - mean placement) "
+            f"on (object - mean placement): 1 follows the object, 0 ignores it.\n\n{text}\n")
 
 
 if __name__ == "__main__":

@@ -56,11 +56,15 @@ def test_descent_point_of_a_sighted_and_a_blind_stand_in(tmp_path):
     astray = failures.episode(Goto(mean + (mean - centre), top), suite, task, 0, seed, limit=80)
     assert abs(astray["descent_mm"] - 2 * offset) < 2.5
     row = failures.summary([sighted, astray], [suite]).splitlines()[2]
-    assert row.endswith("| 1 of 2 | 0.00 |")  # only the one aiming past the mean is farther off than blind; slopes 1 and -1 pool to 0
+    assert "| 1 of 2 | 0.00 [" in row  # only the one aiming past the mean is farther off than blind; slopes 1 and -1 pool to 0
+    est, lo, hi = failures.follow_slope_ci([sighted, blind, astray])
+    assert lo <= est <= hi and lo < 0 < hi  # resampling three such different episodes leaves the sign open
     assert abs(failures.follow_slope([sighted]) - 1) < 0.1 and abs(failures.follow_slope([blind])) < 0.1
     assert abs(failures.follow_slope([astray]) + 1) < 0.1  # it goes the other way from the object
 
     path = tmp_path / "failures.json"
     path.write_text(json.dumps({"episodes_from": "unseen", "episodes": [sighted, blind, astray]}))
     failures.plot_descent([str(path)], str(tmp_path / "descent.png"))
+    md = failures.report({"run": "r", "episodes": [sighted, blind, astray]}, "TABLE")
+    assert "trials 0..0 of every task" in md and md.endswith("TABLE\n")
     assert (tmp_path / "descent.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
