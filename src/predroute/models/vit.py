@@ -1,9 +1,9 @@
 """The controlled ViT of RQ1/RQ2 (Appendix B.1, Table B.1; Appendix C.3), in plain PyTorch.
 
 `VisionTransformer` is the visual stream: patch embedding, pre-norm blocks, final norm, with
-learned absolute positions, fixed 2-D sine-cosine ones (MAE's) or 1-D RoPE. `TwoStreamEncoder` adds an optional second stream of extra
-query tokens (the special tokens of `predroute.interfaces`; this module does not know what they
-are for) that reads the patch keys and values in every block:
+learned absolute positions, fixed 2-D sine-cosine ones (MAE's) or 1-D RoPE. `TwoStreamEncoder` adds
+an optional second stream of extra query tokens (the special tokens of `predroute.interfaces`; this
+module does not know what they are for) that reads the patch keys and values in every block:
 
 - tied streams (RQ1): the special tokens are appended to the patch sequence and share the blocks;
 - untied streams (Appendix C.3, primary setting): the special stream has its own blocks and final

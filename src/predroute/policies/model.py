@@ -7,7 +7,8 @@ The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`
     suffix  = H noisy action tokens (the action expert, flow matching)
 
 - Vision tower: the project's ViT (`models.vit.VisionTransformer`, learned absolute positions as in
-  SigLIP, or with `vision_positions="sincos"` fixed 2-D sine-cosine ones), one set of weights for both cameras, each output projected to the prefix width.
+  SigLIP, or with `vision_positions="sincos"` fixed 2-D sine-cosine ones), one set of weights for
+  both cameras, each output projected to the prefix width.
 - Prefix transformer (the "VLM"): bidirectional attention over the valid prefix tokens, 1-D RoPE at
   positions `cumsum(valid) - 1`, so padding and a masked camera do not advance the index (openpi's
   `embed_prefix` / `make_att_2d_masks` convention).
