@@ -156,16 +156,14 @@ def plot_descent(files: list[str], path: str) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         ax = axes[1, col]
-        rows = [r for r in rows if r.get("descent_xy") is not None]
-        m = np.array([r["mean_xy"] for r in rows]).reshape(-1, 2)
-        x = (np.array([r["target_xy"] for r in rows]).reshape(-1, 2) - m) * 1000
-        y = (np.array([r["descent_xy"] for r in rows]).reshape(-1, 2) - m) * 1000
+        v = _offsets(rows) * 1000
+        x, y = v[:, :2], v[:, 2:]
         for axis, colour in ((0, "tab:blue"), (1, "tab:orange")):
             ax.scatter(x[:, axis], y[:, axis], s=12, c=colour, label=f"{'xy'[axis]} axis")
         lim = max(np.abs(np.r_[x.ravel(), y.ravel(), 1.0]).max() * 1.05, 1.0)
         ax.plot([-lim, lim], [-lim, lim], "k--", lw=1, label="follows the object (slope 1)")
         ax.axhline(0, color="grey", lw=1, label="blind (slope 0)")
-        ax.set_title(f"{where} scenes: slope {follow_slope(rows):.2f}", fontsize=10)
+        ax.set_title(f"{where} scenes: slope {_slope(v):.2f}", fontsize=10)
         ax.set_xlabel("object placement - task mean (mm)")
         ax.set_ylabel("descent point - task mean (mm)")
         ax.set(xlim=(-lim, lim), ylim=(-lim, lim))
@@ -198,11 +196,12 @@ def main() -> None:
 
         doc = json.loads((Path(args.summarize) / "failures.json").read_text())
         suites = list(dict.fromkeys(r["suite"] for r in doc["episodes"]))
-        atomic_text(Path(args.summarize) / "failures.md", report(doc, summary(doc["episodes"], suites)))
-        print(summary(doc["episodes"], suites))
+        text = summary(doc["episodes"], suites)  # once: each row bootstraps its slope
+        atomic_text(Path(args.summarize) / "failures.md", report(doc, text))
+        print(text)
         return
     if not args.run or not args.out:
-        ap.error("a policy run directory and --out are required (or --plot)")
+        ap.error("a policy run directory and --out are required (or --plot / --summarize)")
     import torch
 
     from predroute.data.tabletop import SUITES
