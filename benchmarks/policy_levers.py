@@ -33,6 +33,7 @@ VARIANTS = {  # name -> (model fields, PolicyTrainConfig fields) changed from th
     "demos50": ({}, {"demos_per_task": 50}),
     "history8": ({"state_history": 8}, {}),  # the state's change over the last 8 steps (= replan)
     "sincos": ({"vision_positions": "sincos"}, {}),  # fixed 2-D sine-cosine patch positions in the vision tower
+    "res128": ({"image_size": 128, "patch_size": 16}, {"data_size": 128}),  # the paper preset's 128x128 cameras, same 8x8 grid
     "vision": ({"interface": "vision"}, {}),  # the forecasting variant beside the baseline
 }
 

@@ -565,3 +565,19 @@ def test_sincos_positions_encode_row_and_column_and_are_not_trained(tmp_path, ca
                                                                        SMOKE.vision_width))
     with pytest.raises(UserError, match="vision_positions"):
         PolicyConfig(vision_positions="rope")
+
+
+def test_image_size_flag_sets_both_cameras_and_the_demonstrations(tmp_path, monkeypatch):
+    """`train policy --image-size S --patch-size p`: the tower reads S x S frames cut into p x p patches,
+    and the generated demonstrations are rendered at S (data_size), so no frame is resized on reading."""
+    import predroute.train.cli as train_cli
+
+    seen = []
+    monkeypatch.setattr(train_cli, "launch_runs", lambda runs, *args: seen.extend(runs) or [])
+    train_cli.policy(preset="smoke", image_size=64, patch_size=16, out=tmp_path / "run")
+    cfg = seen[0][0]
+    assert (cfg.model.image_size, cfg.model.patch_size, cfg.data_size, cfg.model.num_patches) == (64, 16, 64, 16)
+    train_cli.policy(preset="smoke", out=tmp_path / "plain")  # without the flags the preset holds
+    assert (seen[1][0].model.image_size, seen[1][0].data_size) == (SMOKE.image_size, POLICY_PRESETS["smoke"].data_size)
+    with pytest.raises(UserError, match="patch_size 24"):
+        train_cli.policy(preset="smoke", image_size=64, patch_size=24, out=tmp_path / "bad")

@@ -116,6 +116,8 @@ def policy(
     wrist: Preset(bool, "{True,False}") = None,
     state_history: Preset(int, "INT") = None,
     vision_positions: Preset(Literal["learned", "sincos"], "{learned,sincos}") = None,
+    image_size: Preset(int, "INT") = None,
+    patch_size: Preset(int, "INT") = None,
     forecast_weight: Preset(float, "FLOAT") = None,
     time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
     steps: Preset(int, "INT") = None,
@@ -154,6 +156,9 @@ def policy(
             memory of the motion; the policy then replans every k steps). 0: off, as in pi0.5.
         vision_positions: the vision tower's patch positions: learned (absolute, as in SigLIP) | sincos
             (fixed 2-D sine-cosine, MAE's: each patch's row and column from the first step).
+        image_size: camera side S of both cameras, in the demonstrations and at the vision tower (the
+            `paper` preset's 128 with --patch-size 16 keeps the cpu preset's 8 x 8 token grid).
+        patch_size: vision-tower patch side p; N = (S / p)^2 tokens per camera.
         forecast_weight: lambda, the weight of the forecast loss added to flow matching.
         time_conditioning: adanorm (pi0.5) | concat (pi0).
         steps: optimizer steps.
@@ -180,12 +185,12 @@ def policy(
     cfg = get_policy_preset(preset)
     model_over = dict(interface=interface, wrist=wrist, state_history=state_history,
                       vision_positions=vision_positions, forecast_weight=forecast_weight,
-                      time_conditioning=time_conditioning)
+                      time_conditioning=time_conditioning, image_size=image_size, patch_size=patch_size)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
                       demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise,
                       init_vision=None if init_vision is None else str(Path(init_vision).expanduser().resolve()),
-                      data=None if data is None else str(data))
+                      data=None if data is None else str(data), data_size=image_size)
     cfg = override(cfg, model_over, train_over)
     runs = seed_runs(cfg, seed, seeds, Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}")
     for run in launch_runs(runs, launcher, nproc, jobs, slurm_partition, slurm_timeout_min, slurm_gpus):
