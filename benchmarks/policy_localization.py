@@ -1,0 +1,227 @@
+"""Can the policy's vision tower localize the target at all? Directly supervised, from one camera frame.
+
+The `cpu` policy's descent point does not follow the target's placement (`policy_failures.py`). This
+benchmark asks the question without the action loss in the way: an encoder of the policy's shape reads
+one frame and regresses, under plain MSE, where the target is, and is scored on held-out episodes.
+
+- `--target offset`: the target's placement offset from its task mean (`Task.means`), in cm, from the
+  main camera, on frames before anything has moved it. This is what the approach needs from the image:
+  the offset is drawn per episode (2 cm per axis, `tasks.SPREAD`), and no state shows it.
+- `--target relative`: the target's horizontal position relative to the gripper, in cm (for the wrist
+  camera, which sees it from above as the gripper approaches).
+
+The encoder reads the frame plus a task embedding (which object is the target), and a task-conditioned
+attention pools its tokens: `vit` is the policy's vision tower (`models.vit.VisionTransformer`, the
+`cpu` preset's 4 x 96, 2 heads); `cnn` is a small convolutional net with a spatial soft-argmax
+(keypoints, Levine et al. 2016), the usual behaviour-cloning readout, for comparison. Episodes are split
+by index (every fifth held out), so no held-out placement is seen in training. `blind` is the error of
+predicting the training mean: an encoder that ignores the image.
+
+    python benchmarks/policy_localization.py --suites object --out runs/localization/vit64
+    python benchmarks/policy_localization.py --summarize runs/localization/*/localization.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+PHASE = (0.0, 0.4)  # share of each episode the frames are taken from (the approach)
+
+
+def localization_set(episodes, suite_tasks: list[int], target: str, camera: str, window=PHASE, stride: int = 4):
+    """-> (frames (N, S, S, 3) uint8, y (N, 2) cm, episode (N,), task (N,)).
+
+    episodes: [(suite, episode index within its file, Episode)]; suite_tasks: the first global task id
+    of each episode's suite (task ids are global across suites). Only frames at which the target has
+    not moved from its start are kept (it has not been touched yet)."""
+    from predroute.data.tabletop import SUITES
+
+    frames, ys, eps, tasks = [], [], [], []
+    for (suite, index, ep), first in zip(episodes, suite_tasks, strict=True):
+        gt = ep.gt
+        if gt is None or gt.object_pos is None:
+            raise ValueError(f"episode {index} of {suite}: no ground-truth object positions (gt/object_pos)")
+        k, n = gt.target_index, len(ep)
+        ts = np.arange(int(window[0] * n), int(window[1] * n), stride)
+        ts = ts[np.linalg.norm(gt.object_pos[ts, k, :2] - gt.object_pos[0, k, :2], axis=1) < 1e-4]
+        if target == "offset":
+            mean = np.asarray(SUITES[suite][ep.task_id].means, np.float64)[k]
+            y = np.repeat((gt.object_pos[0, k, :2] - mean)[None], len(ts), 0)
+        elif target == "relative":
+            y = gt.object_pos[ts, k, :2] - gt.eef_pos[ts, :2]
+        else:
+            raise ValueError(f"target: expected offset or relative, got {target!r}")
+        images = ep.agentview if camera == "main" else ep.wrist
+        if images is None:
+            raise ValueError(f"episode {index} of {suite}: no {camera} camera frames")
+        frames.append(images[ts])
+        ys.append(y * 100.0)
+        eps.append(np.full(len(ts), index))
+        tasks.append(np.full(len(ts), first + ep.task_id))
+    return (np.concatenate(frames), np.concatenate(ys).astype(np.float32), np.concatenate(eps),
+            np.concatenate(tasks))
+
+
+def held_out(episode: np.ndarray) -> np.ndarray:
+    """Every fifth episode of each file is held out (bool mask over frames)."""
+    return episode % 5 == 4
+
+
+def slope(pred: np.ndarray, y: np.ndarray) -> float:
+    """Least-squares slope of the prediction on the truth, both centred, axes pooled (1: follows it)."""
+    yc, pc = y - y.mean(0), pred - pred.mean(0)
+    return float((pc * yc).sum() / max(float((yc * yc).sum()), 1e-12))
+
+
+def build_encoder(kind: str, tasks: int, size: int, patch: int):
+    import torch
+    import torch.nn as nn
+
+    from predroute.models.vit import VisionTransformer
+
+    class SpatialSoftmax(nn.Module):
+        """(B, C, H, W) -> (B, 2C) expected (row, column) of each channel's softmax over the grid."""
+
+        def forward(self, f):
+            b, c, h, w = f.shape
+            p = f.flatten(2).softmax(-1).view(b, c, h, w)
+            rows, cols = torch.linspace(-1, 1, h), torch.linspace(-1, 1, w)
+            return torch.cat(((p.sum(3) * rows).sum(-1), (p.sum(2) * cols).sum(-1)), 1)
+
+    class Localizer(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.kind = kind
+            self.task = nn.Embedding(tasks, 96)
+            if kind == "vit":
+                self.enc, width = VisionTransformer(size, patch, 4, 96, 2), 96
+            elif kind == "cnn":
+                self.enc = nn.Sequential(nn.Conv2d(3, 32, 5, 2, 2), nn.ReLU(), nn.Conv2d(32, 32, 3, 1, 1), nn.ReLU(),
+                                         nn.Conv2d(32, 32, 3, 1, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 1, 1))
+                self.keypoints, width = SpatialSoftmax(), 128
+            else:
+                raise ValueError(f"encoder: expected vit or cnn, got {kind!r}")
+            self.query = nn.Linear(96, 96)
+            self.head = nn.Sequential(nn.Linear(width + 96, 256), nn.GELU(), nn.Linear(256, 2))
+
+        def forward(self, x, t):
+            te = self.task(t)
+            if self.kind == "vit":
+                tok = self.enc(x)  # (B, N, 96): attention pooling with a task-conditioned query
+                att = (torch.einsum("bnd,bd->bn", tok, self.query(te)) / math.sqrt(96)).softmax(-1)
+                f = torch.einsum("bn,bnd->bd", att, tok)
+            else:
+                f = self.keypoints(self.enc(x))
+            return self.head(torch.cat((f, te), 1))
+
+    return Localizer()
+
+
+def run(args) -> dict:
+    import torch
+    import torch.nn.functional as F
+
+    from predroute.data.hdf5 import read_episodes
+    from predroute.data.tabletop import SUITES
+    from predroute.train.data import cached_tabletop
+
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)
+    episodes, firsts, first = [], [], 0
+    for suite in args.suites:
+        path = cached_tabletop(suite, args.demos_per_task * len(SUITES[suite]), args.size, 0, wrist=True)
+        for i, ep in enumerate(read_episodes(path, image_size=args.size, wrist=args.camera == "wrist")):
+            episodes.append((suite, i, ep))
+            firsts.append(first)
+        first += len(SUITES[suite])
+    frames, y, ep_index, task = localization_set(episodes, firsts, args.target, args.camera)
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
+    y_t, task_t = torch.from_numpy(y), torch.from_numpy(task).long()
+    test = held_out(ep_index)
+    train_rows, test_rows = np.where(~test)[0], np.where(test)[0]
+    blind = float(np.sqrt(((y[test_rows] - y[train_rows].mean(0)) ** 2).mean()))
+    net = build_encoder(args.encoder, first, args.size, args.patch)
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    rng = np.random.default_rng(args.seed)
+
+    def score():
+        net.eval()
+        with torch.no_grad():
+            pred = torch.cat([net(x[test_rows[i:i + 256]], task_t[test_rows[i:i + 256]])
+                              for i in range(0, len(test_rows), 256)]).numpy()
+        net.train()
+        return float(np.sqrt(((pred - y[test_rows]) ** 2).mean())), slope(pred, y[test_rows])
+
+    print(f"{len(x)} frames ({len(train_rows)} train, {len(test_rows)} held out, "
+          f"{len(set(ep_index[test_rows]))} held-out episodes per file); blind RMSE {blind:.2f} cm", flush=True)
+    curve, start, window = [], time.process_time(), []
+    for step in range(1, args.steps + 1):
+        lr = args.lr * min(1.0, step / 100) * 0.5 * (1 + math.cos(math.pi * step / args.steps))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        rows = rng.choice(train_rows, args.batch)
+        loss = F.mse_loss(net(x[rows], task_t[rows]), y_t[rows])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        window.append(loss.item())
+        if step % args.eval_every == 0 or step == args.steps:
+            rmse, follows = score()
+            curve.append({"step": step, "train_rmse_cm": float(np.sqrt(np.mean(window))), "test_rmse_cm": rmse,
+                          "slope": follows, "cpu_s": time.process_time() - start})
+            window = []
+            print(json.dumps(curve[-1]), flush=True)
+    return {"args": vars(args), "frames": len(x), "train_frames": len(train_rows), "test_frames": len(test_rows),
+            "blind_rmse_cm": blind, "curve": curve}
+
+
+def summarize(files: list[str]) -> str:
+    rows = ["| run | encoder | camera, side / patch | target | demos per task | steps | train RMSE | held-out RMSE | blind | slope |",
+            "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for f in files:
+        r = json.loads(Path(f).read_text())
+        a, last = r["args"], r["curve"][-1]
+        rows.append(f"| {Path(f).parent.name} | {a['encoder']} | {a['camera']}, {a['size']} / {a['patch']} | "
+                    f"{a['target']} | {a['demos_per_task']} | {last['step']} | {last['train_rmse_cm']:.2f} | "
+                    f"{last['test_rmse_cm']:.2f} | {r['blind_rmse_cm']:.2f} | {last['slope']:.2f} |")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--suites", nargs="+", default=["object"])
+    ap.add_argument("--demos-per-task", type=int, default=25)
+    ap.add_argument("--encoder", choices=["vit", "cnn"], default="vit")
+    ap.add_argument("--camera", choices=["main", "wrist"], default="main")
+    ap.add_argument("--target", choices=["offset", "relative"], default="offset")
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--patch", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--eval-every", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="folder for localization.json")
+    ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON", help="print a table of finished runs")
+    args = ap.parse_args()
+    if args.summarize:
+        print(summarize(args.summarize))
+        return
+    result = run(args)
+    if args.out:
+        from predroute.io import atomic_json
+        from predroute.provenance import provenance
+
+        result["provenance"] = provenance()
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        atomic_json(Path(args.out) / "localization.json", result, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""benchmarks/policy_localization.py: its targets are the ground truth it names, its split holds whole
+episodes out, and its slope tells an encoder that follows the target from one that does not."""
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from predroute.data.tabletop import SUITES
+from predroute.train.data import generate_tabletop
+
+spec = importlib.util.spec_from_file_location("policy_localization",
+                                              Path(__file__).parents[1] / "benchmarks" / "policy_localization.py")
+loc = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(loc)
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return [("object", i, ep) for i, ep in enumerate(generate_tabletop("object", 10, 16, 0, wrist=True))]
+
+
+def test_targets_are_the_placement_offset_and_the_gripper_relative_position(episodes):
+    frames, y, ep, task = loc.localization_set(episodes, [0] * len(episodes), "offset", "main")
+    assert frames.dtype == np.uint8 and frames.shape[1:] == (16, 16, 3) and len(frames) == len(y) == len(ep)
+    for i, (_, _, e) in enumerate(episodes):
+        k = e.gt.target_index
+        offset = (e.gt.object_pos[0, k, :2] - np.asarray(SUITES["object"][e.task_id].means)[k]) * 100
+        assert np.allclose(y[ep == i], offset, atol=1e-5)  # one offset per episode, in cm
+        assert np.all(task[ep == i] == e.task_id)
+    assert np.std(y[:, 0]) > 0.5  # placements really vary (2 cm per axis)
+
+    frames, rel, ep, _ = loc.localization_set(episodes, [0] * len(episodes), "relative", "wrist")
+    e = episodes[3][2]
+    ts = np.arange(0, int(0.4 * len(e)), 4)
+    k = e.gt.target_index
+    assert np.allclose(rel[ep == 3], (e.gt.object_pos[ts, k, :2] - e.gt.eef_pos[ts, :2])[: (ep == 3).sum()] * 100,
+                       atol=1e-4)
+    assert np.array_equal(frames[ep == 3][0], e.wrist[0])
+    with pytest.raises(ValueError, match="target"):
+        loc.localization_set(episodes, [0] * len(episodes), "speed", "main")
+
+
+def test_held_out_episodes_never_train_and_the_slope_scores_following():
+    ep = np.repeat(np.arange(10), 3)
+    test = loc.held_out(ep)
+    assert set(ep[test]) == {4, 9} and not set(ep[test]) & set(ep[~test])
+    y = np.random.default_rng(0).normal(size=(50, 2))
+    assert loc.slope(y + 3.0, y) == pytest.approx(1.0)  # follows (a constant bias does not count)
+    assert loc.slope(np.zeros_like(y) + 0.2, y) == pytest.approx(0.0)  # blind
+    assert loc.slope(-0.5 * y, y) == pytest.approx(-0.5)
+
+
+def test_a_short_run_writes_its_curve(tmp_path, monkeypatch):
+    monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path / "cache"))
+    args = argparse.Namespace(suites=["object"], demos_per_task=1, encoder="cnn", camera="main", target="offset",
+                              size=32, patch=8, steps=2, batch=4, lr=1e-3, eval_every=1, seed=0)
+    result = loc.run(args)
+    assert [p["step"] for p in result["curve"]] == [1, 2]
+    assert result["blind_rmse_cm"] > 0 and all(np.isfinite(p["test_rmse_cm"]) for p in result["curve"])
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "localization.json").write_text(json.dumps(result))
+    table = loc.summarize([str(tmp_path / "r" / "localization.json")])
+    assert "| r | cnn | main, 32 / 8 | offset | 1 | 2 |" in table
