@@ -339,7 +339,9 @@ def test_bf16_and_noise_scale_inference_options(tmp_path, cache):
     same = {k: np.asarray(v)[[0, 0]] for k, v in obs.items()}
     same["seed"] = np.array([3, 4])
     det = zero.act(same)
-    np.testing.assert_array_equal(det[0], det[1])
+    # the same chunk up to the kernels' per-row rounding (bitwise on Intel's MKL path, ~3e-8 on AMD's AVX2
+    # one); the episode noise, were it still drawn, would move it by ~0.1
+    np.testing.assert_allclose(det[0], det[1], rtol=0, atol=1e-6)
     assert not np.array_equal(*fp32.act(same))  # with noise the two seeds differ
     with pytest.raises(UserError, match="noise_scale"):
         load_policy(run, noise_scale=-1.0)

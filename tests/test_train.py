@@ -118,8 +118,8 @@ def test_optimizer_is_fused_on_the_cpu_and_its_checkpoint_keeps_how_it_steps():
         model(*frames)[0].backward()
         opt.step()
         moves.append([p.detach() - s for p, s in zip(params, start, strict=True)])
-    for a, b in zip(*moves, strict=True):  # the same update up to rounding
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-8)
+    for a, b in zip(*moves, strict=True):  # the same update up to rounding: a move p - s is quantized to the
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)  # ulp of p (1.2e-7 at |p| ~ 1); a step is of the order of lr (1e-3 peak)
     # a checkpoint written by an unfused optimizer (before fused became the default) resumes unfused
     resumed = build_optimizer(model, cfg)
     resumed.load_state_dict(loop.state_dict())
