@@ -182,12 +182,13 @@ def run(args) -> dict:
 
 
 def summarize(files: list[str]) -> str:
-    rows = ["| run | encoder | camera, side / patch | target | demos per task | steps | train RMSE | held-out RMSE | blind | slope |",
-            "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    rows = ["| run | encoder | camera, side / patch | target | demos per task | steps | train RMSE (last window) "
+            "| held-out RMSE | blind | slope |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for f in files:
         r = json.loads(Path(f).read_text())
         a, last = r["args"], r["curve"][-1]
-        rows.append(f"| {Path(f).parent.name} | {a['encoder']} | {a['camera']}, {a['size']} / {a['patch']} | "
+        grid = f"{a['size']} / {a['patch']}" if a["encoder"] == "vit" else str(a["size"])
+        rows.append(f"| {Path(f).parent.name} | {a['encoder']} | {a['camera']}, {grid} | "
                     f"{a['target']} | {a['demos_per_task']} | {last['step']} | {last['train_rmse_cm']:.2f} | "
                     f"{last['test_rmse_cm']:.2f} | {r['blind_rmse_cm']:.2f} | {last['slope']:.2f} |")
     return "\n".join(rows)

@@ -64,4 +64,4 @@ def test_a_short_run_writes_its_curve(tmp_path, monkeypatch):
     (tmp_path / "r").mkdir()
     (tmp_path / "r" / "localization.json").write_text(json.dumps(result))
     table = loc.summarize([str(tmp_path / "r" / "localization.json")])
-    assert "| r | cnn | main, 32 / 8 | offset | 1 | 2 |" in table
+    assert "| r | cnn | main, 32 | offset | 1 | 2 |" in table
