@@ -18,7 +18,7 @@ by index (every fifth held out), so no held-out placement is seen in training. `
 predicting the training mean: an encoder that ignores the image.
 
     python benchmarks/policy_localization.py --suites object --out runs/localization/vit64
-    python benchmarks/policy_localization.py --summarize runs/localization/*/localization.json
+    python benchmarks/policy_localization.py --summarize runs/localization/*/localization.json --plot curves.png
 """
 
 from __future__ import annotations
@@ -194,6 +194,35 @@ def summarize(files: list[str]) -> str:
     return "\n".join(rows)
 
 
+def plot(files: list[str], path: str) -> None:
+    """Held-out (solid) and training (dashed) RMSE over the blind one, against step: 1 is an encoder that
+    ignores the image; a training curve falling while the held-out one stays at or above 1 is memorization."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from predroute.io import save_figure
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for i, f in enumerate(files):
+        r = json.loads(Path(f).read_text())
+        steps = [p["step"] for p in r["curve"]]
+        colour = f"C{i % 10}"
+        ax.plot(steps, [p["test_rmse_cm"] / r["blind_rmse_cm"] for p in r["curve"]], color=colour, marker="o",
+                ms=3, label=f"{Path(f).parent.name}, held out")
+        ax.plot(steps, [p["train_rmse_cm"] / r["blind_rmse_cm"] for p in r["curve"]], color=colour, ls="--",
+                label=f"{Path(f).parent.name}, train")
+    ax.axhline(1.0, color="k", lw=0.8, ls=":")
+    ax.set_xlabel("step (batch 64)")
+    ax.set_ylabel("RMSE / blind RMSE")
+    ax.set_title("localizing the target from one frame, directly supervised")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    save_figure(fig, Path(path))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suites", nargs="+", default=["object"])
@@ -210,9 +239,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for localization.json")
     ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON", help="print a table of finished runs")
+    ap.add_argument("--plot", default=None, metavar="PNG", help="with --summarize: also draw their curves")
     args = ap.parse_args()
     if args.summarize:
         print(summarize(args.summarize))
+        if args.plot:
+            plot(args.summarize, args.plot)
         return
     result = run(args)
     if args.out:

@@ -65,3 +65,5 @@ def test_a_short_run_writes_its_curve(tmp_path, monkeypatch):
     (tmp_path / "r" / "localization.json").write_text(json.dumps(result))
     table = loc.summarize([str(tmp_path / "r" / "localization.json")])
     assert "| r | cnn | main, 32 | offset | 1 | 2 |" in table
+    loc.plot([str(tmp_path / "r" / "localization.json")], str(tmp_path / "curves.png"))
+    assert (tmp_path / "curves.png").stat().st_size > 1000
