@@ -68,6 +68,15 @@ def localization_set(episodes, suite_tasks: list[int], target: str, camera: str,
             np.concatenate(tasks))
 
 
+def pixel_scale(episodes) -> np.ndarray:
+    """(2, 2) least-squares pixels per metre of the main camera: rows of the result are the world x and
+    y axes, columns the image row and column, fitted on every object's first-frame centre."""
+    world = np.concatenate([ep.gt.object_pos[0, :, :2] for _, _, ep in episodes])
+    pixel = np.concatenate([ep.gt.object_centers_px[0] for _, _, ep in episodes])
+    coef, *_ = np.linalg.lstsq(np.c_[world, np.ones(len(world))], pixel, rcond=None)
+    return coef[:2]
+
+
 def held_out(episode: np.ndarray) -> np.ndarray:
     """Every fifth episode of each file is held out (bool mask over frames)."""
     return episode % 5 == 4
@@ -240,7 +249,22 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="folder for localization.json")
     ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON", help="print a table of finished runs")
     ap.add_argument("--plot", default=None, metavar="PNG", help="with --summarize: also draw their curves")
+    ap.add_argument("--pixel-scale", action="store_true",
+                    help="print the main camera's pixels per metre at --size (no training) and the spread in pixels")
     args = ap.parse_args()
+    if args.pixel_scale:
+        from predroute.data.hdf5 import read_episodes
+        from predroute.data.tabletop import SUITES
+        from predroute.data.tabletop.tasks import SPREAD
+        from predroute.train.data import cached_tabletop
+
+        suite = args.suites[0]
+        path = cached_tabletop(suite, args.demos_per_task * len(SUITES[suite]), args.size, 0, wrist=True)
+        scale = np.abs(pixel_scale([(suite, i, ep) for i, ep in enumerate(read_episodes(path, image_size=args.size))]))
+        along, across = scale.max(1)
+        print(f"{suite}, {args.size}x{args.size}: {along:.1f} px/m along world x, {across:.1f} px/m along world y; "
+              f"the placement spread ({SPREAD * 100:.0f} cm per axis) is {SPREAD * along:.2f} and {SPREAD * across:.2f} px")
+        return
     if args.summarize:
         print(summarize(args.summarize))
         if args.plot:

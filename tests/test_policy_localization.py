@@ -44,6 +44,19 @@ def test_targets_are_the_placement_offset_and_the_gripper_relative_position(epis
         loc.localization_set(episodes, [0] * len(episodes), "speed", "main")
 
 
+def test_pixel_scale_recovers_a_planted_projection(episodes):
+    """Object centres drawn by a known linear camera: the fit returns its pixels per metre."""
+    import copy
+
+    planted = []
+    for suite, i, ep in episodes:
+        ep = copy.deepcopy(ep)
+        xy = ep.gt.object_pos[0, :, :2]
+        ep.gt.object_centers_px[0] = np.stack([80.0 * xy[:, 0] + 3.0, -50.0 * xy[:, 1] + 30.0], 1)
+        planted.append((suite, i, ep))
+    assert np.allclose(loc.pixel_scale(planted), [[80.0, 0.0], [0.0, -50.0]], atol=1e-3)
+
+
 def test_held_out_episodes_never_train_and_the_slope_scores_following():
     ep = np.repeat(np.arange(10), 3)
     test = loc.held_out(ep)
