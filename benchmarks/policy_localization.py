@@ -42,6 +42,8 @@ def localization_set(episodes, suite_tasks: list[int], target: str, camera: str,
     not moved from its start are kept (it has not been touched yet)."""
     from predroute.data.tabletop import SUITES
 
+    if not 0.0 <= window[0] < window[1] <= 1.0:
+        raise ValueError(f"window: expected 0 <= FROM < TO <= 1 (shares of an episode), got {window}")
     frames, ys, eps, tasks = [], [], [], []
     for (suite, index, ep), first in zip(episodes, suite_tasks, strict=True):
         gt = ep.gt
@@ -149,7 +151,7 @@ def run(args) -> dict:
             episodes.append((suite, i, ep))
             firsts.append(first)
         first += len(SUITES[suite])
-    frames, y, ep_index, task = localization_set(episodes, firsts, args.target, args.camera)
+    frames, y, ep_index, task = localization_set(episodes, firsts, args.target, args.camera, tuple(args.window))
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
     y_t, task_t = torch.from_numpy(y), torch.from_numpy(task).long()
     test = held_out(ep_index)
@@ -197,7 +199,10 @@ def summarize(files: list[str]) -> str:
         r = json.loads(Path(f).read_text())
         a, last = r["args"], r["curve"][-1]
         grid = f"{a['size']} / {a['patch']}" if a["encoder"] == "vit" else str(a["size"])
-        rows.append(f"| {Path(f).parent.name} | {a['encoder']} | {a['camera']}, {grid} | "
+        window = a.get("window", list(PHASE))
+        frames = "" if list(window) == list(PHASE) else f", frames {window[0]:.0%}-{window[1]:.0%}"
+        frames += "" if a["suites"] == ["object"] else f", {'+'.join(a['suites'])}"
+        rows.append(f"| {Path(f).parent.name} | {a['encoder']} | {a['camera']}, {grid}{frames} | "
                     f"{a['target']} | {a['demos_per_task']} | {last['step']} | {last['train_rmse_cm']:.2f} | "
                     f"{last['test_rmse_cm']:.2f} | {r['blind_rmse_cm']:.2f} | {last['slope']:.2f} |")
     return "\n".join(rows)
@@ -239,6 +244,8 @@ def main() -> None:
     ap.add_argument("--encoder", choices=["vit", "cnn"], default="vit")
     ap.add_argument("--camera", choices=["main", "wrist"], default="main")
     ap.add_argument("--target", choices=["offset", "relative"], default="offset")
+    ap.add_argument("--window", type=float, nargs=2, default=list(PHASE), metavar=("FROM", "TO"),
+                    help="the share of each episode the frames come from (default: the first 40%%)")
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--patch", type=int, default=8)
     ap.add_argument("--steps", type=int, default=1000)

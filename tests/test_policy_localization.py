@@ -42,6 +42,10 @@ def test_targets_are_the_placement_offset_and_the_gripper_relative_position(epis
     assert np.array_equal(frames[ep == 3][0], e.wrist[0])
     with pytest.raises(ValueError, match="target"):
         loc.localization_set(episodes, [0] * len(episodes), "speed", "main")
+    _, _, late, _ = loc.localization_set(episodes, [0] * len(episodes), "offset", "main", (0.2, 0.4))
+    assert 0 < len(late) < len(ep)  # a later, shorter window
+    with pytest.raises(ValueError, match="window"):
+        loc.localization_set(episodes, [0] * len(episodes), "offset", "main", (0.5, 0.2))
 
 
 def test_pixel_scale_recovers_a_planted_projection(episodes):
@@ -70,7 +74,7 @@ def test_held_out_episodes_never_train_and_the_slope_scores_following():
 def test_a_short_run_writes_its_curve(tmp_path, monkeypatch):
     monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path / "cache"))
     args = argparse.Namespace(suites=["object"], demos_per_task=1, encoder="cnn", camera="main", target="offset",
-                              size=32, patch=8, steps=2, batch=4, lr=1e-3, eval_every=1, seed=0)
+                              size=32, patch=8, steps=2, batch=4, lr=1e-3, eval_every=1, seed=0, window=[0.0, 0.4])
     result = loc.run(args)
     assert [p["step"] for p in result["curve"]] == [1, 2]
     assert result["blind_rmse_cm"] > 0 and all(np.isfinite(p["test_rmse_cm"]) for p in result["curve"])
