@@ -1,6 +1,7 @@
 """The policies every evaluation can measure beside a trained one: the scripted expert (the ceiling,
-from the backend) and a uniform-random policy (the floor), and `open_policy`, which resolves
-`--policy expert|random` or a run directory (Section 6; issue 14)."""
+from the backend), the expert planning from wrong positions (`expert:METRES`, `expert:blind`: what a
+policy's localization must achieve), a uniform-random policy (the floor), and `open_policy`, which
+resolves `--policy expert|expert:ERROR|random` or a run directory (Section 6; issues 13 and 14)."""
 
 from __future__ import annotations
 
@@ -31,13 +32,35 @@ class RandomPolicy:
                              len(obs["seed"]), self.horizon, ACTION_DIM)
 
 
+def scripted(spec: str) -> tuple[str, float | str | None] | None:
+    """("expert", belief) or ("random", None) for a scripted policy's spec, None for a run directory;
+    UserError for a malformed belief (`expert:0.01` metres, `expert:blind`)."""
+    if spec == "random":
+        return "random", None
+    if spec == "expert":
+        return "expert", None
+    if not spec.startswith("expert:"):
+        return None
+    value = spec.split(":", 1)[1]
+    if value == "blind":
+        return "expert", "blind"
+    try:
+        error = float(value)
+    except ValueError:
+        error = -1.0
+    if not 0 <= error < 1:
+        raise UserError(f"--policy {spec}: expected expert:METRES (a belief error in metres, 0 <= e < 1, "
+                        "e.g. expert:0.01) or expert:blind")
+    return "expert", error
+
+
 _LOADED: dict[tuple, Policy] = {}  # (run directory, device, replan, precision) -> its policy, loaded once per process
 
 
 def policy_needs(spec: str, device: str = "cpu", replan: int | None = None,
                  precision: str = "fp32") -> tuple[int | None, bool]:
     """(image_size, wrist) the environment must render for policy `spec`."""
-    if spec in ("expert", "random"):
+    if scripted(spec):
         return None, False
     policy = load_run(spec, device, replan, precision)
     return policy.image_size, bool(policy.wrist)
@@ -62,9 +85,10 @@ def load_run(run: str, device: str = "cpu", replan: int | None = None, precision
 
 def open_policy(spec: str, backend: Backend, env: BatchEnv, device: str = "cpu", replan: int | None = None,
                 precision: str = "fp32") -> Policy:
-    """The policy of `spec` ("expert", "random" or a run directory) for the episodes of `env`."""
-    if spec == "expert":
-        return backend.expert(env)
-    if spec == "random":
+    """The policy of `spec` ("expert", "expert:ERROR", "random" or a run directory) for `env`'s episodes."""
+    kind = scripted(spec)
+    if kind and kind[0] == "expert":
+        return backend.expert(env) if kind[1] is None else backend.expert(env, kind[1])
+    if kind:
         return RandomPolicy()
     return load_run(spec, device, replan, precision)

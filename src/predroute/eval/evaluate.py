@@ -29,6 +29,7 @@ import tyro
 
 from predroute.errors import UserError
 from predroute.eval import records as rec
+from predroute.eval.baselines import scripted
 from predroute.eval.protocol import DEFAULT_IMAGE_SIZE, episode_seed, load_backend
 from predroute.io import atomic_text, json_safe
 from predroute.provenance import git_commit
@@ -69,7 +70,9 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
     Args:
         run: a trained policy's run directory, or a multi-seed training folder (its seed_<s> runs are each
             evaluated into OUT/seed_<s> and Table 1 is written over seeds); or give --policy.
-        policy: expert (the scripted expert, the ceiling) or random (uniform actions, the floor).
+        policy: expert (the scripted expert, the ceiling), expert:METRES (the expert planning from body
+            positions off by Gaussian errors of that size per axis; expert:blind: from each body's task mean),
+            or random (uniform actions, the floor).
         suites: suites to evaluate (comma or space separated); default: the backend's (tabletop: object spatial
             goal long).
         conditions: none and perturbation specs the backend parses (language, position:0.5, blur:2, ...);
@@ -152,8 +155,9 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
 
     if (run is None) == (policy is None):
         raise UserError("RUN / --policy: give either a trained policy's run directory or --policy expert|random")
-    if policy is not None and policy not in ("expert", "random"):
-        raise UserError(f"--policy: expected expert or random, got {policy!r} (a trained policy is the RUN argument)")
+    if policy is not None and not scripted(policy):
+        raise UserError(f"--policy: expected expert, expert:METRES, expert:blind or random, got {policy!r} "
+                        "(a trained policy is the RUN argument)")
     for flag, value, low in (("--trials", trials, 1), ("--batch", batch, 0), ("--videos", videos, 0)):
         if int(value) < low:
             raise UserError(f"{flag}: expected an integer >= {low}, got {value}")
@@ -361,7 +365,7 @@ def write_outputs(cfg: EvalConfig, root: Path, timing: dict, wall: float, jobs: 
     wanted = {(s, c) for s in cfg.suites for c in cfg.conditions}
     # in a fixed order, so that intervals do not depend on the order episodes finished in
     records = sorted((r for r in rec.read_all(root) if (r["suite"], r["condition"]) in wanted), key=rec.episode_key)
-    name = Path(cfg.policy).name if cfg.policy not in ("expert", "random") else cfg.policy
+    name = cfg.policy if scripted(cfg.policy) else Path(cfg.policy).name
     families = tuple(c for c in load_backend(cfg.backend).default_conditions if c != "none")
     columns = tables.table1_columns(records, seed=cfg.seed, families=families)
     cells = tables.cell_intervals(records, seed=cfg.seed)

@@ -167,7 +167,10 @@ class LiberoBackend:
         task_names(variant(suite, canonical_condition(condition)))  # UserError if the package lacks the variant
         return LiberoBatchEnv(suite, condition, size, wrist)
 
-    def expert(self, env: LiberoBatchEnv) -> LiberoExpertPolicy:
+    def expert(self, env: LiberoBatchEnv, belief: float | str | None = None) -> LiberoExpertPolicy:
+        if belief is not None:
+            raise UserError(f"--policy expert:{belief}: a belief error is a tabletop expert's; the LIBERO "
+                            "expert has none (use --policy expert)")
         return LiberoExpertPolicy(env)
 
     @staticmethod

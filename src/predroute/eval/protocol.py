@@ -114,8 +114,9 @@ class Backend(Protocol):
     def make(self, suite: str, condition: str, size: int, wrist: bool) -> BatchEnv:
         """A batch environment for one cell."""
 
-    def expert(self, env: BatchEnv) -> Policy:
-        """The scripted expert bound to `env` (reads `env.privileged()`); UserError if the backend has none."""
+    def expert(self, env: BatchEnv, belief: float | str | None = None) -> Policy:
+        """The scripted expert bound to `env` (reads `env.privileged()`); UserError if the backend has none.
+        `belief` (metres, or "blind"): it plans from positions that far off (UserError where unsupported)."""
 
 
 def episode_seed(seed: int, suite: str, task: int, trial: int) -> int:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from predroute.data.tabletop import SUITES, ScriptedExpert, TabletopEnv, parse_perturbation
+from predroute.data.tabletop.expert import belief_offset
 from predroute.errors import UserError
 from predroute.eval.batch import EpisodeBatch
 from predroute.eval.protocol import DEFAULT_IMAGE_SIZE
@@ -85,15 +86,22 @@ def _state(env: TabletopEnv) -> np.ndarray:
 
 class ExpertPolicy:
     """The privileged scripted expert (`ScriptedExpert`, the demonstrations' own) through the Policy
-    protocol: one action per call (its plan reacts to the world every step), so replan = 1."""
+    protocol: one action per call (its plan reacts to the world every step), so replan = 1.
 
-    name, image_size, wrist, replan, uses_images = "expert", None, False, 1, False
+    `belief` (metres, or "blind"; None: none) makes it plan from wrong positions (`belief_offset`): the
+    precision a policy's localization needs, measured through the same evaluator (`--policy expert:0.01`,
+    `--policy expert:blind`)."""
 
-    def __init__(self, env: TabletopBatchEnv):
-        self.env = env
+    image_size, wrist, replan, uses_images = None, False, 1, False
+
+    def __init__(self, env: TabletopBatchEnv, belief: float | str | None = None):
+        self.env, self.belief = env, belief
+        self.name = "expert" if belief is None else f"expert:{belief}"
 
     def reset(self, seeds: np.ndarray) -> None:
-        self.experts = [ScriptedExpert(e.scene, int(s)) for e, s in zip(self.env.privileged(), seeds, strict=True)]
+        self.experts = [ScriptedExpert(e.scene, int(s), belief=None if self.belief is None else
+                                       belief_offset(e.scene, int(s), self.belief))
+                        for e, s in zip(self.env.privileged(), seeds, strict=True)]
 
     def act(self, obs: dict) -> np.ndarray:  # -> (L, 1, 7)
         eps = self.env.privileged()
@@ -122,8 +130,8 @@ class TabletopBackend:
         self._check(suite)
         return TabletopBatchEnv(suite, condition, size, wrist)
 
-    def expert(self, env: TabletopBatchEnv) -> ExpertPolicy:
-        return ExpertPolicy(env)
+    def expert(self, env: TabletopBatchEnv, belief: float | str | None = None) -> ExpertPolicy:
+        return ExpertPolicy(env, belief)
 
     @staticmethod
     def _check(suite: str) -> None:

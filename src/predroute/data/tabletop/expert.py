@@ -4,6 +4,11 @@ Per episode it draws its speed, waypoint jitter, grasp offsets and heights, rele
 smooth action noise, then for each stage: hover over the object, descend, close, lift to clear
 whatever lies on the way, carry, lower over the receptacle, open, retreat. A missed grasp is retried.
 Actions are LIBERO's 7-D delta end-effector commands, a typical step a fraction of [-1, 1].
+
+A `belief` makes the expert act on wrong positions: it sees every body where it is plus a fixed
+per-episode (K, 2) offset, and plans all of its waypoints from that (`belief_offset`: Gaussian errors of
+a given size, or `blind`, every body at its task mean). Success against the size of the error is the
+localization precision a policy needs on these scenes (issue 13).
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from predroute.data.tabletop.tasks import STREAM_EXPERT, SUITE_INDEX, Scene
+from predroute.data.tabletop.tasks import STREAM_BELIEF, STREAM_EXPERT, SUITE_INDEX, Scene
 from predroute.data.tabletop.world import FINGER_BELOW, MAX_DELTA, World
 
 TOL = 0.003  # waypoint reached (metres)
@@ -23,9 +28,13 @@ class ScriptedExpert:
 
     `skip` (0, 1 or 2) starts the plan later: the first pick's first `skip` approach segments (to a
     jittered point above the object, then to the hover point over it) are left out, so an expert
-    started mid-approach continues where a demonstration is (the open-loop benchmark's floor)."""
+    started mid-approach continues where a demonstration is (the open-loop benchmark's floor).
 
-    def __init__(self, scene: Scene, seed: int, skip: int = 0):
+    `belief` ((K, 2) metres, or None) is added to every body's horizontal position wherever the expert
+    reads one; its own draws (speed, jitter, noise) are the same with or without it, so episodes stay
+    paired across belief errors."""
+
+    def __init__(self, scene: Scene, seed: int, skip: int = 0, belief: np.ndarray | None = None):
         if skip not in (0, 1, 2):
             raise ValueError(f"skip: expected 0, 1 or 2 approach segments, got {skip!r}")
         self.skip = skip
@@ -42,12 +51,17 @@ class ScriptedExpert:
         self.grasp_frac = rng.uniform(0.35, 0.6, n)  # grasp height as a fraction of the body height
         self.place_off = rng.uniform(-0.006, 0.006, (n, 2))
         self.scene = scene
+        if belief is not None:
+            belief = np.asarray(belief, np.float64)
+            if belief.shape != (len(scene.bodies), 2):
+                raise ValueError(f"belief: expected ({len(scene.bodies)}, 2) offsets in metres, got {belief.shape}")
+        self.belief = belief
         self._ou = np.zeros(3)
         self._plan: Iterator[np.ndarray] | None = None
 
     def act(self, world: World) -> np.ndarray:
         if self._plan is None:
-            self._plan = self._episode(world)
+            self._plan = self._episode(world if self.belief is None else _Believed(world, self.belief))
         return next(self._plan)
 
     # --- low level -------------------------------------------------------------------------------
@@ -117,6 +131,35 @@ class ScriptedExpert:
         yield from self._goto(world, [dest[0], dest[1], rim + self.drop + hold], True, jitter=False)
         yield from self._hold(False, 3)
         yield from self._goto(world, [dest[0], dest[1], rim + body.height + 0.08], False)
+
+
+class _Believed:
+    """What an expert with a belief error sees of a world: every body's base shifted by a fixed (K, 2)
+    offset; the gripper, the grasp and everything else as they are."""
+
+    def __init__(self, world: World, offset: np.ndarray):
+        self._world = world
+        self._offset = np.concatenate([offset, np.zeros((len(offset), 1))], 1)
+
+    @property
+    def base(self) -> np.ndarray:
+        return self._world.base + self._offset
+
+    def __getattr__(self, name: str):
+        return getattr(self._world, name)
+
+
+def belief_offset(scene: Scene, seed: int, error: float | str) -> np.ndarray:
+    """(K, 2) belief offsets for episode `seed` of `scene`: `error` metres times standard normal draws of
+    their own stream (the same directions for every size, so sizes are paired), or "blind": every body
+    believed at its task mean (`scene.means`)."""
+    if error == "blind":
+        return np.asarray(scene.means, np.float64) - scene.xy
+    error = float(error)
+    if not error >= 0:
+        raise ValueError(f"belief error: expected metres >= 0 or 'blind', got {error!r}")
+    rng = np.random.default_rng([int(seed), STREAM_BELIEF, SUITE_INDEX[scene.suite], scene.task_id])
+    return error * rng.standard_normal((len(scene.bodies), 2))
 
 
 def _slots(scene: Scene) -> list[np.ndarray]:

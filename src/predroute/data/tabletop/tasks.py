@@ -241,7 +241,7 @@ SUITES: dict[str, list[Task]] = {
 SUITE_INDEX = {name: i for i, name in enumerate(SUITES)}
 
 # independent random streams of an episode: a perturbation never shifts the draws of another stream
-STREAM_LAYOUT, STREAM_GRIPPER, STREAM_EXPERT, STREAM_PERTURB, STREAM_DART = 0, 1, 2, 3, 4
+STREAM_LAYOUT, STREAM_GRIPPER, STREAM_EXPERT, STREAM_PERTURB, STREAM_DART, STREAM_BELIEF = 0, 1, 2, 3, 4, 5
 
 
 def stream(seed: int, kind: int, task: Task, sub: int = 0) -> np.random.Generator:

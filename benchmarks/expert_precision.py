@@ -1,0 +1,171 @@
+"""How precisely must a policy localize the objects on these scenes? (issue 13)
+
+The scripted expert is evaluated closed loop, through `predroute eval policy`, planning from body
+positions that are wrong by a fixed per-episode Gaussian error of each size (`--policy expert:METRES`,
+per axis, every body its own draw; the same directions at every size, and the same episodes, so the
+sizes are paired), and once from every body's task mean (`--policy expert:blind`: a policy that ignores
+the images and replays the mean scene's plan). Everything else about the expert is as in the
+demonstrations: its speed, jitter, noise and its retries of a missed grasp. Success against the error
+is the localization a policy needs, an upper bound on what a policy with that error reaches (its
+control is perfect); the error at which it crosses 80% is the issue's target read as a precision.
+
+    python benchmarks/expert_precision.py --out runs/precision [--errors 0 2.5 5 7.5 10 15 20 30]
+        [--suites object spatial goal long] [--trials 10] [--seed 0] [--conditions none]
+    python benchmarks/expert_precision.py --summarize runs/precision [--plot precision.png]
+
+Each size is one evaluation folder OUT/<label> (resumable: rerunning skips finished episodes);
+OUT/precision.json and OUT/precision.md collect them, errors in millimetres.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+ERRORS_MM = (0.0, 2.5, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0)
+
+
+def label(error_mm: float | str) -> str:
+    return "blind" if error_mm == "blind" else f"err_{float(error_mm):05.1f}mm"
+
+
+def run(out: Path, errors_mm, suites, trials: int, seed: int, conditions) -> None:
+    from predroute.eval.evaluate import evaluate_policy
+
+    for e in [*errors_mm, "blind"]:
+        spec = "expert:blind" if e == "blind" else f"expert:{float(e) / 1000:g}"
+        print(f"--policy {spec}", flush=True)
+        evaluate_policy(policy=spec, suites=tuple(suites), conditions=tuple(conditions), trials=trials, seed=seed,
+                        out=str(out / label(e)), videos=0)
+
+
+def crossing(errors: list[float], success: list[float], level: float = 80.0) -> float | None:
+    """The smallest error (linear interpolation between measured sizes) at which success falls below
+    `level`; None if it never does over the measured range."""
+    for i in range(len(errors) - 1):
+        (e0, s0), (e1, s1) = (errors[i], success[i]), (errors[i + 1], success[i + 1])
+        if s0 >= level > s1:
+            return e0 + (e1 - e0) * (s0 - level) / (s0 - s1)
+    return None if not success or success[0] >= level else errors[0]
+
+
+def summarize(out: Path) -> dict:
+    from predroute.io import atomic_json, atomic_text
+    from predroute.provenance import git_commit
+
+    rows = []
+    for folder in sorted(out.iterdir()):
+        path = folder / "results.json"
+        if not path.exists():
+            continue
+        r = json.loads(path.read_text())
+        spec = r["policy"]
+        error = "blind" if spec.endswith(":blind") else 1000 * float(spec.split(":", 1)[1]) if ":" in spec else 0.0
+        for cond in r["config"]["conditions"]:
+            cells = {s: r["cells"][s][cond] for s in r["config"]["suites"]}
+            mean = float(np.mean([c["estimate"] for c in cells.values()]))
+            rows.append({"error_mm": error, "condition": cond, "cells": cells, "mean": mean,
+                         "trials": r["config"]["trials"], "seed": r["config"]["seed"], "commit": r["commit"]})
+    if not rows:
+        raise SystemExit(f"{out}: no evaluation folders with a results.json (run without --summarize first)")
+    measured = sorted((r for r in rows if r["error_mm"] != "blind"), key=lambda r: (r["condition"], r["error_mm"]))
+    blind = [r for r in rows if r["error_mm"] == "blind"]
+    suites = list(rows[0]["cells"])
+    result = {"rows": measured + blind, "suites": suites, "commit": git_commit(), "crossing_80_mm": {}}
+    lines = ["| belief error (mm, per axis) | condition | " + " | ".join(suites) + " | mean |",
+             "|---|---|" + "---:|" * (len(suites) + 1)]
+    for r in measured + blind:
+        cells = " | ".join(f"{c['estimate']:.1f} [{c['low']:.1f}, {c['high']:.1f}]" for c in r["cells"].values())
+        name = "blind (task means)" if r["error_mm"] == "blind" else f"{r['error_mm']:g}"
+        lines.append(f"| {name} | {r['condition']} | {cells} | {r['mean']:.1f} |")
+    for cond in dict.fromkeys(r["condition"] for r in measured):
+        sub = [r for r in measured if r["condition"] == cond]
+        cross = crossing([r["error_mm"] for r in sub], [r["mean"] for r in sub])
+        result["crossing_80_mm"][cond] = cross
+        lines.append("")
+        lines.append(f"Condition {cond}: the mean over suites falls below 80% at a belief error of "
+                     + (f"{cross:.1f} mm per axis (linear interpolation)." if cross is not None else
+                        "no measured size."))
+    lines.append("")
+    lines.append(f"Success (%) of the scripted expert planning from wrong positions, 95% episode-bootstrap "
+                 f"intervals; {rows[0]['trials']} trials per task, evaluation seed {rows[0]['seed']}; "
+                 f"`benchmarks/expert_precision.py`, commit {result['commit']}.")
+    atomic_json(out / "precision.json", result)
+    atomic_text(out / "precision.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
+def plot(result: dict, path: Path, marks: dict[str, float] | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    rows = [r for r in result["rows"] if r["error_mm"] != "blind" and r["condition"] == "none"]
+    blind = {r["condition"]: r for r in result["rows"] if r["error_mm"] == "blind"}.get("none")
+    errors = [r["error_mm"] for r in rows]
+    for i, suite in enumerate(result["suites"]):
+        colour = f"C{i}"
+        est = np.array([r["cells"][suite]["estimate"] for r in rows])
+        low = np.array([r["cells"][suite]["low"] for r in rows])
+        high = np.array([r["cells"][suite]["high"] for r in rows])
+        ax.errorbar(errors, est, yerr=[est - low, high - est], color=colour, marker="o", ms=3, capsize=2,
+                    lw=1, label=suite)
+        if blind:
+            ax.axhline(blind["cells"][suite]["estimate"], color=colour, ls=":", lw=1)
+    ax.plot(errors, [r["mean"] for r in rows], color="k", lw=2, label="mean")
+    if blind:
+        ax.axhline(blind["mean"], color="k", ls=":", lw=1.5, label="blind (dotted): task means")
+    ax.axhline(80, color="grey", ls="--", lw=1)
+    for name, mm in (marks or {}).items():
+        ax.axvline(mm, color="grey", lw=1, ls="-.")
+        ax.text(mm, 3, f" {name}", rotation=90, va="bottom", fontsize=7, color="grey")
+    ax.set_xlabel("belief error of every body (mm, standard deviation per axis)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 102)
+    ax.set_title("Scripted expert planning from wrong positions (unperturbed)", fontsize=10)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=130)
+    os.replace(tmp, path)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, help="output folder (one evaluation folder per belief error)")
+    ap.add_argument("--errors", type=float, nargs="+", default=list(ERRORS_MM), help="belief errors, mm per axis")
+    ap.add_argument("--suites", nargs="+", default=["object", "spatial", "goal", "long"])
+    ap.add_argument("--conditions", nargs="+", default=["none"])
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--summarize", type=Path, help="collect a finished --out folder into a table")
+    ap.add_argument("--plot", type=Path, help="with --summarize: draw success against the error")
+    ap.add_argument("--mark", nargs=2, action="append", metavar=("NAME", "MM"), default=[],
+                    help="with --plot: a vertical line at MM labelled NAME (e.g. a probe's held-out error)")
+    args = ap.parse_args(argv)
+    if args.summarize is None and args.out is None:
+        ap.error("give --out (run) or --summarize (collect)")
+    if any(e < 0 for e in args.errors):
+        ap.error(f"--errors: expected millimetres >= 0, got {args.errors}")
+    if args.summarize is None:
+        run(args.out, sorted(set(args.errors)), args.suites, args.trials, args.seed, args.conditions)
+        args.summarize = args.out
+    result = summarize(args.summarize)
+    if args.plot:
+        plot(result, args.plot, {name: float(mm) for name, mm in args.mark})
+
+
+if __name__ == "__main__":
+    main()
