@@ -133,7 +133,7 @@ def plot(result: dict, path: Path, marks: dict[str, float] | None = None) -> Non
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 102)
     ax.set_title("Scripted expert planning from wrong positions (unperturbed)", fontsize=10)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.png")

@@ -1,0 +1,240 @@
+"""Is it perception or control? Behaviour cloning with perfect perception, and with none (issue 13).
+
+The `cpu` policy succeeds in about one episode in ten and descends farther from the target than a
+policy ignoring the images would (docs/results/policy_cpu). This script trains, on the policy's own
+demonstrations (25 per task over the four suites, the cached `cpu`-preset data), a small MLP that
+regresses the next 16 normalized actions (MSE) from
+- `blind`: the normalized proprioceptive state and a one-hot of the task (40): no perception at all;
+- `privileged`: the same plus every body's centre relative to the gripper, read from the simulator
+  (padded to 7 bodies, with a mask): perfect perception.
+It is then evaluated closed loop through `predroute eval policy`'s evaluator (`evaluate` with its own
+`make_policy`, replanning every 8 actions as the `cpu` policy does, paired episodes), optionally with
+the privileged positions off by a per-episode Gaussian belief error (`--eval-errors`, the expert's
+`belief_offset`). `privileged` bounds what this recipe reaches when perception is solved; `blind` is
+the learned counterpart of `--policy expert:blind` (benchmarks/expert_precision.py).
+
+    python benchmarks/policy_privileged.py --out runs/privileged [--modes blind privileged] [--steps 6000]
+        [--eval-errors 0 5 10 20] [--trials 10] [--suites object spatial goal long]
+    python benchmarks/policy_privileged.py --summarize runs/privileged
+
+OUT/<mode>/model.pt and train.json (loss per window, CPU seconds; a finished model is reused),
+OUT/<mode>/eval_<error>mm/ evaluation folders (resumable), OUT/privileged.json and privileged.md.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+
+MAX_BODIES = 7  # the most bodies a tabletop task has (goal suite)
+HORIZON = 16  # the cpu policy's action chunk
+REPLAN = 8  # ... of which it executes this many
+SCALE = 0.1  # metres: relative positions are divided by this
+SUITES = ("object", "spatial", "goal", "long")
+
+
+def task_row(suite: str, task_id: int) -> int:
+    from predroute.data.tabletop import SUITES as TASKS
+
+    return sum(len(TASKS[s]) for s in SUITES[:SUITES.index(suite)]) + int(task_id)
+
+
+def features(mode: str, state_n: np.ndarray, eef: np.ndarray, centers: np.ndarray, row: int) -> np.ndarray:
+    """One input row: normalized state (7), task one-hot (40) and, for `privileged`, each body's centre
+    minus the gripper's over SCALE and a presence mask (MAX_BODIES x 4)."""
+    onehot = np.zeros(40, np.float32)
+    onehot[row] = 1
+    parts = [np.asarray(state_n, np.float32), onehot]
+    if mode == "privileged":
+        rel = np.zeros((MAX_BODIES, 4), np.float32)
+        k = len(centers)
+        rel[:k, :3] = (np.asarray(centers) - np.asarray(eef)) / SCALE
+        rel[:k, 3] = 1
+        parts.append(rel.ravel())
+    return np.concatenate(parts)
+
+
+def in_dim(mode: str) -> int:
+    return 7 + 40 + (MAX_BODIES * 4 if mode == "privileged" else 0)
+
+
+def build(mode: str, width: int = 512) -> nn.Module:
+    return nn.Sequential(nn.Linear(in_dim(mode), width), nn.GELU(), nn.Linear(width, width), nn.GELU(),
+                         nn.Linear(width, width), nn.GELU(), nn.Linear(width, HORIZON * 7))
+
+
+def dataset(mode: str, demos_per_task: int, size: int = 64):
+    """(x, y, norm_stats): every frame of the cached demonstrations of the four suites."""
+    from predroute.data.hdf5 import read_episodes
+    from predroute.data.tabletop import SUITES as TASKS
+    from predroute.policies.normalize import compute_norm_stats, normalizers
+    from predroute.train.data import cached_tabletop
+
+    episodes = []
+    for suite in SUITES:
+        path = cached_tabletop(suite, demos_per_task * len(TASKS[suite]), size, 0, wrist=True)
+        episodes += [(suite, ep) for ep in read_episodes(path, image_size=size, wrist=False)]
+    stats = compute_norm_stats([ep for _, ep in episodes])
+    action_n, state_n = normalizers(stats)
+    xs, ys = [], []
+    for suite, ep in episodes:
+        row, acts, states = task_row(suite, ep.task_id), action_n(ep.actions), state_n(ep.state)
+        last = len(ep) - 1
+        for t in range(len(ep)):
+            xs.append(features(mode, states[t], ep.gt.eef_pos[t], ep.gt.object_pos[t], row))
+            ys.append(acts[np.minimum(t + np.arange(HORIZON), last)].ravel())
+        ep.agentview = None  # frames are not needed: free them as we go
+    return np.stack(xs), np.stack(ys).astype(np.float32), stats, len(episodes)
+
+
+def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batch: int = 256, lr: float = 1e-3):
+    from predroute.io import atomic_json, atomic_path
+
+    folder = out / mode
+    if (folder / "model.pt").exists():
+        saved = torch.load(folder / "model.pt", weights_only=False)
+        net = build(mode)
+        net.load_state_dict(saved["model"])
+        return net.eval(), saved["stats"]
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    torch.set_num_threads(1)
+    x, y, stats, n_eps = dataset(mode, demos_per_task)
+    x_t, y_t = torch.from_numpy(x), torch.from_numpy(y)
+    net = build(mode)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    rng = np.random.default_rng(seed)
+    start, window, curve = time.process_time(), [], []
+    print(f"{mode}: {len(x)} frames of {n_eps} episodes, {steps} steps x batch {batch}", flush=True)
+    for step in range(1, steps + 1):
+        for group in opt.param_groups:
+            group["lr"] = lr * min(1.0, step / 200) * 0.5 * (1 + math.cos(math.pi * step / steps))
+        rows = torch.from_numpy(rng.integers(0, len(x), batch))
+        loss = nn.functional.mse_loss(net(x_t[rows]), y_t[rows])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        window.append(loss.item())
+        if step % 500 == 0 or step == steps:
+            curve.append({"step": step, "loss": float(np.mean(window)), "cpu_s": time.process_time() - start})
+            window = []
+            print(json.dumps(curve[-1]), flush=True)
+    with atomic_path(folder / "model.pt") as tmp:
+        torch.save({"model": net.state_dict(), "stats": stats, "mode": mode}, tmp)
+    atomic_json(folder / "train.json", {"mode": mode, "steps": steps, "batch": batch, "lr": lr, "seed": seed,
+                                        "demos_per_task": demos_per_task, "frames": len(x), "episodes": n_eps,
+                                        "curve": curve})
+    return net.eval(), stats
+
+
+class MLPPolicy:
+    """The trained MLP through the evaluator's Policy protocol; reads the simulator's bodies (privileged)
+    from `env.privileged()`, optionally through a per-episode belief error (metres)."""
+
+    image_size, wrist, replan, uses_images = None, False, REPLAN, False
+
+    def __init__(self, env, net: nn.Module, stats: dict, mode: str, error: float = 0.0):
+        from predroute.policies.normalize import normalizers
+
+        self.env, self.net, self.mode, self.error = env, net, mode, float(error)
+        self.action_n, self.state_n = normalizers(stats)
+        self.name = f"bc-{mode}" + (f"-err{1000 * self.error:g}mm" if self.error else "")
+
+    def reset(self, seeds: np.ndarray) -> None:
+        from predroute.data.tabletop.expert import belief_offset
+
+        self.offsets = [np.concatenate([belief_offset(e.scene, int(s), self.error), np.zeros((len(e.scene.bodies), 1))], 1)
+                        for e, s in zip(self.env.privileged(), seeds, strict=True)]
+
+    @torch.no_grad()
+    def act(self, obs: dict) -> np.ndarray:
+        eps = self.env.privileged()
+        rows = [features(self.mode, self.state_n(obs["state"][j]), eps[i].world.eef,
+                         eps[i].world.centers() + self.offsets[i], task_row(self.env.suite, self.env.tasks[i]))
+                for j, i in enumerate(obs["index"])]
+        pred = self.net(torch.from_numpy(np.stack(rows))).numpy().reshape(len(rows), HORIZON, 7)
+        return self.action_n.inverse(pred)
+
+
+def evaluate_mlp(net, stats, mode: str, error_mm: float, out: Path, suites, trials: int, seed: int) -> dict:
+    from predroute.eval.evaluate import evaluate, make_config
+
+    cfg = make_config(run=None, policy="expert", suites=tuple(suites), conditions=("none",), trials=trials,
+                      seed=seed, replan=None, backend="tabletop", batch=0, videos=0)
+    cfg = replace(cfg, policy=f"bc-{mode}-err{error_mm:g}mm")
+    return evaluate(cfg, out / mode / f"eval_{error_mm:g}mm",
+                    make_policy=lambda backend, env: MLPPolicy(env, net, stats, mode, error_mm / 1000))
+
+
+def summarize(out: Path) -> dict:
+    from predroute.io import atomic_json, atomic_text
+    from predroute.provenance import git_commit
+
+    rows = []
+    for results in sorted(out.glob("*/eval_*mm/results.json")):
+        r = json.loads(results.read_text())
+        mode, error = results.parts[-3], float(results.parts[-2][len("eval_"):-len("mm")])
+        cells = {s: r["cells"][s]["none"] for s in r["config"]["suites"]}
+        trained = json.loads((results.parents[1] / "train.json").read_text())
+        rows.append({"mode": mode, "error_mm": error, "cells": cells,
+                     "mean": float(np.mean([c["estimate"] for c in cells.values()])),
+                     "train_steps": trained["steps"], "train_cpu_s": trained["curve"][-1]["cpu_s"],
+                     "final_loss": trained["curve"][-1]["loss"], "eval_commit": r["commit"]})
+    if not rows:
+        raise SystemExit(f"{out}: no finished evaluations (run without --summarize first)")
+    rows.sort(key=lambda r: (r["mode"], r["error_mm"]))
+    suites = list(rows[0]["cells"])
+    lines = ["| inputs | belief error (mm, per axis) | " + " | ".join(suites) + " | mean | train steps | train CPU min | final loss |",
+             "|---|---:|" + "---:|" * (len(suites) + 4)]
+    for r in rows:
+        cells = " | ".join(f"{c['estimate']:.1f} [{c['low']:.1f}, {c['high']:.1f}]" for c in r["cells"].values())
+        lines.append(f"| {r['mode']} | {r['error_mm']:g} | {cells} | {r['mean']:.1f} | {r['train_steps']} | "
+                     f"{r['train_cpu_s'] / 60:.1f} | {r['final_loss']:.4f} |")
+    result = {"rows": rows, "commit": git_commit()}
+    lines += ["", "Closed-loop success (%) on the unperturbed tabletop suites with 95% episode-bootstrap intervals, "
+              f"MLP behaviour cloning of 16-action chunks, replan {REPLAN}; `benchmarks/policy_privileged.py`, "
+              f"commit {result['commit']}."]
+    atomic_json(out / "privileged.json", result)
+    atomic_text(out / "privileged.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--modes", nargs="+", default=["blind", "privileged"], choices=["blind", "privileged"])
+    ap.add_argument("--steps", type=int, default=6000)
+    ap.add_argument("--demos-per-task", type=int, default=25)
+    ap.add_argument("--eval-errors", type=float, nargs="+", default=[0.0],
+                    help="belief errors (mm per axis) of the privileged positions at evaluation")
+    ap.add_argument("--suites", nargs="+", default=list(SUITES))
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--summarize", type=Path)
+    args = ap.parse_args(argv)
+    if args.summarize is None:
+        if args.out is None:
+            ap.error("give --out (train and evaluate) or --summarize (collect)")
+        for mode in args.modes:
+            net, stats = train(mode, args.out, args.steps, args.demos_per_task, args.seed)
+            for e in (args.eval_errors if mode == "privileged" else [0.0]):
+                evaluate_mlp(net, stats, mode, e, args.out, args.suites, args.trials, args.seed)
+        args.summarize = args.out
+    summarize(args.summarize)
+
+
+if __name__ == "__main__":
+    main()
