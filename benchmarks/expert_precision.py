@@ -12,6 +12,12 @@ control is perfect); the error at which it crosses 80% is the issue's target rea
     python benchmarks/expert_precision.py --out runs/precision [--errors 0 2.5 5 7.5 10 15 20 30]
         [--suites object spatial goal long] [--trials 10] [--seed 0] [--conditions none]
     python benchmarks/expert_precision.py --summarize runs/precision [--plot precision.png]
+    MUJOCO_GL=egl python benchmarks/expert_precision.py --out runs/precision_libero --backend libero \
+        --suites libero_object --trials 3 --batch 5 --errors 0 5 10 15 20 30
+
+On real LIBERO scenes (`--backend libero`, the `predroute[libero]` extra) the expert is the one that
+collected the LIBERO-layout demonstrations (`LiberoExpert`, grasp point jittered by up to 8 mm): its
+belief error moves where it grasps the target and where it drops it; there is no blind row.
 
 Each size is one evaluation folder OUT/<label> (resumable: rerunning skips finished episodes);
 OUT/precision.json and OUT/precision.md collect them, errors in millimetres.
@@ -36,14 +42,15 @@ def label(error_mm: float | str) -> str:
     return "blind" if error_mm == "blind" else f"err_{float(error_mm):05.1f}mm"
 
 
-def run(out: Path, errors_mm, suites, trials: int, seed: int, conditions) -> None:
+def run(out: Path, errors_mm, suites, trials: int, seed: int, conditions, backend: str = "tabletop",
+        batch: int = 0) -> None:
     from predroute.eval.evaluate import evaluate_policy
 
-    for e in [*errors_mm, "blind"]:
+    for e in [*errors_mm] + (["blind"] if backend == "tabletop" else []):
         spec = "expert:blind" if e == "blind" else f"expert:{float(e) / 1000:g}"
         print(f"--policy {spec}", flush=True)
         evaluate_policy(policy=spec, suites=tuple(suites), conditions=tuple(conditions), trials=trials, seed=seed,
-                        out=str(out / label(e)), videos=0)
+                        out=str(out / label(e)), videos=0, backend=backend, batch=batch)
 
 
 def crossing(errors: list[float], success: list[float], level: float = 80.0) -> float | None:
@@ -72,6 +79,7 @@ def summarize(out: Path) -> dict:
             cells = {s: r["cells"][s][cond] for s in r["config"]["suites"]}
             mean = float(np.mean([c["estimate"] for c in cells.values()]))
             rows.append({"error_mm": error, "condition": cond, "cells": cells, "mean": mean,
+                         "backend": r["config"]["backend"],
                          "trials": r["config"]["trials"], "seed": r["config"]["seed"], "commit": r["commit"]})
     if not rows:
         raise SystemExit(f"{out}: no evaluation folders with a results.json (run without --summarize first)")
@@ -95,7 +103,8 @@ def summarize(out: Path) -> dict:
                         "no measured size."))
     lines.append("")
     lines.append(f"Success (%) of the scripted expert planning from wrong positions, 95% episode-bootstrap "
-                 f"intervals; {rows[0]['trials']} trials per task, evaluation seed {rows[0]['seed']}; "
+                 f"intervals; backend {rows[0]['backend']}, {rows[0]['trials']} trials per task, evaluation seed "
+                 f"{rows[0]['seed']}; "
                  f"`benchmarks/expert_precision.py`, commit {result['commit']}.")
     atomic_json(out / "precision.json", result)
     atomic_text(out / "precision.md", "\n".join(lines) + "\n")
@@ -103,37 +112,44 @@ def summarize(out: Path) -> dict:
     return result
 
 
-def plot(result: dict, path: Path, marks: dict[str, float] | None = None) -> None:
+def plot(results: list[dict], path: Path, marks: dict[str, float] | None = None) -> None:
+    """Success against the belief error: every suite of every summarized folder (a second backend
+    dashed), each folder's mean over its suites when it has several, blind rows dotted."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    rows = [r for r in result["rows"] if r["error_mm"] != "blind" and r["condition"] == "none"]
-    blind = {r["condition"]: r for r in result["rows"] if r["error_mm"] == "blind"}.get("none")
-    errors = [r["error_mm"] for r in rows]
-    for i, suite in enumerate(result["suites"]):
-        colour = f"C{i}"
-        est = np.array([r["cells"][suite]["estimate"] for r in rows])
-        low = np.array([r["cells"][suite]["low"] for r in rows])
-        high = np.array([r["cells"][suite]["high"] for r in rows])
-        ax.errorbar(errors, est, yerr=[est - low, high - est], color=colour, marker="o", ms=3, capsize=2,
-                    lw=1, label=suite)
+    fig, ax = plt.subplots(figsize=(6.6, 4.4))
+    colour = 0
+    for n, result in enumerate(results):
+        rows = [r for r in result["rows"] if r["error_mm"] != "blind" and r["condition"] == "none"]
+        blind = {r["condition"]: r for r in result["rows"] if r["error_mm"] == "blind"}.get("none")
+        errors = [r["error_mm"] for r in rows]
+        backend = rows[0]["backend"] if rows else "tabletop"
+        for suite in result["suites"]:
+            est = np.array([r["cells"][suite]["estimate"] for r in rows])
+            low = np.array([r["cells"][suite]["low"] for r in rows])
+            high = np.array([r["cells"][suite]["high"] for r in rows])
+            ax.errorbar(errors, est, yerr=[est - low, high - est], color=f"C{colour}", marker="o", ms=3, capsize=2,
+                        lw=1, ls="-" if n == 0 else "--", label=suite if backend == "tabletop" else f"{backend}: {suite}")
+            if blind:
+                ax.axhline(blind["cells"][suite]["estimate"], color=f"C{colour}", ls=":", lw=1)
+            colour += 1
+        if len(result["suites"]) > 1:
+            ax.plot(errors, [r["mean"] for r in rows], color="k", lw=2, ls="-" if n == 0 else "--",
+                    label=f"{backend} mean")
         if blind:
-            ax.axhline(blind["cells"][suite]["estimate"], color=colour, ls=":", lw=1)
-    ax.plot(errors, [r["mean"] for r in rows], color="k", lw=2, label="mean")
-    if blind:
-        ax.axhline(blind["mean"], color="k", ls=":", lw=1.5, label="blind (dotted): task means")
+            ax.axhline(blind["mean"], color="k", ls=":", lw=1.5, label=f"{backend} blind (dotted): task means")
     ax.axhline(80, color="grey", ls="--", lw=1)
     for name, mm in (marks or {}).items():
         ax.axvline(mm, color="grey", lw=1, ls="-.")
         ax.text(mm, 3, f" {name}", rotation=90, va="bottom", fontsize=7, color="grey")
-    ax.set_xlabel("belief error of every body (mm, standard deviation per axis)")
+    ax.set_xlabel("belief error (mm, standard deviation per axis)")
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 102)
     ax.set_title("Scripted expert planning from wrong positions (unperturbed)", fontsize=10)
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.png")
@@ -150,7 +166,10 @@ def main(argv=None) -> None:
     ap.add_argument("--conditions", nargs="+", default=["none"])
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--summarize", type=Path, help="collect a finished --out folder into a table")
+    ap.add_argument("--backend", default="tabletop", help="tabletop, or libero (the predroute[libero] extra)")
+    ap.add_argument("--batch", type=int, default=0, help="episodes stepped together (LIBERO: at most 8)")
+    ap.add_argument("--summarize", type=Path, nargs="+",
+                    help="collect finished --out folders into tables (and, with --plot, one figure)")
     ap.add_argument("--plot", type=Path, help="with --summarize: draw success against the error")
     ap.add_argument("--mark", nargs=2, action="append", metavar=("NAME", "MM"), default=[],
                     help="with --plot: a vertical line at MM labelled NAME (e.g. a probe's held-out error)")
@@ -160,11 +179,12 @@ def main(argv=None) -> None:
     if any(e < 0 for e in args.errors):
         ap.error(f"--errors: expected millimetres >= 0, got {args.errors}")
     if args.summarize is None:
-        run(args.out, sorted(set(args.errors)), args.suites, args.trials, args.seed, args.conditions)
-        args.summarize = args.out
-    result = summarize(args.summarize)
+        run(args.out, sorted(set(args.errors)), args.suites, args.trials, args.seed, args.conditions, args.backend,
+            args.batch)
+        args.summarize = [args.out]
+    results = [summarize(folder) for folder in args.summarize]
     if args.plot:
-        plot(result, args.plot, {name: float(mm) for name, mm in args.mark})
+        plot(results, args.plot, {name: float(mm) for name, mm in args.mark})
 
 
 if __name__ == "__main__":

@@ -126,3 +126,22 @@ def test_frames_stay_valid_after_other_episodes_of_the_batch_end():
     jumps = np.abs(np.diff(means))
     assert jumps.max() < 20, f"frame mean jumped by {jumps.max():.1f} at step {int(jumps.argmax())}"
     assert all(scene.closed for scene in env.episodes)  # all closed once the batch ended
+
+
+def test_expert_belief_error_moves_its_grasp_and_drop_points_only():
+    from predroute.data.libero import LiberoExpert, libero_belief
+
+    scene = libero.LiberoScene("libero_object", 2, size=64)
+    try:
+        scene.reset(4)
+        plain, zero = LiberoExpert(scene, 7), LiberoExpert(scene, 7, libero_belief(7, 0.0))
+        off = np.array([[0.02, -0.01], [-0.03, 0.015]])
+        moved = LiberoExpert(scene, 7, off)
+        assert np.array_equal(plain.grasp, zero.grasp) and np.array_equal(plain.drop_xy, zero.drop_xy)
+        assert np.allclose(moved.grasp[:2] - plain.grasp[:2], off[0]) and moved.grasp[2] == plain.grasp[2]
+        assert np.allclose(moved.drop_xy - plain.drop_xy, off[1])
+        assert np.array_equal(2 * libero_belief(7, 0.01), libero_belief(7, 0.02))
+        with pytest.raises(ValueError, match="belief"):
+            LiberoExpert(scene, 7, np.zeros(2))
+    finally:
+        scene.close()

@@ -298,6 +298,12 @@ _PHASE_CAP = {"above": 80, "descend": 60, "close": 12, "lift": 60, "carry": 100,
               "retreat": 40}
 
 
+def libero_belief(seed: int, error: float) -> np.ndarray:
+    """(2, 2) belief offsets (target, receptacle) of episode `seed`: `error` metres times standard normal
+    draws of their own stream, the same directions for every size (sizes paired)."""
+    return float(error) * np.random.default_rng([int(seed), 0xBE1]).standard_normal((2, 2))
+
+
 class LiberoExpert:
     """Scripted pick-and-place on privileged poses with LIBERO's OSC_POSE controller (Appendix B.1).
 
@@ -306,9 +312,13 @@ class LiberoExpert:
     the initial gripper orientation; `seed` draws the speed, the grasp and drop points (within 8 and
     10 mm) and the lift height (0.28-0.32 m), so that demonstrations from LIBERO-Object's nearly equal
     initial states still differ and retries differ. Each phase ends at its waypoint or a step cap.
+
+    `belief` ((2, 2) metres: the target's and the receptacle's horizontal offsets, or None) makes it plan
+    from wrong positions, as the tabletop expert's belief does (`libero_belief`; issue 13's precision
+    measurement); its own draws are the same with or without it.
     """
 
-    def __init__(self, scene: LiberoScene, seed: int):
+    def __init__(self, scene: LiberoScene, seed: int, belief: np.ndarray | None = None):
         if scene.target is None or scene.receptacle is None:
             raise UserError(f"suite {scene.suite!r} task {scene.task_id} ({scene.task_name}): goal {scene.goal} is "
                             f"not a pick-and-place; the scripted expert covers 'in'/'on' OBJECT REGION goals")
@@ -318,6 +328,9 @@ class LiberoExpert:
         self.jitter = rng.uniform(-0.008, 0.008, size=2)  # grasp point (m): the fingers open 8 cm
         self.lift_z = float(rng.uniform(_LIFT_Z - 0.02, _LIFT_Z + 0.02))
         self.drop_jitter = rng.uniform(-0.01, 0.01, size=2)  # over the basket (about 12 cm wide)
+        self.belief = np.zeros((2, 2)) if belief is None else np.asarray(belief, np.float64)
+        if self.belief.shape != (2, 2):
+            raise ValueError(f"belief: expected (2, 2) offsets in metres (target, receptacle), got {self.belief.shape}")
         self.phase, self.count = 0, 0
         self.quat0 = scene.eef_quat()
         self._plan()
@@ -328,10 +341,11 @@ class LiberoExpert:
         centre = (lo + hi) / 2
         height = hi[2] - lo[2]
         grasp_z = centre[2] if height < 0.12 else hi[2] - 0.06  # tall bottles: below the cap, not at mid-height
-        self.grasp = np.array([centre[0] + self.jitter[0], centre[1] + self.jitter[1], grasp_z])
+        aim = centre[:2] + self.jitter + self.belief[0]
+        self.grasp = np.array([aim[0], aim[1], grasp_z])
         self.hang = grasp_z - lo[2]  # fingertips above the object's bottom
         rlo, rhi = boxes[self.scene.receptacle]
-        self.drop_xy = (rlo[:2] + rhi[:2]) / 2 + self.drop_jitter
+        self.drop_xy = (rlo[:2] + rhi[:2]) / 2 + self.drop_jitter + self.belief[1]
         self.drop_z = rhi[2] + self.hang + 0.02  # the held object's bottom 2 cm above the rim
 
     def act(self) -> np.ndarray:

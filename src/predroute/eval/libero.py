@@ -126,15 +126,17 @@ class LiberoExpertPolicy:
     """The scripted expert of the collected demonstrations (`LiberoExpert`) on the evaluated scenes:
     one action per call, replan = 1, privileged poses from `env.privileged()`."""
 
-    name, image_size, wrist, replan, uses_images = "expert", None, False, 1, False
+    image_size, wrist, replan, uses_images = None, False, 1, False
 
-    def __init__(self, env: LiberoBatchEnv):
-        self.env = env
+    def __init__(self, env: LiberoBatchEnv, belief: float | None = None):
+        self.env, self.belief = env, belief
+        self.name = "expert" if belief is None else f"expert:{belief}"
 
     def reset(self, seeds: np.ndarray) -> None:
-        from predroute.data.libero import LiberoExpert
+        from predroute.data.libero import LiberoExpert, libero_belief
 
-        self.experts = [LiberoExpert(scene, int(s)) for scene, s in zip(self.env.privileged(), seeds, strict=True)]
+        self.experts = [LiberoExpert(scene, int(s), None if self.belief is None else libero_belief(int(s), self.belief))
+                        for scene, s in zip(self.env.privileged(), seeds, strict=True)]
 
     def act(self, obs: dict) -> np.ndarray:  # -> (L, 1, 7)
         return np.stack([self.experts[i].act() for i in obs["index"]])[:, None].astype(np.float32)
@@ -168,10 +170,10 @@ class LiberoBackend:
         return LiberoBatchEnv(suite, condition, size, wrist)
 
     def expert(self, env: LiberoBatchEnv, belief: float | str | None = None) -> LiberoExpertPolicy:
-        if belief is not None:
-            raise UserError(f"--policy expert:{belief}: a belief error is a tabletop expert's; the LIBERO "
-                            "expert has none (use --policy expert)")
-        return LiberoExpertPolicy(env)
+        if belief == "blind":
+            raise UserError("--policy expert:blind: LIBERO scenes have no task means here; give a belief error "
+                            "in metres (expert:0.01)")
+        return LiberoExpertPolicy(env, belief)
 
     @staticmethod
     def _check(suite: str) -> None:
