@@ -46,7 +46,7 @@ def run(out: Path, errors_mm, suites, trials: int, seed: int, conditions, backen
         batch: int = 0) -> None:
     from predroute.eval.evaluate import evaluate_policy
 
-    for e in [*errors_mm] + (["blind"] if backend == "tabletop" else []):
+    for e in [*errors_mm] + (["blind"] if backend.startswith("tabletop") else []):
         spec = "expert:blind" if e == "blind" else f"expert:{float(e) / 1000:g}"
         print(f"--policy {spec}", flush=True)
         evaluate_policy(policy=spec, suites=tuple(suites), conditions=tuple(conditions), trials=trials, seed=seed,

@@ -16,6 +16,11 @@ the learned counterpart of `--policy expert:blind` (benchmarks/expert_precision.
     python benchmarks/policy_privileged.py --out runs/privileged [--modes blind privileged] [--steps 6000]
         [--eval-errors 0 5 10 20] [--trials 10] [--suites object spatial goal long]
     python benchmarks/policy_privileged.py --summarize runs/privileged
+    python benchmarks/policy_privileged.py --out runs/privileged_centring --grasp centring
+
+`--grasp centring` trains on demonstrations generated with the world's centring grasp rule and
+evaluates on `--backend tabletop-centring` (fingers that push an off-centre body to their centre
+line, as real ones do; `World`).
 
 OUT/<mode>/model.pt and train.json (loss per window, CPU seconds; a finished model is reused),
 OUT/<mode>/eval_<error>mm/ evaluation folders (resumable), OUT/privileged.json and privileged.md.
@@ -75,7 +80,7 @@ def build(mode: str, width: int = 512) -> nn.Module:
                          nn.Linear(width, width), nn.GELU(), nn.Linear(width, HORIZON * 7))
 
 
-def dataset(mode: str, demos_per_task: int, size: int = 64):
+def dataset(mode: str, demos_per_task: int, size: int = 64, grasp: str = "strict"):
     """(x, y, norm_stats): every frame of the cached demonstrations of the four suites."""
     from predroute.data.hdf5 import read_episodes
     from predroute.data.tabletop import SUITES as TASKS
@@ -84,7 +89,7 @@ def dataset(mode: str, demos_per_task: int, size: int = 64):
 
     episodes = []
     for suite in SUITES:
-        path = cached_tabletop(suite, demos_per_task * len(TASKS[suite]), size, 0, wrist=True)
+        path = cached_tabletop(suite, demos_per_task * len(TASKS[suite]), size, 0, wrist=True, grasp=grasp)
         episodes += [(suite, ep) for ep in read_episodes(path, image_size=size, wrist=False)]
     stats = compute_norm_stats([ep for _, ep in episodes])
     action_n, state_n = normalizers(stats)
@@ -99,7 +104,8 @@ def dataset(mode: str, demos_per_task: int, size: int = 64):
     return np.stack(xs), np.stack(ys).astype(np.float32), stats, len(episodes)
 
 
-def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batch: int = 256, lr: float = 1e-3):
+def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batch: int = 256, lr: float = 1e-3,
+          grasp: str = "strict"):
     from predroute.io import atomic_json, atomic_path
 
     folder = out / mode
@@ -111,7 +117,7 @@ def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batc
     folder.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     torch.set_num_threads(1)
-    x, y, stats, n_eps = dataset(mode, demos_per_task)
+    x, y, stats, n_eps = dataset(mode, demos_per_task, grasp=grasp)
     x_t, y_t = torch.from_numpy(x), torch.from_numpy(y)
     net = build(mode)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
@@ -135,6 +141,7 @@ def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batc
         torch.save({"model": net.state_dict(), "stats": stats, "mode": mode}, tmp)
     atomic_json(folder / "train.json", {"mode": mode, "steps": steps, "batch": batch, "lr": lr, "seed": seed,
                                         "demos_per_task": demos_per_task, "frames": len(x), "episodes": n_eps,
+                                        "grasp": grasp,
                                         "curve": curve})
     return net.eval(), stats
 
@@ -168,11 +175,13 @@ class MLPPolicy:
         return self.action_n.inverse(pred)
 
 
-def evaluate_mlp(net, stats, mode: str, error_mm: float, out: Path, suites, trials: int, seed: int) -> dict:
+def evaluate_mlp(net, stats, mode: str, error_mm: float, out: Path, suites, trials: int, seed: int,
+                 grasp: str = "strict") -> dict:
     from predroute.eval.evaluate import evaluate, make_config
 
+    backend = "tabletop" if grasp == "strict" else f"tabletop-{grasp}"
     cfg = make_config(run=None, policy="expert", suites=tuple(suites), conditions=("none",), trials=trials,
-                      seed=seed, replan=None, backend="tabletop", batch=0, videos=0)
+                      seed=seed, replan=None, backend=backend, batch=0, videos=0)
     cfg = replace(cfg, policy=f"bc-{mode}-err{error_mm:g}mm")
     return evaluate(cfg, out / mode / f"eval_{error_mm:g}mm",
                     make_policy=lambda backend, env: MLPPolicy(env, net, stats, mode, error_mm / 1000))
@@ -188,7 +197,7 @@ def summarize(out: Path) -> dict:
         mode, error = results.parts[-3], float(results.parts[-2][len("eval_"):-len("mm")])
         cells = {s: r["cells"][s]["none"] for s in r["config"]["suites"]}
         trained = json.loads((results.parents[1] / "train.json").read_text())
-        rows.append({"mode": mode, "error_mm": error, "cells": cells,
+        rows.append({"mode": mode, "error_mm": error, "cells": cells, "backend": r["config"]["backend"],
                      "mean": float(np.mean([c["estimate"] for c in cells.values()])),
                      "train_steps": trained["steps"], "train_cpu_s": trained["curve"][-1]["cpu_s"],
                      "final_loss": trained["curve"][-1]["loss"], "eval_commit": r["commit"]})
@@ -196,11 +205,11 @@ def summarize(out: Path) -> dict:
         raise SystemExit(f"{out}: no finished evaluations (run without --summarize first)")
     rows.sort(key=lambda r: (r["mode"], r["error_mm"]))
     suites = list(rows[0]["cells"])
-    lines = ["| inputs | belief error (mm, per axis) | " + " | ".join(suites) + " | mean | train steps | train CPU min | final loss |",
-             "|---|---:|" + "---:|" * (len(suites) + 4)]
+    lines = ["| inputs | backend | belief error (mm, per axis) | " + " | ".join(suites)
+             + " | mean | train steps | train CPU min | final loss |", "|---|---|---:|" + "---:|" * (len(suites) + 4)]
     for r in rows:
         cells = " | ".join(f"{c['estimate']:.1f} [{c['low']:.1f}, {c['high']:.1f}]" for c in r["cells"].values())
-        lines.append(f"| {r['mode']} | {r['error_mm']:g} | {cells} | {r['mean']:.1f} | {r['train_steps']} | "
+        lines.append(f"| {r['mode']} | {r['backend']} | {r['error_mm']:g} | {cells} | {r['mean']:.1f} | {r['train_steps']} | "
                      f"{r['train_cpu_s'] / 60:.1f} | {r['final_loss']:.4f} |")
     result = {"rows": rows, "commit": git_commit()}
     lines += ["", "Closed-loop success (%) on the unperturbed tabletop suites with 95% episode-bootstrap intervals, "
@@ -223,15 +232,17 @@ def main(argv=None) -> None:
     ap.add_argument("--suites", nargs="+", default=list(SUITES))
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--grasp", default="strict", choices=["strict", "centring"],
+                    help="the world's grasp rule of the demonstrations and of the evaluation")
     ap.add_argument("--summarize", type=Path)
     args = ap.parse_args(argv)
     if args.summarize is None:
         if args.out is None:
             ap.error("give --out (train and evaluate) or --summarize (collect)")
         for mode in args.modes:
-            net, stats = train(mode, args.out, args.steps, args.demos_per_task, args.seed)
+            net, stats = train(mode, args.out, args.steps, args.demos_per_task, args.seed, grasp=args.grasp)
             for e in (args.eval_errors if mode == "privileged" else [0.0]):
-                evaluate_mlp(net, stats, mode, e, args.out, args.suites, args.trials, args.seed)
+                evaluate_mlp(net, stats, mode, e, args.out, args.suites, args.trials, args.seed, args.grasp)
         args.summarize = args.out
     summarize(args.summarize)
 

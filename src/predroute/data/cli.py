@@ -39,7 +39,7 @@ def episode_seed(seed: int, index: int) -> int:
 
 
 def _rollouts(suite: str, n: int, size: int, wrist: bool, perturb: str | None, magnitude: float,
-              seed: int, action_noise: float = 0.0) -> Iterator[Episode]:
+              seed: int, action_noise: float = 0.0, grasp: str = "strict") -> Iterator[Episode]:
     from tqdm import tqdm
 
     tabletop = _tabletop()
@@ -49,14 +49,17 @@ def _rollouts(suite: str, n: int, size: int, wrist: bool, perturb: str | None, m
         print(f"generate {suite}: {n} episodes", file=sys.stderr, flush=True)
     for i in bar:
         interrupts.check()  # a Ctrl-C that an h5py finalizer swallowed stops here
-        dart = {"action_noise": action_noise} if action_noise else {}  # clean episodes: the call as before
+        extra = {"action_noise": action_noise} if action_noise else {}  # clean episodes: the call as before
+        if grasp != "strict":
+            extra["grasp"] = grasp
         yield tabletop.generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size, wrist=wrist,
-                                        perturb=perturb, magnitude=magnitude, **dart)
+                                        perturb=perturb, magnitude=magnitude, **extra)
 
 
 def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 128,
              perturb: str | None = None, seed: int = 0, wrist: bool = False, compression: str = "lzf",
-             image_convention: str = "opencv", force: bool = False, action_noise: float = 0.0) -> int:
+             image_convention: str = "opencv", force: bool = False, action_noise: float = 0.0,
+             grasp: str = "strict") -> int:
     """Generate scripted-expert episodes of the tabletop benchmark into one LIBERO-layout HDF5 file.
 
     Args:
@@ -72,6 +75,8 @@ def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 
         force: replace an existing --out file (it is kept until the new one is complete).
         action_noise: DART demonstrations: std of the noise added to the expert's executed translation,
             in action units (0: clean); the episodes record the expert's own actions.
+        grasp: the world's grasp rule: strict (the default: the body must sit within millimetres of the
+            fingers' centre line) or centring (the closing fingers push it there, as real ones do).
     """
     tabletop = _tabletop()
     if suite not in tabletop.SUITES:
@@ -88,12 +93,18 @@ def generate(out: Path, suite: str = "object", episodes: int = 500, size: int = 
         except (ValueError, KeyError) as err:
             raise UserError(f"--perturb {perturb!r}: {err}; expected NAME or NAME:MAGNITUDE") from None
     check_number("--action-noise", action_noise, low=0)
+    from predroute.data.tabletop.world import GRASP_RULES
+
+    if grasp not in GRASP_RULES:
+        raise UserError(f"--grasp {grasp!r}: expected one of {', '.join(GRASP_RULES)}")
     check_output_file(Path(out), "--out", force)
     env_args = {"env_name": "predroute_tabletop", "suite": suite, "size": size, "wrist": wrist,
                 "perturb": name, "magnitude": magnitude, "seed": seed, "episodes": episodes}
     if action_noise:
         env_args["action_noise"] = action_noise
-    path = write_episodes(out, _rollouts(suite, episodes, size, wrist, name, magnitude, seed, action_noise),
+    if grasp != "strict":
+        env_args["grasp"] = grasp
+    path = write_episodes(out, _rollouts(suite, episodes, size, wrist, name, magnitude, seed, action_noise, grasp),
                           image_convention=image_convention, compression=compression, env_args=env_args)
     print(f"wrote {episodes} episodes of suite {suite!r} to {path} ({path.stat().st_size / 2**20:.1f} MiB)")
     return 0

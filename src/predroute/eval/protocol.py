@@ -33,6 +33,7 @@ DEFAULT_IMAGE_SIZE = 128  # camera side when the policy leaves `image_size` None
 # backend name -> "module:attribute" of its `Backend` object (imported on first use)
 BACKENDS: dict[str, str] = {
     "tabletop": "predroute.eval.tabletop:BACKEND",
+    "tabletop-centring": "predroute.eval.tabletop:CENTRING",  # the tabletop with a centring grasp (World)
     "libero": "predroute.eval.libero:BACKEND",  # needs the predroute[libero] extra
 }
 

@@ -48,16 +48,16 @@ class TabletopBatchEnv(EpisodeBatch):
     """`BatchEnv` over B tabletop episodes of one suite under one condition (protocol docstring)."""
 
     def __init__(self, suite: str, condition: str, size: int = DEFAULT_IMAGE_SIZE, wrist: bool = False,
-                 max_steps: int | None = None):
-        self.suite, self.condition = suite, canonical_condition(condition)
+                 max_steps: int | None = None, grasp: str = "strict"):
+        self.suite, self.condition, self.grasp = suite, canonical_condition(condition), grasp
         self.size, self.wrist = int(size), bool(wrist)
         self.max_steps = int(max_steps or EPISODE_LIMITS[suite])
         self.reset(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))  # an empty batch
 
     def _open(self, tasks: np.ndarray, trials: np.ndarray, seeds: np.ndarray) -> list[_Episode]:
         perturb = None if self.condition == "none" else self.condition
-        episodes = [_Episode(self.suite, int(t), self.size, self.wrist, perturb, max_steps=self.max_steps)
-                    for t in tasks]
+        episodes = [_Episode(self.suite, int(t), self.size, self.wrist, perturb, max_steps=self.max_steps,
+                             grasp=self.grasp) for t in tasks]
         for env, seed in zip(episodes, seeds, strict=True):
             env.reset(int(seed))
         return episodes
@@ -109,11 +109,16 @@ class ExpertPolicy:
 
 
 class TabletopBackend:
-    """The `Backend` of the embedded tabletop (protocol docstring)."""
+    """The `Backend` of the embedded tabletop (protocol docstring). `grasp` is the world's grasp rule
+    (`World`): "strict" is `tabletop`, the scenes' default; "centring" is `tabletop-centring`, fingers
+    that push an off-centre body to their centre line as real ones do."""
 
-    name = "tabletop"
     suites = tuple(SUITES)
     default_conditions = CONDITIONS
+
+    def __init__(self, grasp: str = "strict"):
+        self.grasp = grasp
+        self.name = "tabletop" if grasp == "strict" else f"tabletop-{grasp}"
 
     def n_tasks(self, suite: str) -> int:
         self._check(suite)
@@ -128,7 +133,7 @@ class TabletopBackend:
 
     def make(self, suite: str, condition: str, size: int, wrist: bool) -> TabletopBatchEnv:
         self._check(suite)
-        return TabletopBatchEnv(suite, condition, size, wrist)
+        return TabletopBatchEnv(suite, condition, size, wrist, grasp=self.grasp)
 
     def expert(self, env: TabletopBatchEnv, belief: float | str | None = None) -> ExpertPolicy:
         return ExpertPolicy(env, belief)
@@ -140,3 +145,4 @@ class TabletopBackend:
 
 
 BACKEND = TabletopBackend()
+CENTRING = TabletopBackend("centring")

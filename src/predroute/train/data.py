@@ -26,18 +26,20 @@ def cache_root() -> Path:
 
 
 def tabletop_cache_path(suite: str, episodes: int, size: int, seed: int, wrist: bool = False,
-                        action_noise: float = 0.0) -> Path:
+                        action_noise: float = 0.0, grasp: str = "strict") -> Path:
     """The cache file of these episodes; keyed by the scene version too, so that a cache written by
-    older scenes (another `SCENE_VERSION`) is never reused, and by the DART noise when there is one."""
+    older scenes (another `SCENE_VERSION`) is never reused, by the DART noise when there is one, and by
+    the grasp rule when it is not the default."""
     from predroute.data.tabletop.version import SCENE_VERSION
 
     dart = f"_dart{action_noise:g}" if action_noise else ""
-    name = f"{suite}_n{episodes}_s{size}_seed{seed}{'_wrist' if wrist else ''}{dart}_v{SCENE_VERSION}.hdf5"
+    rule = "" if grasp == "strict" else f"_{grasp}"
+    name = f"{suite}_n{episodes}_s{size}_seed{seed}{'_wrist' if wrist else ''}{dart}{rule}_v{SCENE_VERSION}.hdf5"
     return cache_root() / "tabletop" / name
 
 
 def generate_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False,
-                      action_noise: float = 0.0) -> Iterator[Episode]:
+                      action_noise: float = 0.0, grasp: str = "strict") -> Iterator[Episode]:
     """`episodes` scripted-expert episodes, cycling over the suite's tasks (episode i: task i mod K).
 
     Seeds follow `predroute data generate` (`predroute.data.cli.episode_seed`), so the cache holds
@@ -51,19 +53,20 @@ def generate_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bo
     n_tasks = len(SUITES[suite])
     for i in tqdm(range(episodes), desc=f"generate tabletop {suite}", unit="episode", disable=None):
         yield generate_episode(suite, i % n_tasks, episode_seed(seed, i), size=size, wrist=wrist,
-                               action_noise=action_noise)
+                               action_noise=action_noise, grasp=grasp)
 
 
 def cached_tabletop(suite: str, episodes: int, size: int, seed: int, wrist: bool = False,
-                    action_noise: float = 0.0) -> Path:
+                    action_noise: float = 0.0, grasp: str = "strict") -> Path:
     """Path of the cached tabletop file, generating and writing it first when missing (with the wrist
-    camera for the policy's data; `action_noise`: DART demonstrations, `generate_episode`)."""
+    camera for the policy's data; `action_noise`: DART demonstrations, `generate_episode`; `grasp`: the
+    world's grasp rule)."""
     from predroute.data.hdf5 import write_episodes
 
-    path = tabletop_cache_path(suite, episodes, size, seed, wrist, action_noise)
+    path = tabletop_cache_path(suite, episodes, size, seed, wrist, action_noise, grasp)
     if not path.is_file():
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_episodes(path, generate_tabletop(suite, episodes, size, seed, wrist, action_noise))
+        write_episodes(path, generate_tabletop(suite, episodes, size, seed, wrist, action_noise, grasp))
     return path
 
 

@@ -25,7 +25,7 @@ from predroute.data.tabletop.tasks import (
     sample_scene,
 )
 from predroute.data.tabletop.version import SCENE_VERSION
-from predroute.data.tabletop.world import World
+from predroute.data.tabletop.world import GRASP_RULES, World
 from predroute.data.tabletop.wrist import WristRenderer
 from predroute.errors import UserError, check_number
 
@@ -58,8 +58,12 @@ class TabletopEnv:
     """
 
     def __init__(self, suite: str, task_id: int, size: int = 128, wrist: bool = False,
-                 perturb: str | None = None, magnitude: float = 1.0, max_steps: int | None = None):
+                 perturb: str | None = None, magnitude: float = 1.0, max_steps: int | None = None,
+                 grasp: str = "strict"):
         self.task = get_task(suite, task_id)
+        if grasp not in GRASP_RULES:
+            raise UserError(f"grasp: expected one of {', '.join(GRASP_RULES)} (World's grasp rules), got {grasp!r}")
+        self.grasp = grasp
         if int(size) < 16:
             raise UserError(f"size: images must be at least 16 pixels, got {size}")
         self.size, self.wrist = int(size), bool(wrist)
@@ -72,8 +76,8 @@ class TabletopEnv:
         scene = sample_scene(self.task, seed)
         self.scene = apply_perturbation(scene, self.task, self.perturb, self.magnitude, seed)
         self.seed = int(seed)
-        self.world = World(self.scene.bodies, self.scene.base(), self.scene.eef0, [(g.obj, g.receptacle)
-                                                                                   for g in self.scene.goals])
+        self.world = World(self.scene.bodies, self.scene.base(), self.scene.eef0,
+                           [(g.obj, g.receptacle) for g in self.scene.goals], grasp=self.grasp)
         self.renderer = MainRenderer(self.size, self.scene.style)
         self.wrist_renderer = WristRenderer(self.size, self.scene.style) if self.wrist else None
         self.t = 0
@@ -124,7 +128,8 @@ class TabletopEnv:
 
 
 def generate_episode(suite: str, task_id: int, seed: int, size: int = 128, wrist: bool = False,
-                     perturb: str | None = None, magnitude: float = 1.0, action_noise: float = 0.0) -> Episode:
+                     perturb: str | None = None, magnitude: float = 1.0, action_noise: float = 0.0,
+                     grasp: str = "strict") -> Episode:
     """One scripted-expert rollout of task `task_id` of `suite` with ground truth (Appendix B.1 data).
 
     action_noise > 0 (DART, Laskey et al. 2017): the environment executes the expert's translation
@@ -132,9 +137,11 @@ def generate_episode(suite: str, task_id: int, seed: int, size: int = 128, wrist
     episode records the expert's own action. The expert closes its loop on the state it observes, so
     the data shows it correcting the drift and retrying missed grasps: recovery states a policy that
     only saw clean demonstrations never visits. The noise has its own seeded stream.
+
+    grasp: the world's grasp rule (`World`: "strict", the default, or "centring").
     """
     check_number("action_noise", action_noise, low=0)
-    env = TabletopEnv(suite, task_id, size, wrist, perturb, magnitude)
+    env = TabletopEnv(suite, task_id, size, wrist, perturb, magnitude, grasp=grasp)
     obs = env.reset(seed)
     expert = ScriptedExpert(env.scene, seed)
     dart = np.random.default_rng([int(seed), STREAM_DART, SUITE_INDEX[suite], int(task_id)]) if action_noise else None
@@ -159,6 +166,8 @@ def generate_episode(suite: str, task_id: int, seed: int, size: int = 128, wrist
     episode = _episode(env, frames, wrists, states, actions, gts)
     if action_noise:
         episode.meta["action_noise"] = float(action_noise)
+    if grasp != "strict":
+        episode.meta["grasp"] = grasp
     return episode
 
 

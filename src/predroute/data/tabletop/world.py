@@ -22,6 +22,7 @@ FINGER_TOP = 0.035  # the finger pads reach this far above it (then the palm)
 WORKSPACE_LO = np.array([-0.45, -0.35, 0.02])  # end-effector limits; z keeps fingertips on the table
 WORKSPACE_HI = np.array([0.45, 0.45, 0.45])
 GRAVITY = 0.004  # metres per step per step while falling
+GRASP_RULES = ("strict", "centring")  # World's grasp rules (class docstring)
 
 
 @dataclass(frozen=True)
@@ -70,9 +71,23 @@ class World:
 
     action: (7,) in [-1, 1]: dx, dy, dz (times MAX_DELTA metres), three rotation deltas (ignored:
     the gripper stays pointing down), gripper command (> 0 close, <= 0 open; LIBERO's convention).
+
+    `grasp` is the rule that decides whether closing fingers take a body:
+    - "strict" (the scenes' default, SCENE_VERSION 2): at the step the closing opening passes the body's
+      width, the body must sit within 4 mm plus the opening's overshoot of that step (0-10 mm, set by the
+      body's width modulo the closing step) of the fingers' centre line; otherwise the fingers close past
+      it. Nothing is pushed.
+    - "centring": a parallel gripper's fingers push an off-centre body towards their centre line as they
+      close (the body slides on its support), so any body wholly between the open fingers that spans the
+      pads is taken, centred: off-centre tolerance MAX_WIDTH / 2 - hx across (1.4-2.9 cm for the
+      catalog's movable bodies), as a real gripper (and LIBERO's simulated Panda) has. `benchmarks/expert_precision.py` measures both.
     """
 
-    def __init__(self, bodies: list[Body], base: np.ndarray, eef: np.ndarray, goals: list[tuple[int, int]]):
+    def __init__(self, bodies: list[Body], base: np.ndarray, eef: np.ndarray, goals: list[tuple[int, int]],
+                 grasp: str = "strict"):
+        if grasp not in GRASP_RULES:
+            raise ValueError(f"grasp: expected one of {', '.join(GRASP_RULES)}, got {grasp!r}")
+        self.grasp_rule = grasp
         self.bodies = bodies
         self.base = np.asarray(base, np.float64).copy()  # (K, 3) base centres
         self.eef = np.asarray(eef, np.float64).copy()  # (3,) grip point between the fingertips
@@ -104,7 +119,7 @@ class World:
         if self.grasped >= 0:
             self.opening = max(new, self._width[self.grasped])
             return
-        k = self._graspable(new)
+        k = self._graspable(new) if self.grasp_rule == "strict" else self._push(new)
         if k >= 0:
             self.grasped, self.opening = k, float(self._width[k])
             self.grasp_offset = self.base[k] - self.eef
@@ -132,6 +147,28 @@ class World:
                 continue
             overlap = min(b.height, d[2] + FINGER_TOP) - max(0.0, d[2] - FINGER_BELOW)
             if overlap >= min(0.012, 0.5 * b.height) and d[2] >= 0.004:  # the pads cover enough of it
+                return k
+        return -1
+
+    def _push(self, new_opening: float) -> int:
+        """Centring rule: close from `opening` to `new_opening`; every body between the fingers that spans
+        the pads is pushed across (x) by the finger that meets it; the one the fingers now hold on both
+        sides is returned (centred on them), else -1."""
+        half = new_opening * MAX_WIDTH / 2
+        for k, b in enumerate(self.bodies):
+            if not b.movable or self.falling[k] or self._width[k] > self.opening:
+                continue
+            d = self.eef - self.base[k]
+            if abs(d[0]) + b.hx > self.opening * MAX_WIDTH / 2 or abs(d[1]) > b.hy * 0.8 + 0.004:
+                continue  # not wholly between the open fingers (a finger would land on it), or beside the pads
+            overlap = min(b.height, d[2] + FINGER_TOP) - max(0.0, d[2] - FINGER_BELOW)
+            if not (overlap >= min(0.012, 0.5 * b.height) and d[2] >= 0.004):
+                continue  # the pads do not cover enough of it
+            reach = max(half - b.hx, 0.0)  # how far off-centre the body can still sit after this step
+            if abs(d[0]) > reach:
+                self.base[k, 0] = self.eef[0] - np.sign(d[0]) * reach
+                self.version += 1
+            if self._width[k] >= new_opening:
                 return k
         return -1
 
