@@ -152,10 +152,10 @@ class MLPPolicy:
 
     image_size, wrist, replan, uses_images = None, False, REPLAN, False
 
-    def __init__(self, env, net: nn.Module, stats: dict, mode: str, error: float = 0.0):
+    def __init__(self, env, net: nn.Module, stats: dict, mode: str, error: float = 0.0, replan: int = REPLAN):
         from predroute.policies.normalize import normalizers
 
-        self.env, self.net, self.mode, self.error = env, net, mode, float(error)
+        self.env, self.net, self.mode, self.error, self.replan = env, net, mode, float(error), int(replan)
         self.action_n, self.state_n = normalizers(stats)
         self.name = f"bc-{mode}" + (f"-err{1000 * self.error:g}mm" if self.error else "")
 
@@ -176,15 +176,16 @@ class MLPPolicy:
 
 
 def evaluate_mlp(net, stats, mode: str, error_mm: float, out: Path, suites, trials: int, seed: int,
-                 grasp: str = "strict") -> dict:
+                 grasp: str = "strict", replan: int = REPLAN) -> dict:
     from predroute.eval.evaluate import evaluate, make_config
 
     backend = "tabletop" if grasp == "strict" else f"tabletop-{grasp}"
     cfg = make_config(run=None, policy="expert", suites=tuple(suites), conditions=("none",), trials=trials,
                       seed=seed, replan=None, backend=backend, batch=0, videos=0)
-    cfg = replace(cfg, policy=f"bc-{mode}-err{error_mm:g}mm")
-    return evaluate(cfg, out / mode / f"eval_{error_mm:g}mm",
-                    make_policy=lambda backend, env: MLPPolicy(env, net, stats, mode, error_mm / 1000))
+    tag = f"{error_mm:g}mm" + ("" if replan == REPLAN else f"_replan{replan}")
+    cfg = replace(cfg, policy=f"bc-{mode}-err{tag}", replan=replan)
+    return evaluate(cfg, out / mode / f"eval_{tag}",
+                    make_policy=lambda backend, env: MLPPolicy(env, net, stats, mode, error_mm / 1000, replan))
 
 
 def summarize(out: Path) -> dict:
@@ -192,28 +193,30 @@ def summarize(out: Path) -> dict:
     from predroute.provenance import git_commit
 
     rows = []
-    for results in sorted(out.glob("*/eval_*mm/results.json")):
+    for results in sorted(out.glob("*/eval_*mm*/results.json")):
         r = json.loads(results.read_text())
-        mode, error = results.parts[-3], float(results.parts[-2][len("eval_"):-len("mm")])
+        mode, error = results.parts[-3], float(results.parts[-2][len("eval_"):].split("mm")[0])
         cells = {s: r["cells"][s]["none"] for s in r["config"]["suites"]}
         trained = json.loads((results.parents[1] / "train.json").read_text())
         rows.append({"mode": mode, "error_mm": error, "cells": cells, "backend": r["config"]["backend"],
+                     "replan": r["config"]["replan"] or REPLAN,
                      "mean": float(np.mean([c["estimate"] for c in cells.values()])),
                      "train_steps": trained["steps"], "train_cpu_s": trained["curve"][-1]["cpu_s"],
                      "final_loss": trained["curve"][-1]["loss"], "eval_commit": r["commit"]})
     if not rows:
         raise SystemExit(f"{out}: no finished evaluations (run without --summarize first)")
-    rows.sort(key=lambda r: (r["mode"], r["error_mm"]))
+    rows.sort(key=lambda r: (r["mode"], -r["replan"], r["error_mm"]))
     suites = list(rows[0]["cells"])
-    lines = ["| inputs | backend | belief error (mm, per axis) | " + " | ".join(suites)
-             + " | mean | train steps | train CPU min | final loss |", "|---|---|---:|" + "---:|" * (len(suites) + 4)]
+    lines = ["| inputs | backend | replan | belief error (mm, per axis) | " + " | ".join(suites)
+             + " | mean | train steps | train CPU min | final loss |", "|---|---|---:|---:|" + "---:|" * (len(suites) + 4)]
     for r in rows:
         cells = " | ".join(f"{c['estimate']:.1f} [{c['low']:.1f}, {c['high']:.1f}]" for c in r["cells"].values())
-        lines.append(f"| {r['mode']} | {r['backend']} | {r['error_mm']:g} | {cells} | {r['mean']:.1f} | {r['train_steps']} | "
+        lines.append(f"| {r['mode']} | {r['backend']} | {r['replan']} | {r['error_mm']:g} | {cells} | {r['mean']:.1f} | {r['train_steps']} | "
                      f"{r['train_cpu_s'] / 60:.1f} | {r['final_loss']:.4f} |")
     result = {"rows": rows, "commit": git_commit()}
     lines += ["", "Closed-loop success (%) on the unperturbed tabletop suites with 95% episode-bootstrap intervals, "
-              f"MLP behaviour cloning of 16-action chunks, replan {REPLAN}; `benchmarks/policy_privileged.py`, "
+              "MLP behaviour cloning of 16-action chunks (replan: actions executed per chunk); "
+              "`benchmarks/policy_privileged.py`, "
               f"commit {result['commit']}."]
     atomic_json(out / "privileged.json", result)
     atomic_text(out / "privileged.md", "\n".join(lines) + "\n")
@@ -232,6 +235,8 @@ def main(argv=None) -> None:
     ap.add_argument("--suites", nargs="+", default=list(SUITES))
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--replan", type=int, nargs="+", default=[REPLAN],
+                    help="actions of each 16-action chunk executed before asking again (each one evaluation)")
     ap.add_argument("--grasp", default="strict", choices=["strict", "centring"],
                     help="the world's grasp rule of the demonstrations and of the evaluation")
     ap.add_argument("--summarize", type=Path)
@@ -241,8 +246,9 @@ def main(argv=None) -> None:
             ap.error("give --out (train and evaluate) or --summarize (collect)")
         for mode in args.modes:
             net, stats = train(mode, args.out, args.steps, args.demos_per_task, args.seed, grasp=args.grasp)
-            for e in (args.eval_errors if mode == "privileged" else [0.0]):
-                evaluate_mlp(net, stats, mode, e, args.out, args.suites, args.trials, args.seed, args.grasp)
+            for replan in args.replan:
+                for e in (args.eval_errors if mode == "privileged" else [0.0]):
+                    evaluate_mlp(net, stats, mode, e, args.out, args.suites, args.trials, args.seed, args.grasp, replan)
         args.summarize = args.out
     summarize(args.summarize)
 
