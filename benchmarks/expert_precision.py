@@ -112,9 +112,10 @@ def summarize(out: Path) -> dict:
     return result
 
 
-def plot(results: list[dict], path: Path, marks: dict[str, float] | None = None) -> None:
-    """Success against the belief error: every suite of every summarized folder (a second backend
-    dashed), each folder's mean over its suites when it has several, blind rows dotted."""
+def plot(results: list[dict], path: Path, marks: dict[str, float] | None = None, suites=None) -> None:
+    """Success against the belief error: every suite (or those in `suites`) of every summarized folder
+    (later folders dashed), each folder's mean over all its suites when it has several, blind rows
+    dotted."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -128,19 +129,22 @@ def plot(results: list[dict], path: Path, marks: dict[str, float] | None = None)
         errors = [r["error_mm"] for r in rows]
         backend = rows[0]["backend"] if rows else "tabletop"
         for suite in result["suites"]:
+            if suites and suite not in suites:
+                continue
             est = np.array([r["cells"][suite]["estimate"] for r in rows])
             low = np.array([r["cells"][suite]["low"] for r in rows])
             high = np.array([r["cells"][suite]["high"] for r in rows])
             ax.errorbar(errors, est, yerr=[est - low, high - est], color=f"C{colour}", marker="o", ms=3, capsize=2,
-                        lw=1, ls="-" if n == 0 else "--", label=suite if backend == "tabletop" else f"{backend}: {suite}")
+                        lw=1, ls="-" if n == 0 else "--", label=f"{backend}: {suite}")
             if blind:
                 ax.axhline(blind["cells"][suite]["estimate"], color=f"C{colour}", ls=":", lw=1)
             colour += 1
         if len(result["suites"]) > 1:
-            ax.plot(errors, [r["mean"] for r in rows], color="k", lw=2, ls="-" if n == 0 else "--",
-                    label=f"{backend} mean")
+            ax.plot(errors, [r["mean"] for r in rows], color="k" if n == 0 else "grey", lw=2,
+                    ls="-" if n == 0 else "--", label=f"{backend}: mean of {len(result['suites'])} suites")
         if blind:
-            ax.axhline(blind["mean"], color="k", ls=":", lw=1.5, label=f"{backend} blind (dotted): task means")
+            ax.axhline(blind["mean"], color="k" if n == 0 else "grey", ls=":", lw=1.5,
+                       label=f"{backend}: blind mean (dotted: task means)")
     ax.axhline(80, color="grey", ls="--", lw=1)
     for name, mm in (marks or {}).items():
         ax.axvline(mm, color="grey", lw=1, ls="-.")
@@ -149,7 +153,7 @@ def plot(results: list[dict], path: Path, marks: dict[str, float] | None = None)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 102)
     ax.set_title("Scripted expert planning from wrong positions (unperturbed)", fontsize=10)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.png")
@@ -171,6 +175,7 @@ def main(argv=None) -> None:
     ap.add_argument("--summarize", type=Path, nargs="+",
                     help="collect finished --out folders into tables (and, with --plot, one figure)")
     ap.add_argument("--plot", type=Path, help="with --summarize: draw success against the error")
+    ap.add_argument("--plot-suites", nargs="+", help="with --plot: draw only these suites (means stay)")
     ap.add_argument("--mark", nargs=2, action="append", metavar=("NAME", "MM"), default=[],
                     help="with --plot: a vertical line at MM labelled NAME (e.g. a probe's held-out error)")
     args = ap.parse_args(argv)
@@ -184,7 +189,7 @@ def main(argv=None) -> None:
         args.summarize = [args.out]
     results = [summarize(folder) for folder in args.summarize]
     if args.plot:
-        plot(results, args.plot, {name: float(mm) for name, mm in args.mark})
+        plot(results, args.plot, {name: float(mm) for name, mm in args.mark}, args.plot_suites)
 
 
 if __name__ == "__main__":

@@ -55,7 +55,7 @@ def test_an_off_centre_body_is_pushed_to_the_centre_line_and_taken_only_when_cen
 
 def test_centring_does_not_take_a_body_outside_the_open_fingers_or_beside_the_pads():
     body = CATALOG["cream_cheese"]
-    w = world(MAX_WIDTH / 2 - body.hx + 0.003, rule="centring")  # its edge under a finger
+    w = world(MAX_WIDTH / 2 - body.hx + 0.008, rule="centring")  # its edge under a finger
     close(w)
     assert w.grasped == -1 and w.base[0, 0] == 0.0
     w = world(0.0, body.hy * 0.8 + 0.01, rule="centring")  # off along the pads
@@ -94,3 +94,23 @@ def test_generated_data_records_its_grasp_rule_and_caches_apart(tmp_path):
     assert main(["data", "generate", "--episodes", "1", "--size", "16", "--grasp", "magnetic",
                  "--out", str(tmp_path / "m.hdf5")]) != 0
     assert not (tmp_path / "m.hdf5").exists()
+
+
+def test_centring_holds_a_body_the_fingers_touch_while_the_gripper_drifts():
+    """The demonstrations' expert closes with a little action noise: a body already between touching
+    fingers must stay taken when the gripper moves a millimetre sideways (the black bowl, whose width
+    equals an opening of the closing sequence, up to rounding)."""
+    for drift in (-0.001, 0.001):
+        w = world(0.003, rule="centring", name="black_bowl")
+        for _ in range(6):
+            w.step(np.array([drift / 0.05, 0, 0, 0, 0, 0, 1.0]))
+        assert w.grasped == 0, drift
+
+
+def test_the_expert_succeeds_under_the_centring_rule_in_every_suite():
+    from predroute.data.tabletop import SUITES, generate_episode
+
+    for suite in SUITES:
+        for task in range(0, len(SUITES[suite]), 3):
+            ep = generate_episode(suite, task, 11 + task, size=16, grasp="centring")
+            assert ep.meta["success"], (suite, task)

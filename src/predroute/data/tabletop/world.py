@@ -159,8 +159,8 @@ class World:
             if not b.movable or self.falling[k] or self._width[k] > self.opening:
                 continue
             d = self.eef - self.base[k]
-            if abs(d[0]) + b.hx > self.opening * MAX_WIDTH / 2 or abs(d[1]) > b.hy * 0.8 + 0.004:
-                continue  # not wholly between the open fingers (a finger would land on it), or beside the pads
+            if abs(d[0]) + b.hx > self.opening * MAX_WIDTH / 2 + 0.004 or abs(d[1]) > b.hy * 0.8 + 0.004:
+                continue  # not between the open fingers (a finger would land on it; 4 mm of pad give), or beside the pads
             overlap = min(b.height, d[2] + FINGER_TOP) - max(0.0, d[2] - FINGER_BELOW)
             if not (overlap >= min(0.012, 0.5 * b.height) and d[2] >= 0.004):
                 continue  # the pads do not cover enough of it
@@ -168,7 +168,7 @@ class World:
             if abs(d[0]) > reach:
                 self.base[k, 0] = self.eef[0] - np.sign(d[0]) * reach
                 self.version += 1
-            if self._width[k] >= new_opening:
+            if self._width[k] >= new_opening - 1e-9:  # both fingers on it (up to the widths' rounding)
                 return k
         return -1
 
