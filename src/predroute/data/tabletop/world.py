@@ -78,9 +78,10 @@ class World:
       body's width modulo the closing step) of the fingers' centre line; otherwise the fingers close past
       it. Nothing is pushed.
     - "centring": a parallel gripper's fingers push an off-centre body towards their centre line as they
-      close (the body slides on its support), so any body wholly between the open fingers that spans the
-      pads is taken, centred: off-centre tolerance MAX_WIDTH / 2 - hx across (1.4-2.9 cm for the
-      catalog's movable bodies), as a real gripper (and LIBERO's simulated Panda) has. `benchmarks/expert_precision.py` measures both.
+      close (the body slides on its support), so any body between the open fingers (4 mm of pad give)
+      that spans the pads is taken, centred: off-centre tolerance about MAX_WIDTH / 2 - hx across
+      (1.4-2.9 cm for the catalog's movable bodies), as a real gripper (and LIBERO's simulated Panda)
+      has. `benchmarks/expert_precision.py` measures both.
     """
 
     def __init__(self, bodies: list[Body], base: np.ndarray, eef: np.ndarray, goals: list[tuple[int, int]],
