@@ -583,3 +583,37 @@ def test_image_size_flag_sets_both_cameras_and_the_demonstrations(tmp_path, monk
     assert (seen[1][0].model.image_size, seen[1][0].data_size) == (SMOKE.image_size, POLICY_PRESETS["smoke"].data_size)
     with pytest.raises(UserError, match="patch_size 24"):
         train_cli.policy(preset="smoke", image_size=64, patch_size=24, out=tmp_path / "bad")
+
+
+def test_grasp_flag_reaches_the_demonstrations_and_the_evaluator_checks_it(tmp_path, monkeypatch):
+    """`train policy --grasp centring` generates (and caches apart) demonstrations under that grasp rule;
+    `--data` with it is refused; `eval policy` refuses a backend of another grasp rule."""
+    import predroute.train.cli as train_cli
+    import predroute.train.data as train_data
+    from predroute.eval.evaluate import check_grasp
+    from predroute.eval.protocol import load_backend
+    from predroute.policies.data import policy_data_paths
+
+    seen = []
+    monkeypatch.setattr(train_cli, "launch_runs", lambda runs, *args: seen.extend(runs) or [])
+    train_cli.policy(preset="smoke", grasp="centring", out=tmp_path / "run")
+    cfg = seen[0][0]
+    assert cfg.grasp == "centring"
+    asked = []
+    monkeypatch.setattr(train_data, "cached_tabletop", lambda *a, **k: asked.append(k) or tmp_path / "x.hdf5")
+    policy_data_paths(cfg)
+    assert asked and all(k["grasp"] == "centring" for k in asked)
+    with pytest.raises(UserError, match="--grasp centring"):
+        policy_data_paths(dataclasses.replace(cfg, data=str(tmp_path)))
+    with pytest.raises(UserError, match="grasp"):
+        dataclasses.replace(cfg, grasp="magnetic")
+    run = tmp_path / "trained"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"grasp": "centring"}))
+    check_grasp(str(run), load_backend("tabletop-centring"))  # the same rule: accepted
+    with pytest.raises(UserError, match="--backend tabletop-centring"):
+        check_grasp(str(run), load_backend("tabletop"))
+    (run / "config.json").write_text(json.dumps({}))  # runs from before the flag: strict
+    check_grasp(str(run), load_backend("tabletop"))
+    with pytest.raises(UserError, match="--backend tabletop\\b"):
+        check_grasp(str(run), load_backend("tabletop-centring"))

@@ -177,10 +177,24 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
         env_backend.n_tasks(s)  # UserError for an unknown suite
     conds = sorted(dict.fromkeys(conds), key=lambda c: c != "none")
     spec = run if run is not None else policy
+    check_grasp(run, env_backend)
     size, wrist = policy_needs(spec, device, replan, precision)
     return EvalConfig(spec, backend, tuple(dict.fromkeys(suites_)), tuple(conds), int(trials), int(seed), replan,
                       int(size or DEFAULT_IMAGE_SIZE), bool(wrist), int(batch), int(videos),
                       {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)}, device, precision)
+
+
+def check_grasp(run: str | None, backend) -> None:
+    """A policy trained on tabletop demonstrations of one grasp rule is evaluated under the same rule."""
+    path = None if run is None else Path(run) / "config.json"
+    grasp = getattr(backend, "grasp", None)
+    if grasp is None or path is None or not path.is_file():
+        return
+    trained = json.loads(path.read_text()).get("grasp", "strict")
+    if trained != grasp:
+        raise UserError(f"--backend {backend.name}: {run} was trained on demonstrations with the {trained!r} "
+                        f"grasp rule; evaluate it with --backend "
+                        f"{'tabletop' if trained == 'strict' else 'tabletop-' + trained}")
 
 
 def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, int]]]:

@@ -37,6 +37,9 @@ def policy_data_paths(cfg) -> list[Path]:
     from predroute.train.data import cached_tabletop
 
     if cfg.data is not None:
+        if cfg.grasp != "strict":
+            raise UserError(f"--grasp {cfg.grasp}: applies to generated tabletop demonstrations; "
+                            f"--data {cfg.data} is read as it is (drop one of the two)")
         if cfg.demo_noise:
             raise UserError(f"--demo-noise {cfg.demo_noise}: applies to generated tabletop demonstrations; "
                             f"--data {cfg.data} is read as it is (drop one of the two)")
@@ -47,7 +50,7 @@ def policy_data_paths(cfg) -> list[Path]:
     from predroute.data.tabletop import SUITES
 
     return [cached_tabletop(s, cfg.demos_per_task * len(SUITES[s]), cfg.data_size, cfg.data_seed, wrist=cfg.model.wrist,
-                            action_noise=cfg.demo_noise)
+                            action_noise=cfg.demo_noise, grasp=cfg.grasp)
             for s in cfg.data_suites]
 
 

@@ -112,6 +112,7 @@ def policy(
     demos_per_task: Preset(int, "INT") = None,
     augment_shift: Preset(int, "INT") = None,
     demo_noise: Preset(float, "FLOAT") = None,
+    grasp: Preset(Literal["strict", "centring"], "{strict,centring}") = None,
     init_vision: RunPath = None,
     wrist: Preset(bool, "{True,False}") = None,
     state_history: Preset(int, "INT") = None,
@@ -151,6 +152,9 @@ def policy(
             trained visual stream initializes the vision tower and its EMA target (default: random).
         demo_noise: DART demonstrations: std of the noise on the expert's executed translation, in action
             units (0: clean demonstrations; the labels are always the expert's own actions).
+        grasp: the tabletop world's grasp rule of the generated demonstrations: strict (the default) or
+            centring (the closing fingers push the body to their centre line, as LIBERO's do; evaluate
+            such a policy with `predroute eval policy --backend tabletop-centring`).
         wrist: whether the wrist camera enters the prefix (--no-wrist: main camera only).
         state_history: k > 0: the state token also reads the state's change over the last k steps (a
             memory of the motion; the policy then replans every k steps). 0: off, as in pi0.5.
@@ -188,7 +192,7 @@ def policy(
                       time_conditioning=time_conditioning, image_size=image_size, patch_size=patch_size)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
-                      demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise,
+                      demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise, grasp=grasp,
                       init_vision=None if init_vision is None else str(Path(init_vision).expanduser().resolve()),
                       data=None if data is None else str(data), data_size=image_size)
     cfg = override(cfg, model_over, train_over)

@@ -106,6 +106,7 @@ class PolicyTrainConfig(TrainConfig):
     demos_per_task: int = 25  # generated demonstrations per task of each suite
     augment_shift: int = 0  # random-shift augmentation: frames translated by up to this many pixels (0: off)
     demo_noise: float = 0.0  # DART: std of the noise added to the expert's executed translation (action units)
+    grasp: str = "strict"  # the tabletop world's grasp rule of the generated demonstrations (`World`)
     init_vision: str | None = None  # a forecasting run whose visual stream initializes the vision tower
 
     def __post_init__(self) -> None:
@@ -113,6 +114,10 @@ class PolicyTrainConfig(TrainConfig):
         check_number("PolicyTrainConfig.demos_per_task", self.demos_per_task, low=1, integer=True)
         check_number("PolicyTrainConfig.augment_shift", self.augment_shift, low=0, integer=True)
         check_number("PolicyTrainConfig.demo_noise", self.demo_noise, low=0)
+        from predroute.data.tabletop.world import GRASP_RULES
+
+        if self.grasp not in GRASP_RULES:
+            raise UserError(f"PolicyTrainConfig.grasp: expected one of {', '.join(GRASP_RULES)}, got {self.grasp!r}")
         if not self.data_suites:
             raise UserError("PolicyTrainConfig.data_suites: expected at least one tabletop suite")
 
