@@ -613,6 +613,10 @@ def test_grasp_flag_reaches_the_demonstrations_and_the_evaluator_checks_it(tmp_p
     check_grasp(str(run), load_backend("tabletop-centring"))  # the same rule: accepted
     with pytest.raises(UserError, match="--backend tabletop-centring"):
         check_grasp(str(run), load_backend("tabletop"))
+    step = run / "checkpoints" / "step_0000002"
+    step.mkdir(parents=True)
+    with pytest.raises(UserError, match="--backend tabletop-centring"):  # a checkpoint: its run's config
+        check_grasp(str(step), load_backend("tabletop"))
     (run / "config.json").write_text(json.dumps({}))  # runs from before the flag: strict
     check_grasp(str(run), load_backend("tabletop"))
     with pytest.raises(UserError, match="--backend tabletop\\b"):

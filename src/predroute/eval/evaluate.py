@@ -184,17 +184,31 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
                       {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)}, device, precision)
 
 
+def trained_grasp(run: str | Path) -> str | None:
+    """The tabletop grasp rule a policy run (or one of its checkpoints) trained under: its config's
+    `grasp`, "strict" for runs from before the field; None without a readable config.json (the loader
+    then reports it)."""
+    from predroute.policies.runner import run_and_weights
+
+    path = run_and_weights(run)[0] / "config.json"
+    try:
+        return json.loads(path.read_text()).get("grasp", "strict")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def tabletop_backend(grasp: str) -> str:
+    """The tabletop backend's name for a grasp rule."""
+    return "tabletop" if grasp == "strict" else f"tabletop-{grasp}"
+
+
 def check_grasp(run: str | None, backend) -> None:
     """A policy trained on tabletop demonstrations of one grasp rule is evaluated under the same rule."""
-    path = None if run is None else Path(run) / "config.json"
     grasp = getattr(backend, "grasp", None)
-    if grasp is None or path is None or not path.is_file():
-        return
-    trained = json.loads(path.read_text()).get("grasp", "strict")
-    if trained != grasp:
+    trained = None if run is None or grasp is None else trained_grasp(run)
+    if trained is not None and trained != grasp:
         raise UserError(f"--backend {backend.name}: {run} was trained on demonstrations with the {trained!r} "
-                        f"grasp rule; evaluate it with --backend "
-                        f"{'tabletop' if trained == 'strict' else 'tabletop-' + trained}")
+                        f"grasp rule; evaluate it with --backend {tabletop_backend(trained)}")
 
 
 def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, int]]]:
