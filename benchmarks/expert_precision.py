@@ -64,6 +64,7 @@ def crossing(errors: list[float], success: list[float], level: float = 80.0) -> 
 
 
 def summarize(out: Path) -> dict:
+    from predroute.eval.baselines import scripted
     from predroute.io import atomic_json, atomic_text
     from predroute.provenance import git_commit
 
@@ -73,8 +74,8 @@ def summarize(out: Path) -> dict:
         if not path.exists():
             continue
         r = json.loads(path.read_text())
-        spec = r["policy"]
-        error = "blind" if spec.endswith(":blind") else 1000 * float(spec.split(":", 1)[1]) if ":" in spec else 0.0
+        belief = scripted(r["policy"])[1]  # None for the plain expert
+        error = "blind" if belief == "blind" else 1000 * (belief or 0.0)
         for cond in r["config"]["conditions"]:
             cells = {s: r["cells"][s][cond] for s in r["config"]["suites"]}
             mean = float(np.mean([c["estimate"] for c in cells.values()]))
@@ -121,6 +122,8 @@ def plot(results: list[dict], path: Path, marks: dict[str, float] | None = None,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from predroute.io import save_figure
+
     fig, ax = plt.subplots(figsize=(6.6, 4.4))
     colour = 0
     for n, result in enumerate(results):
@@ -156,10 +159,7 @@ def plot(results: list[dict], path: Path, marks: dict[str, float] | None = None,
     ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=130)
-    os.replace(tmp, path)
-    plt.close(fig)
+    save_figure(fig, path, dpi=130)
 
 
 def main(argv=None) -> None:

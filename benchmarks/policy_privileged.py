@@ -178,8 +178,9 @@ class MLPPolicy:
 def evaluate_mlp(net, stats, mode: str, error_mm: float, out: Path, suites, trials: int, seed: int,
                  grasp: str = "strict", replan: int = REPLAN) -> dict:
     from predroute.eval.evaluate import evaluate, make_config
+    from predroute.eval.tabletop import backend_name
 
-    backend = "tabletop" if grasp == "strict" else f"tabletop-{grasp}"
+    backend = backend_name(grasp)
     cfg = make_config(run=None, policy="expert", suites=tuple(suites), conditions=("none",), trials=trials,
                       seed=seed, replan=None, backend=backend, batch=0, videos=0)
     tag = f"{error_mm:g}mm" + ("" if replan == REPLAN else f"_replan{replan}")

@@ -65,7 +65,8 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         every: evaluate only the checkpoints whose step is a multiple of this (and the final weights).
         precision: the policy's inference precision (fp32, or bf16 autocast: faster, not bit for bit).
     """
-    from predroute.eval.evaluate import evaluate, make_config, tabletop_backend, trained_grasp
+    from predroute.eval.evaluate import evaluate, make_config, trained_grasp
+    from predroute.eval.tabletop import backend_name
     from predroute.provenance import git_commit
 
     run = Path(run)
@@ -75,7 +76,7 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
     minutes = step_minutes(run)
     points = []
     for step, where in checkpoints(run, every):
-        backend = tabletop_backend(trained_grasp(where) or "strict")  # the grasp rule it trained under
+        backend = backend_name(trained_grasp(where) or "strict")  # the grasp rule it trained under
         cfg = make_config(str(where), None, suites, ("none",), trials, seed, replan, backend, 0, 0,
                           precision=precision)
         result = evaluate(cfg, root / f"step_{step:07d}", jobs)

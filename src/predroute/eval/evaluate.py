@@ -197,18 +197,15 @@ def trained_grasp(run: str | Path) -> str | None:
         return None
 
 
-def tabletop_backend(grasp: str) -> str:
-    """The tabletop backend's name for a grasp rule."""
-    return "tabletop" if grasp == "strict" else f"tabletop-{grasp}"
-
-
 def check_grasp(run: str | None, backend) -> None:
     """A policy trained on tabletop demonstrations of one grasp rule is evaluated under the same rule."""
+    from predroute.eval.tabletop import backend_name
+
     grasp = getattr(backend, "grasp", None)
     trained = None if run is None or grasp is None else trained_grasp(run)
     if trained is not None and trained != grasp:
         raise UserError(f"--backend {backend.name}: {run} was trained on demonstrations with the {trained!r} "
-                        f"grasp rule; evaluate it with --backend {tabletop_backend(trained)}")
+                        f"grasp rule; evaluate it with --backend {backend_name(trained)}")
 
 
 def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, int]]]:

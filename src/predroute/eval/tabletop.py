@@ -108,6 +108,11 @@ class ExpertPolicy:
         return np.stack([self.experts[i].act(eps[i].world) for i in obs["index"]])[:, None].astype(np.float32)
 
 
+def backend_name(grasp: str) -> str:
+    """The registered name (`protocol.BACKENDS`) of the tabletop backend with grasp rule `grasp`."""
+    return "tabletop" if grasp == "strict" else f"tabletop-{grasp}"
+
+
 class TabletopBackend:
     """The `Backend` of the embedded tabletop (protocol docstring). `grasp` is the world's grasp rule
     (`World`): "strict" is `tabletop`, the scenes' default; "centring" is `tabletop-centring`, fingers
@@ -118,7 +123,7 @@ class TabletopBackend:
 
     def __init__(self, grasp: str = "strict"):
         self.grasp = grasp
-        self.name = "tabletop" if grasp == "strict" else f"tabletop-{grasp}"
+        self.name = backend_name(grasp)
 
     def n_tasks(self, suite: str) -> int:
         self._check(suite)
