@@ -70,6 +70,41 @@ def localization_set(episodes, suite_tasks: list[int], target: str, camera: str,
             np.concatenate(tasks))
 
 
+def scene_set(suite: str, scenes: int, size: int, target: str, camera: str, first: int = 0, seed: int = 0):
+    """-> (frames, y cm, scene index, task), as `localization_set`, from `scenes` independent placements per
+    task of `suite`: the first frame of a fresh reset (no episode is run), so every frame is its own
+    placement. Scene i of task t is seeded by `scene_seed(seed, t, i)`, a range disjoint from the
+    demonstrations' episode seeds; the scene index stands in for the episode index of the split."""
+    from predroute.data.tabletop import SUITES
+    from predroute.data.tabletop.env import TabletopEnv
+
+    if scenes < 5:
+        raise ValueError(f"scenes: expected at least 5 placements per task (every fifth is held out), got {scenes}")
+    frames, ys, index, tasks = [], [], [], []
+    for t in range(len(SUITES[suite])):
+        env = TabletopEnv(suite, t, size=size, wrist=camera == "wrist")
+        for i in range(scenes):
+            obs = env.reset(scene_seed(seed, t, i))
+            gt = env.ground_truth()
+            k = env.scene.goals[0].obj
+            if target == "offset":
+                y = gt["object_pos"][k, :2] - np.asarray(env.task.means, np.float64)[k]
+            elif target == "relative":
+                y = gt["object_pos"][k, :2] - gt["eef_pos"][:2]
+            else:
+                raise ValueError(f"target: expected offset or relative, got {target!r}")
+            frames.append(obs["agentview" if camera == "main" else "wrist"])
+            ys.append(y * 100.0)
+            index.append(i)
+            tasks.append(first + t)
+    return (np.stack(frames), np.asarray(ys, np.float32), np.asarray(index), np.asarray(tasks))
+
+
+def scene_seed(seed: int, task: int, i: int) -> int:
+    """Seed of placement i of task `task` (above 2**40: never one of `episode_seed`'s demonstration seeds)."""
+    return (1 << 40) + (seed * 1000 + task) * 1_000_000 + i
+
+
 def pixel_scale(episodes) -> np.ndarray:
     """(2, 2) least-squares pixels per metre of the main camera: rows of the result are the world x and
     y axes, columns the image row and column, fitted on every object's first-frame centre."""
@@ -144,14 +179,21 @@ def run(args) -> dict:
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
-    episodes, firsts, first = [], [], 0
+    episodes, firsts, first, parts = [], [], 0, []
+    scenes = getattr(args, "scenes", 0)
     for suite in args.suites:
-        path = cached_tabletop(suite, args.demos_per_task * len(SUITES[suite]), args.size, 0, wrist=True)
-        for i, ep in enumerate(read_episodes(path, image_size=args.size, wrist=args.camera == "wrist")):
-            episodes.append((suite, i, ep))
-            firsts.append(first)
+        if scenes:
+            parts.append(scene_set(suite, scenes, args.size, args.target, args.camera, first, args.seed))
+        else:
+            path = cached_tabletop(suite, args.demos_per_task * len(SUITES[suite]), args.size, 0, wrist=True)
+            for i, ep in enumerate(read_episodes(path, image_size=args.size, wrist=args.camera == "wrist")):
+                episodes.append((suite, i, ep))
+                firsts.append(first)
         first += len(SUITES[suite])
-    frames, y, ep_index, task = localization_set(episodes, firsts, args.target, args.camera, tuple(args.window))
+    if scenes:
+        frames, y, ep_index, task = (np.concatenate(c) for c in zip(*parts, strict=True))
+    else:
+        frames, y, ep_index, task = localization_set(episodes, firsts, args.target, args.camera, tuple(args.window))
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
     y_t, task_t = torch.from_numpy(y), torch.from_numpy(task).long()
     test = held_out(ep_index)
@@ -193,8 +235,8 @@ def run(args) -> dict:
 
 
 def summarize(files: list[str]) -> str:
-    rows = ["| run | encoder | camera, side / patch | target | demos per task | steps | train RMSE (last window) "
-            "| held-out RMSE | blind | slope |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    rows = ["| run | encoder | camera, side / patch | target | demos (or scenes) per task | steps "
+            "| train RMSE (last window) | held-out RMSE | blind | slope |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for f in files:
         r = json.loads(Path(f).read_text())
         a, last = r["args"], r["curve"][-1]
@@ -202,8 +244,9 @@ def summarize(files: list[str]) -> str:
         window = a.get("window", list(PHASE))
         frames = "" if list(window) == list(PHASE) else f", frames {window[0]:.0%}-{window[1]:.0%}"
         frames += "" if a["suites"] == ["object"] else f", {'+'.join(a['suites'])}"
+        demos = f"{a['scenes']} scenes" if a.get("scenes") else str(a["demos_per_task"])
         rows.append(f"| {Path(f).parent.name} | {a['encoder']} | {a['camera']}, {grid}{frames} | "
-                    f"{a['target']} | {a['demos_per_task']} | {last['step']} | {last['train_rmse_cm']:.2f} | "
+                    f"{a['target']} | {demos} | {last['step']} | {last['train_rmse_cm']:.2f} | "
                     f"{last['test_rmse_cm']:.2f} | {r['blind_rmse_cm']:.2f} | {last['slope']:.2f} |")
     return "\n".join(rows)
 
@@ -241,6 +284,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suites", nargs="+", default=["object"])
     ap.add_argument("--demos-per-task", type=int, default=25)
+    ap.add_argument("--scenes", type=int, default=0,
+                    help="instead of the demonstrations' frames: this many independent placements per task, one "
+                         "reset frame each (every fifth held out)")
     ap.add_argument("--encoder", choices=["vit", "cnn"], default="vit")
     ap.add_argument("--camera", choices=["main", "wrist"], default="main")
     ap.add_argument("--target", choices=["offset", "relative"], default="offset")

@@ -48,6 +48,27 @@ def test_targets_are_the_placement_offset_and_the_gripper_relative_position(epis
         loc.localization_set(episodes, [0] * len(episodes), "offset", "main", (0.5, 0.2))
 
 
+def test_scene_placements_are_independent_and_their_offsets_are_the_ground_truth():
+    from predroute.data.tabletop.env import TabletopEnv
+
+    frames, y, index, task = loc.scene_set("object", 5, 16, "offset", "main", first=20, seed=0)
+    assert frames.shape == (50, 16, 16, 3) and frames.dtype == np.uint8
+    assert np.array_equal(index, np.tile(np.arange(5), 10)) and np.array_equal(task, np.repeat(np.arange(20, 30), 5))
+    env = TabletopEnv("object", 3, size=16)
+    obs = env.reset(loc.scene_seed(0, 3, 2))
+    k = env.scene.goals[0].obj
+    row = 3 * 5 + 2
+    assert np.array_equal(frames[row], obs["agentview"])
+    assert np.allclose(y[row], (env.ground_truth()["object_pos"][k, :2] - np.asarray(env.task.means)[k]) * 100,
+                       atol=1e-4)
+    assert len({tuple(r) for r in np.round(y, 4)}) == len(y)  # every frame its own placement
+    assert loc.scene_seed(0, 0, 0) > 2**32  # never a demonstration's episode seed (uint32)
+    _, rel, _, _ = loc.scene_set("object", 5, 16, "relative", "wrist")
+    assert not np.allclose(rel, y)
+    with pytest.raises(ValueError, match="scenes"):
+        loc.scene_set("object", 4, 16, "offset", "main")
+
+
 def test_pixel_scale_recovers_a_planted_projection(episodes):
     """Object centres drawn by a known linear camera: the fit returns its pixels per metre."""
     import copy
