@@ -146,7 +146,7 @@ def build_encoder(kind: str, tasks: int, size: int, patch: int):
             self.kind = kind
             self.task = nn.Embedding(tasks, 96)
             if kind == "vit":
-                self.enc, width = VisionTransformer(size, patch, 4, 96, 2), 96
+                self.enc, width = VisionTransformer(size, patch, 4, 96, 2), 96  # = visual_stream(tower_config)
             elif kind == "cnn":
                 self.enc = nn.Sequential(nn.Conv2d(3, 32, 5, 2, 2), nn.ReLU(), nn.Conv2d(32, 32, 3, 1, 1), nn.ReLU(),
                                          nn.Conv2d(32, 32, 3, 1, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 1, 1))
@@ -230,8 +230,36 @@ def run(args) -> dict:
                           "slope": follows, "cpu_s": time.process_time() - start})
             window = []
             print(json.dumps(curve[-1]), flush=True)
+    if getattr(args, "save_tower", None) and args.encoder == "vit":
+        save_tower(net.enc, args.size, args.patch, Path(args.save_tower))
     return {"args": vars(args), "frames": len(x), "train_frames": len(train_rows), "test_frames": len(test_rows),
             "blind_rmse_cm": blind, "curve": curve}
+
+
+def tower_config(size: int, patch: int):
+    """The forecasting-model config whose visual stream is this benchmark's ViT (and the `cpu` policy's
+    vision tower): 4 x 96, 2 heads, learned positions."""
+    from predroute.models.config import ForecastModelConfig
+
+    return ForecastModelConfig(image_size=size, patch_size=patch, depth=4, width=96, heads=2)
+
+
+def save_tower(encoder, size: int, patch: int, out: Path) -> None:
+    """Write the trained ViT as a run directory that `predroute train policy --init-vision OUT` reads
+    (`models.config.load_visual_stream`): `config.json` (a bare model config) and
+    `final/model.safetensors` with the visual stream's tensors under `encoder.visual.`."""
+    import dataclasses
+
+    from safetensors.torch import save_file
+
+    from predroute.io import atomic_json
+
+    (out / "final").mkdir(parents=True, exist_ok=True)
+    state = {f"encoder.visual.{k}": v.detach().contiguous() for k, v in encoder.state_dict().items()}
+    tmp = out / "final" / ".model.safetensors.tmp"
+    save_file(state, str(tmp))
+    tmp.replace(out / "final" / "model.safetensors")
+    atomic_json(out / "config.json", dataclasses.asdict(tower_config(size, patch)), indent=1)
 
 
 def summarize(files: list[str]) -> str:
@@ -300,6 +328,8 @@ def main() -> None:
     ap.add_argument("--eval-every", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="folder for localization.json")
+    ap.add_argument("--save-tower", default=None, metavar="DIR",
+                    help="vit only: write the trained ViT where `predroute train policy --init-vision DIR` reads it")
     ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON", help="print a table of finished runs")
     ap.add_argument("--plot", default=None, metavar="PNG", help="with --summarize: also draw their curves")
     ap.add_argument("--pixel-scale", action="store_true",

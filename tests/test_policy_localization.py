@@ -69,6 +69,29 @@ def test_scene_placements_are_independent_and_their_offsets_are_the_ground_truth
         loc.scene_set("object", 4, 16, "offset", "main")
 
 
+def test_a_saved_tower_is_what_the_policy_starts_from(tmp_path):
+    import torch
+
+    from predroute.models.config import load_visual_stream, visual_stream
+    from predroute.policies.model import build_policy, init_vision_tower
+    from predroute.train.presets import get_policy_preset
+
+    torch.manual_seed(0)
+    net = loc.build_encoder("vit", 3, 64, 8)
+    reference = visual_stream(loc.tower_config(64, 8))
+    assert {k: v.shape for k, v in net.enc.state_dict().items()} == \
+        {k: v.shape for k, v in reference.state_dict().items()}
+    loc.save_tower(net.enc, 64, 8, tmp_path / "tower")
+    loaded = load_visual_stream(tmp_path / "tower")
+    x = torch.rand(2, 3, 64, 64)
+    assert torch.equal(loaded(x), net.enc(x))
+    policy = build_policy(get_policy_preset("cpu").model, seed=0)
+    assert not torch.equal(policy.vision.pos_embed, net.enc.pos_embed)
+    init_vision_tower(policy, tmp_path / "tower")
+    for k, v in net.enc.state_dict().items():
+        assert torch.equal(policy.vision.state_dict()[k], v), k
+
+
 def test_pixel_scale_recovers_a_planted_projection(episodes):
     """Object centres drawn by a known linear camera: the fit returns its pixels per metre."""
     import copy
