@@ -40,10 +40,10 @@ import numpy as np
 DESCENT = 0.02  # the descent starts when the gripper is this far above the target's top (metres)
 
 
-def episode(policy, suite: str, task: int, trial: int, ep_seed: int, limit: int) -> dict:
+def episode(policy, suite: str, task: int, trial: int, ep_seed: int, limit: int, grasp: str = "strict") -> dict:
     from predroute.data.tabletop import TabletopEnv
 
-    env = TabletopEnv(suite, task, policy.image_size, policy.wrist)
+    env = TabletopEnv(suite, task, policy.image_size, policy.wrist, grasp=grasp)
     obs = env.reset(ep_seed)
     target = env.scene.goals[0].obj
     mean_xy = np.asarray(env.task.means[target], np.float64)
@@ -205,6 +205,7 @@ def main() -> None:
     import torch
 
     from predroute.data.tabletop import SUITES
+    from predroute.eval.evaluate import trained_grasp
     from predroute.eval.protocol import episode_seed
     from predroute.eval.tabletop import BACKEND
     from predroute.io import atomic_json, atomic_text
@@ -213,6 +214,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     policy = load_policy(args.run)
+    grasp = trained_grasp(args.run) or "strict"  # the episodes run under the rule the policy trained on
     if args.episodes == "train":
         sys.path.insert(0, str(Path(__file__).parent))
         from policy_open_loop import demo_seeds  # benchmarks/, next to this script
@@ -227,13 +229,13 @@ def main() -> None:
         for task in range(tasks):
             for trial in range(args.trials):
                 seed = train_seeds[task, trial] if train_seeds else episode_seed(args.seed, suite, task, trial)
-                rows.append(episode(policy, suite, task, trial, seed, BACKEND.max_steps(suite)))
+                rows.append(episode(policy, suite, task, trial, seed, BACKEND.max_steps(suite), grasp))
                 print(json.dumps(rows[-1]), flush=True)
     text = summary(rows, args.suites)
     print(text)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    doc = {"run": str(args.run), "episodes_from": args.episodes, "trials": args.trials, "seed": args.seed,
+    doc = {"run": str(args.run), "episodes_from": args.episodes, "trials": args.trials, "seed": args.seed, "grasp": grasp,
            "episodes": rows, "provenance": provenance()}
     atomic_json(out / "failures.json", doc, indent=1)
     atomic_text(out / "failures.md", report(doc, text))

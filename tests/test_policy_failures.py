@@ -68,3 +68,24 @@ def test_descent_point_of_a_sighted_and_a_blind_stand_in(tmp_path):
     md = failures.report({"run": "r", "episodes": [sighted, blind, astray]}, "TABLE")
     assert "trials 0..0 of every task" in md and md.endswith("TABLE\n")
     assert (tmp_path / "descent.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_episodes_run_under_the_grasp_rule_given(monkeypatch):
+    import predroute.data.tabletop as tabletop
+
+    rules = []
+
+    class Recording(TabletopEnv):
+        def __init__(self, *args, grasp="strict", **kwargs):
+            rules.append(grasp)
+            super().__init__(*args, grasp=grasp, **kwargs)
+
+    monkeypatch.setattr(tabletop, "TabletopEnv", Recording)
+    env = TabletopEnv("object", 0, 16)
+    env.reset(3)
+    k = env.scene.goals[0].obj
+    top = env.world.base[k][2] + env.world.bodies[k].height
+    stand_in = Goto(env.world.centers()[k][:2], top)
+    failures.episode(stand_in, "object", 0, 0, 3, limit=5, grasp="centring")
+    failures.episode(stand_in, "object", 0, 0, 3, limit=5)
+    assert rules == ["centring", "strict"]
