@@ -213,6 +213,7 @@ def main() -> None:
     from predroute.provenance import provenance
 
     torch.set_num_threads(1)
+    started = provenance()  # the code that runs: read before the episodes, not when the file is written
     policy = load_policy(args.run)
     grasp = trained_grasp(args.run) or "strict"  # the episodes run under the rule the policy trained on
     if args.episodes == "train":
@@ -236,7 +237,7 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     doc = {"run": str(args.run), "episodes_from": args.episodes, "trials": args.trials, "seed": args.seed, "grasp": grasp,
-           "episodes": rows, "provenance": provenance()}
+           "episodes": rows, "provenance": started}
     atomic_json(out / "failures.json", doc, indent=1)
     atomic_text(out / "failures.md", report(doc, text))
 

@@ -353,12 +353,14 @@ def main() -> None:
         if args.plot:
             plot(args.summarize, args.plot)
         return
+    from predroute.provenance import provenance
+
+    started = provenance()  # the code that runs: read before training, not when the file is written
     result = run(args)
     if args.out:
         from predroute.io import atomic_json
-        from predroute.provenance import provenance
 
-        result["provenance"] = provenance()
+        result["provenance"] = started
         Path(args.out).mkdir(parents=True, exist_ok=True)
         atomic_json(Path(args.out) / "localization.json", result, indent=1)
 
