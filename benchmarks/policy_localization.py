@@ -353,6 +353,8 @@ def main() -> None:
         if args.plot:
             plot(args.summarize, args.plot)
         return
+    if args.save_tower and args.encoder != "vit":
+        ap.error(f"--save-tower: only a vit encoder is a policy tower (got --encoder {args.encoder})")
     from predroute.provenance import provenance
 
     started = provenance()  # the code that runs: read before training, not when the file is written
