@@ -129,7 +129,7 @@ def build_encoder(kind: str, tasks: int, size: int, patch: int):
     import torch
     import torch.nn as nn
 
-    from predroute.models.vit import VisionTransformer
+    from predroute.models.config import visual_stream
 
     class SpatialSoftmax(nn.Module):
         """(B, C, H, W) -> (B, 2C) expected (row, column) of each channel's softmax over the grid."""
@@ -146,7 +146,7 @@ def build_encoder(kind: str, tasks: int, size: int, patch: int):
             self.kind = kind
             self.task = nn.Embedding(tasks, 96)
             if kind == "vit":
-                self.enc, width = VisionTransformer(size, patch, 4, 96, 2), 96  # = visual_stream(tower_config)
+                self.enc, width = visual_stream(tower_config(size, patch)), 96
             elif kind == "cnn":
                 self.enc = nn.Sequential(nn.Conv2d(3, 32, 5, 2, 2), nn.ReLU(), nn.Conv2d(32, 32, 3, 1, 1), nn.ReLU(),
                                          nn.Conv2d(32, 32, 3, 1, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 1, 1))
@@ -252,13 +252,12 @@ def save_tower(encoder, size: int, patch: int, out: Path) -> None:
 
     from safetensors.torch import save_file
 
-    from predroute.io import atomic_json
+    from predroute.io import atomic_json, atomic_path
 
     (out / "final").mkdir(parents=True, exist_ok=True)
     state = {f"encoder.visual.{k}": v.detach().contiguous() for k, v in encoder.state_dict().items()}
-    tmp = out / "final" / ".model.safetensors.tmp"
-    save_file(state, str(tmp))
-    tmp.replace(out / "final" / "model.safetensors")
+    with atomic_path(out / "final" / "model.safetensors") as tmp:
+        save_file(state, str(tmp))
     atomic_json(out / "config.json", dataclasses.asdict(tower_config(size, patch)), indent=1)
 
 
