@@ -189,6 +189,9 @@ def main(argv=None) -> None:
                          "decoded_<figure>.png are rewritten")
     ap.add_argument("--figure", default="frames", help="name of this call's figure of decoded frames")
     args = ap.parse_args(argv)
+    from predroute.provenance import git_commit
+
+    git_commit()  # read now, so the file written at the end names the code that ran
     print(HEADER, flush=True)
     examples: dict = {}
     for run in args.runs:

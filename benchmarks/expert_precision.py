@@ -179,6 +179,9 @@ def main(argv=None) -> None:
     ap.add_argument("--mark", nargs=2, action="append", metavar=("NAME", "MM"), default=[],
                     help="with --plot: a vertical line at MM labelled NAME (e.g. a probe's held-out error)")
     args = ap.parse_args(argv)
+    from predroute.provenance import git_commit
+
+    git_commit()  # read now, so the file written at the end names the code that ran
     if args.summarize is None and args.out is None:
         ap.error("give --out (run) or --summarize (collect)")
     if any(e < 0 for e in args.errors):

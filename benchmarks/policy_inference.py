@@ -70,6 +70,8 @@ def main() -> None:
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--out", required=True)
     args = p.parse_args()
+
+    git_commit()  # read now, so the file written at the end names the code that ran
     settings = {s: parse_setting(s) for s in args.settings}
     root = Path(args.out)
     rows = {}

@@ -128,6 +128,9 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--preset", default="cpu", help="the preset the variants change (smoke: a quick check)")
     args = ap.parse_args()
+    from predroute.provenance import git_commit
+
+    git_commit()  # read now, so the file written at the end names the code that ran
     from predroute.errors import UserError
     from predroute.io import atomic_json, atomic_text
     from predroute.provenance import provenance

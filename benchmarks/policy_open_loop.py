@@ -223,6 +223,8 @@ def main() -> None:
                    help="also measure the expert's own floor with K re-seeded experts (0: off)")
     p.add_argument("--out", default=None, help="write open_loop.json here")
     args = p.parse_args()
+
+    git_commit()  # read now, so the file written at the end names the code that ran
     torch.set_num_threads(1)
     _, cfg = load_model(args.run)
     policy = load_policy(args.run, noise_scale=args.noise_scale)

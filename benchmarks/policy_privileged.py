@@ -242,6 +242,9 @@ def main(argv=None) -> None:
                     help="the world's grasp rule of the demonstrations and of the evaluation")
     ap.add_argument("--summarize", type=Path)
     args = ap.parse_args(argv)
+    from predroute.provenance import git_commit
+
+    git_commit()  # read now, so the file written at the end names the code that ran
     if args.summarize is None:
         if args.out is None:
             ap.error("give --out (train and evaluate) or --summarize (collect)")

@@ -44,3 +44,17 @@ def test_save_figure_writes_a_png_and_closes_the_figure(tmp_path):
 def test_json_safe_turns_nan_into_null_and_numpy_into_python():
     out = io.json_safe({"a": float("nan"), "b": np.float32(0.5), "c": (np.int64(2),), 3: np.arange(2)})
     assert out == {"a": None, "b": 0.5, "c": [2], "3": [0, 1]}
+
+
+def test_the_commit_is_read_once_and_kept_while_the_tree_moves(monkeypatch):
+    """A run records the code it started with: a checkout that moves mid-run does not change it,
+    and the command line reads it before the command starts."""
+    from predroute import cli, provenance
+
+    heads = iter(["aaa", "bbb", "ccc"])
+    monkeypatch.setattr(provenance, "_read_commit", lambda: next(heads))
+    monkeypatch.setattr(provenance, "_COMMIT", [])
+    assert cli.main(["data", "inspect", "/nonexistent/file.hdf5"]) == 2  # a user error, after the read
+    assert provenance._COMMIT == ["aaa"]  # read by the command line itself, not by the failed command
+    assert provenance.git_commit() == "aaa"  # the tree moved to "bbb"; the process still says "aaa"
+    assert provenance.provenance()["commit"] == "aaa"

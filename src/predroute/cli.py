@@ -101,6 +101,9 @@ def _main(argv: list[str]) -> int:
         return 2
     key, rest = found
     from predroute import interrupts
+    from predroute.provenance import git_commit
+
+    git_commit()  # the commit of the code that runs, read before the command starts (see provenance)
 
     with interrupts.installed():
         result = _run(key, rest, debug)

@@ -2,6 +2,10 @@
 
 Every `results.json` the studies and the evaluator write carries `provenance(...)`, so a table in
 `docs/results/` can be traced to the commit and the full configuration that made it.
+
+The commit is read once per process, at its first request, and kept: a run from a worktree that moves
+while it runs records the code it started with, not the code checked out when it writes its file. The
+command line asks for it before any command starts (`predroute.cli`), and so does each benchmark.
 """
 
 from __future__ import annotations
@@ -12,10 +16,18 @@ import subprocess
 import sys
 from pathlib import Path
 
+_COMMIT: list = []  # the process's first answer, once read
+
 
 def git_commit() -> str | None:
     """The source tree's commit (with '+dirty' when tracked files have uncommitted changes), None
-    outside git."""
+    outside git; read at this process's first call and the same at every later one."""
+    if not _COMMIT:
+        _COMMIT.append(_read_commit())
+    return _COMMIT[0]
+
+
+def _read_commit() -> str | None:
     here = Path(__file__).resolve().parent
     try:
         head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
