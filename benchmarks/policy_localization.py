@@ -17,7 +17,13 @@ attention pools its tokens: `vit` is the policy's vision tower (`models.vit.Visi
 by index (every fifth held out), so no held-out placement is seen in training. `blind` is the error of
 predicting the training mean: an encoder that ignores the image.
 
+`--init-tower DIR --freeze-tower` probes a trained tower instead (a policy run's, or a saved one): its
+tokens are computed once and only the readout trains, so the held-out error says what its features hold
+about the target's placement.
+
     python benchmarks/policy_localization.py --suites object --out runs/localization/vit64
+    python benchmarks/policy_localization.py --scenes 250 --suites object spatial goal long \
+        --init-tower runs/policy-none --freeze-tower --out runs/localization/probe-none
     python benchmarks/policy_localization.py --summarize runs/localization/*/localization.json --plot curves.png
 """
 
@@ -200,6 +206,13 @@ def run(args) -> dict:
     train_rows, test_rows = np.where(~test)[0], np.where(test)[0]
     blind = float(np.sqrt(((y[test_rows] - y[train_rows].mean(0)) ** 2).mean()))
     net = build_encoder(args.encoder, first, args.size, args.patch)
+    if getattr(args, "init_tower", None):
+        net.enc.load_state_dict(tower_weights(args.init_tower))
+    if getattr(args, "freeze_tower", False):  # a probe of the tower's features: its tokens once, then only the readout
+        with torch.no_grad():
+            net.enc.eval()
+            x = torch.cat([net.enc(x[i:i + 256]) for i in range(0, len(x), 256)])
+        net.enc = torch.nn.Identity()
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     rng = np.random.default_rng(args.seed)
 
@@ -234,6 +247,18 @@ def run(args) -> dict:
         save_tower(net.enc, args.size, args.patch, Path(args.save_tower))
     return {"args": vars(args), "frames": len(x), "train_frames": len(train_rows), "test_frames": len(test_rows),
             "blind_rmse_cm": blind, "curve": curve}
+
+
+def tower_weights(path: str) -> dict:
+    """The vision tower's tensors of a policy run (its final weights, or RUN/checkpoints/step_N), or the
+    visual stream of a forecasting run or of a tower this benchmark saved (`--save-tower`)."""
+    from predroute.models.config import load_visual_stream
+    from predroute.policies.runner import load_model, run_and_weights
+
+    run, _ = run_and_weights(path)
+    if (run / "norm_stats.json").is_file():  # a policy run: every one writes its normalization statistics
+        return load_model(path)[0].vision.state_dict()
+    return load_visual_stream(path).state_dict()
 
 
 def tower_config(size: int, patch: int):
@@ -272,7 +297,9 @@ def summarize(files: list[str]) -> str:
         frames = "" if list(window) == list(PHASE) else f", frames {window[0]:.0%}-{window[1]:.0%}"
         frames += "" if a["suites"] == ["object"] else f", {'+'.join(a['suites'])}"
         demos = f"{a['scenes']} scenes" if a.get("scenes") else str(a["demos_per_task"])
-        rows.append(f"| {Path(f).parent.name} | {a['encoder']} | {a['camera']}, {grid}{frames} | "
+        encoder = a["encoder"] + (f" from {Path(a['init_tower']).name}" if a.get("init_tower") else "")
+        encoder += ", frozen" if a.get("freeze_tower") else ""
+        rows.append(f"| {Path(f).parent.name} | {encoder} | {a['camera']}, {grid}{frames} | "
                     f"{a['target']} | {demos} | {last['step']} | {last['train_rmse_cm']:.2f} | "
                     f"{last['test_rmse_cm']:.2f} | {r['blind_rmse_cm']:.2f} | {last['slope']:.2f} |")
     return "\n".join(rows)
@@ -329,6 +356,12 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="folder for localization.json")
     ap.add_argument("--save-tower", default=None, metavar="DIR",
                     help="vit only: write the trained ViT where `predroute train policy --init-vision DIR` reads it")
+    ap.add_argument("--init-tower", default=None, metavar="DIR",
+                    help="start the vit from a policy run's vision tower (RUN or RUN/checkpoints/step_N), a "
+                         "forecasting run's visual stream or a --save-tower folder")
+    ap.add_argument("--freeze-tower", action="store_true",
+                    help="probe the tower as it is: its tokens are computed once and only the task-conditioned "
+                         "readout trains (with --init-tower: what that tower's features hold)")
     ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON", help="print a table of finished runs")
     ap.add_argument("--plot", default=None, metavar="PNG", help="with --summarize: also draw their curves")
     ap.add_argument("--pixel-scale", action="store_true",
@@ -352,8 +385,12 @@ def main() -> None:
         if args.plot:
             plot(args.summarize, args.plot)
         return
-    if args.save_tower and args.encoder != "vit":
-        ap.error(f"--save-tower: only a vit encoder is a policy tower (got --encoder {args.encoder})")
+    for flag, given in (("--save-tower", args.save_tower), ("--init-tower", args.init_tower),
+                        ("--freeze-tower", args.freeze_tower)):
+        if given and args.encoder != "vit":
+            ap.error(f"{flag}: only a vit encoder is a policy tower (got --encoder {args.encoder})")
+    if args.save_tower and args.freeze_tower:
+        ap.error("--save-tower with --freeze-tower: a frozen tower is saved already (it is --init-tower's)")
     from predroute.provenance import provenance
 
     started = provenance()  # the code that runs: read before training, not when the file is written

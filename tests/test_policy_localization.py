@@ -92,6 +92,60 @@ def test_a_saved_tower_is_what_the_policy_starts_from(tmp_path):
         assert torch.equal(policy.vision.state_dict()[k], v), k
 
 
+def test_a_frozen_probe_reads_the_policy_tower_it_is_given(tmp_path):
+    """--init-tower takes a policy run's own tower bit for bit, and --freeze-tower trains the readout alone
+    on that tower's tokens: the same frames through the loaded tower give the probe's inputs."""
+    import dataclasses
+
+    import torch
+    from safetensors.torch import save_model
+
+    from predroute.io import atomic_json
+    from predroute.policies.model import build_policy
+    from predroute.train.presets import get_policy_preset, save_config
+
+    cfg = get_policy_preset("cpu")
+    run = tmp_path / "policy"
+    (run / "final").mkdir(parents=True)
+    save_config(dataclasses.replace(cfg, seed=3), run / "config.json")
+    atomic_json(run / "norm_stats.json", {})
+    policy = build_policy(cfg.model, seed=3)
+    save_model(policy, str(run / "final" / "model.safetensors"))
+    weights = loc.tower_weights(str(run))
+    assert weights.keys() == policy.vision.state_dict().keys()
+    assert all(torch.equal(v, policy.vision.state_dict()[k]) for k, v in weights.items())
+    fresh = loc.build_encoder("vit", 10, 64, 8).enc
+    assert not torch.equal(fresh.pos_embed, policy.vision.pos_embed)  # so the load below is what makes them equal
+    loc.save_tower(policy.vision, 64, 8, tmp_path / "tower")
+    assert all(torch.equal(v, weights[k]) for k, v in loc.tower_weights(str(tmp_path / "tower")).items())
+
+    args = argparse.Namespace(suites=["object"], scenes=5, encoder="vit", camera="main", target="offset", size=64,
+                              patch=8, steps=3, batch=4, lr=1e-3, eval_every=3, seed=0, window=[0.0, 0.4],
+                              init_tower=str(run), freeze_tower=True)
+    seen = []
+    original = loc.build_encoder
+
+    def spy(*a, **k):
+        net = original(*a, **k)
+        seen.append(net)
+        return net
+
+    loc.build_encoder = spy
+    try:
+        result = loc.run(args)
+    finally:
+        loc.build_encoder = original
+    net = seen[0]
+    assert isinstance(net.enc, torch.nn.Identity)  # the tower ran once, before training
+    assert result["curve"][-1]["step"] == 3 and np.isfinite(result["curve"][-1]["test_rmse_cm"])
+    frames, y, index, task = loc.scene_set("object", 5, 64, "offset", "main")
+    test = loc.held_out(index)
+    x = torch.from_numpy(frames[test]).permute(0, 3, 1, 2).float() / 255
+    with torch.no_grad():  # the readout, on the policy's own tower's tokens, scores what the run scored
+        pred = net.eval()(policy.vision.eval()(x), torch.from_numpy(task[test]).long()).numpy()
+    assert np.sqrt(((pred - y[test]) ** 2).mean()) == pytest.approx(result["curve"][-1]["test_rmse_cm"], rel=1e-5)
+
+
 def test_pixel_scale_recovers_a_planted_projection(episodes):
     """Object centres drawn by a known linear camera: the fit returns its pixels per metre."""
     import copy
