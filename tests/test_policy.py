@@ -463,6 +463,26 @@ def test_init_vision_copies_a_forecasting_runs_visual_stream_into_tower_and_targ
         init_vision_tower(model("none"), wide)
 
 
+def test_a_frozen_tower_keeps_its_weights_while_the_rest_trains(tmp_path, cache):
+    """--freeze-vision: after training the tower is the one the run started with, bit for bit (and, at the
+    vision interface, its EMA target up to the momentum update's rounding), while the projections, prefix and expert moved; unfrozen, the same
+    run moves the tower too."""
+    start = build_policy(dataclasses.replace(SMOKE, interface="vision"), seed=0).state_dict()
+    for freeze in (True, False):
+        run = train(smoke_cfg(interface="vision", steps=3, freeze_vision=freeze), tmp_path / f"run_{freeze}")
+        end = load_file(str(run / "final" / "model.safetensors"))
+        tower = [k for k in end if k.startswith("vision.")]
+        assert tower and all(k in start for k in tower)
+        kept = [torch.equal(end[k], start[k]) for k in tower]
+        assert all(kept) if freeze else not all(kept)
+        target = [k for k in end if k.startswith("target.encoder.")]
+        assert target and all(torch.allclose(end[k], start[k], rtol=1e-6, atol=1e-7) for k in target) == freeze
+        # (the momentum update of a target equal to its online tower rounds, so not bit for bit there)
+        moved = [k for k in end if k.startswith(("vision_proj", "expert")) and not torch.equal(end[k], start[k])]
+        assert moved  # the rest of the policy trains either way
+        assert load_config(run / "config.json").freeze_vision is freeze
+
+
 def test_state_history_sampler_runner_memory_and_replan(tmp_path, cache):
     from predroute.policies.data import PolicySampler
     from predroute.policies.normalize import with_history

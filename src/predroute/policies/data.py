@@ -149,5 +149,7 @@ def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
     model = build_policy(cfg.model, seed=cfg.seed)
     if cfg.init_vision is not None:  # before any checkpoint is loaded over it (a resumed run keeps its own)
         init_vision_tower(model, cfg.init_vision)
+    if cfg.freeze_vision:  # no gradient reaches the tower: the optimizer holds none of it, nothing backpropagates through it
+        model.vision.requires_grad_(False)
     return model, PolicySampler(episodes, cfg.model, tokenizer, stats, seed=cfg.seed,
                                 augment_shift=cfg.augment_shift)

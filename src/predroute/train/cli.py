@@ -114,6 +114,7 @@ def policy(
     demo_noise: Preset(float, "FLOAT") = None,
     grasp: Preset(Literal["strict", "centring"], "{strict,centring}") = None,
     init_vision: RunPath = None,
+    freeze_vision: Preset(bool, "{True,False}") = None,
     wrist: Preset(bool, "{True,False}") = None,
     state_history: Preset(int, "INT") = None,
     vision_positions: Preset(Literal["learned", "sincos"], "{learned,sincos}") = None,
@@ -149,7 +150,11 @@ def policy(
         demos_per_task: generated demonstrations per tabletop task.
         augment_shift: random-shift augmentation of the camera frames, in pixels (0: off; DrQ's pad and crop).
         init_vision: a forecasting run directory (`predroute train forecast`, a `study rq1` run) whose
-            trained visual stream initializes the vision tower and its EMA target (default: random).
+            trained visual stream initializes the vision tower and its EMA target (default: random), or a
+            tower saved by `benchmarks/policy_localization.py --save-tower`.
+        freeze_vision: keep the vision tower as it starts (with --init-vision: the pretrained tower as it
+            is); the projections, prefix and action expert train. A forecast loss at the vision tokens then
+            shapes the prefix alone, and the EMA target stays the frozen tower (to fp32 rounding).
         demo_noise: DART demonstrations: std of the noise on the expert's executed translation, in action
             units (0: clean demonstrations; the labels are always the expert's own actions).
         grasp: the tabletop world's grasp rule of the generated demonstrations: strict (the default) or
@@ -194,6 +199,7 @@ def policy(
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
                       demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise, grasp=grasp,
                       init_vision=None if init_vision is None else str(Path(init_vision).expanduser().resolve()),
+                      freeze_vision=freeze_vision,
                       data=None if data is None else str(data), data_size=image_size)
     cfg = override(cfg, model_over, train_over)
     runs = seed_runs(cfg, seed, seeds, Path(out) if out is not None else Path("runs") / f"policy-{preset}-{interface}")

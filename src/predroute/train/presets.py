@@ -108,6 +108,7 @@ class PolicyTrainConfig(TrainConfig):
     demo_noise: float = 0.0  # DART: std of the noise added to the expert's executed translation (action units)
     grasp: str = "strict"  # the tabletop world's grasp rule of the generated demonstrations (`World`)
     init_vision: str | None = None  # a forecasting run whose visual stream initializes the vision tower
+    freeze_vision: bool = False  # the vision tower is not trained (its pretrained or initial weights kept)
 
     def __post_init__(self) -> None:
         super().__post_init__()
