@@ -297,12 +297,18 @@ def summarize(files: list[str]) -> str:
         frames = "" if list(window) == list(PHASE) else f", frames {window[0]:.0%}-{window[1]:.0%}"
         frames += "" if a["suites"] == ["object"] else f", {'+'.join(a['suites'])}"
         demos = f"{a['scenes']} scenes" if a.get("scenes") else str(a["demos_per_task"])
-        encoder = a["encoder"] + (f" from {Path(a['init_tower']).name}" if a.get("init_tower") else "")
+        encoder = a["encoder"] + (f" from {tower_name(a['init_tower'])}" if a.get("init_tower") else "")
         encoder += ", frozen" if a.get("freeze_tower") else ""
         rows.append(f"| {Path(f).parent.name} | {encoder} | {a['camera']}, {grid}{frames} | "
                     f"{a['target']} | {demos} | {last['step']} | {last['train_rmse_cm']:.2f} | "
                     f"{last['test_rmse_cm']:.2f} | {r['blind_rmse_cm']:.2f} | {last['slope']:.2f} |")
     return "\n".join(rows)
+
+
+def tower_name(path: str) -> str:
+    """RUN, or RUN@step_N for one of its checkpoints."""
+    path = Path(path)
+    return f"{path.parent.parent.name}@{path.name}" if path.parent.name == "checkpoints" else path.name
 
 
 def plot(files: list[str], path: str) -> None:
