@@ -25,6 +25,7 @@ about the target's placement.
     python benchmarks/policy_localization.py --scenes 250 --suites object spatial goal long \
         --init-tower runs/policy-none --freeze-tower --out runs/localization/probe-none
     python benchmarks/policy_localization.py --summarize runs/localization/*/localization.json --plot curves.png
+    python benchmarks/policy_localization.py --summarize runs/localization/probe-*/localization.json --by-step towers.png
 """
 
 from __future__ import annotations
@@ -311,6 +312,55 @@ def tower_name(path: str) -> str:
     return f"{path.parent.parent.name}@{path.name}" if path.parent.name == "checkpoints" else path.name
 
 
+def tower_curves(files: list[str]) -> tuple[dict[str, list[tuple[int, float]]], list[tuple[str, float]]]:
+    """Frozen probes grouped by the policy run whose checkpoint they read: {RUN: [(step, held-out RMSE /
+    blind), ...] by step}, and the other frozen probes (a saved tower, a run's final weights, a random
+    tower) as [(name, RMSE / blind)], the references the curves start from or fall toward."""
+    runs: dict[str, list[tuple[int, float]]] = {}
+    refs = []
+    for f in files:
+        r = json.loads(Path(f).read_text())
+        a = r["args"]
+        if not a.get("freeze_tower"):
+            continue
+        value = r["curve"][-1]["test_rmse_cm"] / r["blind_rmse_cm"]
+        tower = Path(a["init_tower"]) if a.get("init_tower") else None
+        if tower is not None and tower.parent.name == "checkpoints" and tower.name.startswith("step_"):
+            runs.setdefault(tower.parent.parent.name, []).append((int(tower.name[len("step_"):]), value))
+        else:
+            refs.append((tower.name if tower is not None else "random tower", value))
+    return {run: sorted(points) for run, points in sorted(runs.items())}, refs
+
+
+def plot_by_step(files: list[str], path: str) -> None:
+    """Held-out RMSE of a frozen probe over the blind one against the training step of the policy whose
+    tower it reads: how much of the placement its tower keeps as the policy trains."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from predroute.io import save_figure
+
+    runs, refs = tower_curves(files)
+    if not runs:
+        raise SystemExit("--by-step: none of the files is a frozen probe of a policy checkpoint "
+                         "(--init-tower RUN/checkpoints/step_N --freeze-tower)")
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    for i, (run, points) in enumerate(runs.items()):
+        ax.plot([s for s, _ in points], [v for _, v in points], color=f"C{i % 10}", marker="o", ms=4, label=run)
+    for j, (name, value) in enumerate(refs):
+        ax.axhline(value, color="0.4", lw=0.9, ls=("--", "-.", (0, (1, 1)))[j % 3], label=name)
+    ax.axhline(1.0, color="k", lw=0.8, ls=":", label="blind")
+    ax.set_xlabel("policy training step (batch 32)")
+    ax.set_ylabel("frozen probe: held-out RMSE / blind")
+    ax.set_title("the placement in the policy's vision tower", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, Path(path))
+
+
 def plot(files: list[str], path: str) -> None:
     """Held-out (solid) and training (dashed) RMSE over the blind one, against step: 1 is an encoder that
     ignores the image; a training curve falling while the held-out one stays at or above 1 is memorization."""
@@ -370,6 +420,8 @@ def main() -> None:
                          "readout trains (with --init-tower: what that tower's features hold)")
     ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON", help="print a table of finished runs")
     ap.add_argument("--plot", default=None, metavar="PNG", help="with --summarize: also draw their curves")
+    ap.add_argument("--by-step", default=None, metavar="PNG",
+                    help="with --summarize: draw the frozen probes of policy checkpoints against the policy's step")
     ap.add_argument("--pixel-scale", action="store_true",
                     help="print the main camera's pixels per metre at --size (no training) and the spread in pixels")
     args = ap.parse_args()
@@ -390,6 +442,8 @@ def main() -> None:
         print(summarize(args.summarize))
         if args.plot:
             plot(args.summarize, args.plot)
+        if args.by_step:
+            plot_by_step(args.summarize, args.by_step)
         return
     for flag, given in (("--save-tower", args.save_tower), ("--init-tower", args.init_tower),
                         ("--freeze-tower", args.freeze_tower)):

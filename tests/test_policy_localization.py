@@ -182,3 +182,24 @@ def test_a_short_run_writes_its_curve(tmp_path, monkeypatch):
     assert "| r | cnn | main, 32 | offset | 1 | 2 |" in table
     loc.plot([str(tmp_path / "r" / "localization.json")], str(tmp_path / "curves.png"))
     assert (tmp_path / "curves.png").stat().st_size > 1000
+
+
+def test_frozen_probes_of_checkpoints_are_grouped_by_run_and_ordered_by_step(tmp_path):
+    """--by-step reads only frozen probes: a checkpoint's goes to its run at its step (steps in order, however
+    the files come), any other frozen tower is a reference line, and an unfrozen run is left out."""
+    def probe(name, init, rmse, frozen=True):
+        folder = tmp_path / name
+        folder.mkdir()
+        args = {"init_tower": init, "freeze_tower": frozen}
+        (folder / "localization.json").write_text(json.dumps(
+            {"args": args, "blind_rmse_cm": 2.0, "curve": [{"step": 10, "test_rmse_cm": 9.0}, {"step": 20, "test_rmse_cm": rmse}]}))
+        return str(folder / "localization.json")
+
+    files = [probe("a", "/r/tower-vision/checkpoints/step_2000", 1.2), probe("b", "/r/tower-vision/checkpoints/step_500", 1.0),
+             probe("c", "/r/tower-none/checkpoints/step_1000", 1.6), probe("d", "/r/tower-loc4-8k", 1.0),
+             probe("e", None, 1.4), probe("f", "/r/tower-none/checkpoints/step_4000", 0.2, frozen=False)]
+    runs, refs = loc.tower_curves(files)
+    assert runs == {"tower-none": [(1000, 0.8)], "tower-vision": [(500, 0.5), (2000, 0.6)]}
+    assert refs == [("tower-loc4-8k", 0.5), ("random tower", 0.7)]
+    loc.plot_by_step(files, str(tmp_path / "towers.png"))
+    assert (tmp_path / "towers.png").stat().st_size > 1000
