@@ -309,13 +309,22 @@ def summarize(files: list[str]) -> str:
 def tower_name(path: str) -> str:
     """RUN, or RUN@step_N for one of its checkpoints."""
     path = Path(path)
-    return f"{path.parent.parent.name}@{path.name}" if path.parent.name == "checkpoints" else path.name
+    return f"{path.parent.parent.name}@{path.name}" if is_checkpoint(path) else path.name
+
+
+def is_checkpoint(path: Path) -> bool:
+    """Whether `path` is one of a run's checkpoints, RUN/checkpoints/step_N."""
+    from predroute.train.checkpoint import CHECKPOINTS
+
+    return path.parent.name == CHECKPOINTS and path.name.startswith("step_")
 
 
 def tower_curves(files: list[str]) -> tuple[dict[str, list[tuple[int, float]]], list[tuple[str, float]]]:
     """Frozen probes grouped by the policy run whose checkpoint they read: {RUN: [(step, held-out RMSE /
     blind), ...] by step}, and the other frozen probes (a saved tower, a run's final weights, a random
     tower) as [(name, RMSE / blind)], the references the curves start from or fall toward."""
+    from predroute.train.checkpoint import checkpoint_step
+
     runs: dict[str, list[tuple[int, float]]] = {}
     refs = []
     for f in files:
@@ -325,8 +334,8 @@ def tower_curves(files: list[str]) -> tuple[dict[str, list[tuple[int, float]]], 
             continue
         value = r["curve"][-1]["test_rmse_cm"] / r["blind_rmse_cm"]
         tower = Path(a["init_tower"]) if a.get("init_tower") else None
-        if tower is not None and tower.parent.name == "checkpoints" and tower.name.startswith("step_"):
-            runs.setdefault(tower.parent.parent.name, []).append((int(tower.name[len("step_"):]), value))
+        if tower is not None and is_checkpoint(tower):
+            runs.setdefault(tower.parent.parent.name, []).append((checkpoint_step(tower), value))
         else:
             refs.append((tower.name if tower is not None else "random tower", value))
     return {run: sorted(points) for run, points in sorted(runs.items())}, refs

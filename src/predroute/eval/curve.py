@@ -26,7 +26,7 @@ def checkpoints(run: Path, every: int = 1) -> list[tuple[int, Path]]:
     from predroute.train import checkpoint as ckpt
     from predroute.train.presets import load_config
 
-    found = [(int(p.name.split("_")[1]), p) for p in ckpt.list_checkpoints(run)]
+    found = [(ckpt.checkpoint_step(p), p) for p in ckpt.list_checkpoints(run)]
     found = [(step, p) for step, p in found if step % every == 0]
     if (run / ckpt.FINAL / ckpt.WEIGHTS).is_file():
         found.append((load_config(run / "config.json").steps, run))

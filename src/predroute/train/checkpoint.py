@@ -67,13 +67,18 @@ def save_checkpoint(run_dir: Path, step: int, model: torch.nn.Module, state: dic
     return final
 
 
+def checkpoint_step(path: Path) -> int:
+    """The step a checkpoint directory `step_XXXXXXX` holds."""
+    return int(Path(path).name.split("_")[1])
+
+
 def list_checkpoints(run_dir: Path) -> list[Path]:
     """Complete checkpoints of a run, oldest first (hidden temporary directories are not listed)."""
     root = Path(run_dir) / CHECKPOINTS
     if not root.is_dir():
         return []
     found = [p for p in root.glob("step_*") if p.is_dir() and (p / WEIGHTS).is_file() and (p / STATE).is_file()]
-    return sorted(found, key=lambda p: int(p.name.split("_")[1]))
+    return sorted(found, key=checkpoint_step)
 
 
 def clean_partial(run_dir: Path) -> None:
