@@ -319,10 +319,23 @@ def is_checkpoint(path: Path) -> bool:
     return path.parent.name == CHECKPOINTS and path.name.startswith("step_")
 
 
+def tower_step(path: str) -> int | None:
+    """The training step of the policy tower at `path`: a checkpoint's, or the last step of a finished
+    policy run (its final weights); None for any other tower (a saved or a forecasting run's)."""
+    from predroute.train.checkpoint import checkpoint_step
+
+    path = Path(path)
+    if is_checkpoint(path):
+        return checkpoint_step(path)
+    if (path / "norm_stats.json").is_file() and (path / "final").is_dir():  # what every policy run writes
+        return int(json.loads((path / "config.json").read_text())["steps"])
+    return None
+
+
 def tower_curves(files: list[str]) -> tuple[dict[str, list[tuple[int, float]]], list[tuple[str, float]]]:
     """Frozen probes grouped by the policy run whose checkpoint they read: {RUN: [(step, held-out RMSE /
-    blind), ...] by step}, and the other frozen probes (a saved tower, a run's final weights, a random
-    tower) as [(name, RMSE / blind)], the references the curves start from or fall toward."""
+    blind), ...] by step; a run's final weights at its last step}, and the other frozen probes (a saved
+    tower, a random tower) as [(name, RMSE / blind)], the references the curves start from or fall toward."""
     from predroute.train.checkpoint import checkpoint_step
 
     runs: dict[str, list[tuple[int, float]]] = {}
@@ -334,8 +347,10 @@ def tower_curves(files: list[str]) -> tuple[dict[str, list[tuple[int, float]]], 
             continue
         value = r["curve"][-1]["test_rmse_cm"] / r["blind_rmse_cm"]
         tower = Path(a["init_tower"]) if a.get("init_tower") else None
-        if tower is not None and is_checkpoint(tower):
-            runs.setdefault(tower.parent.parent.name, []).append((checkpoint_step(tower), value))
+        checkpoint = tower is not None and is_checkpoint(tower)
+        step = r.get("tower_step", checkpoint_step(tower) if checkpoint else None)  # recorded by the probe
+        if step is not None:
+            runs.setdefault(tower.parent.parent.name if checkpoint else tower.name, []).append((step, value))
         else:
             refs.append((tower.name if tower is not None else "random tower", value))
     return {run: sorted(points) for run, points in sorted(runs.items())}, refs
@@ -464,6 +479,8 @@ def main() -> None:
 
     started = provenance()  # the code that runs: read before training, not when the file is written
     result = run(args)
+    if args.init_tower and tower_step(args.init_tower) is not None:
+        result["tower_step"] = tower_step(args.init_tower)  # where --by-step places it, read while the run is here
     if args.out:
         from predroute.io import atomic_json
 

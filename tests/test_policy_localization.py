@@ -118,6 +118,10 @@ def test_a_frozen_probe_reads_the_policy_tower_it_is_given(tmp_path):
     assert not torch.equal(fresh.pos_embed, policy.vision.pos_embed)  # so the load below is what makes them equal
     loc.save_tower(policy.vision, 64, 8, tmp_path / "tower")
     assert all(torch.equal(v, weights[k]) for k, v in loc.tower_weights(str(tmp_path / "tower")).items())
+    # --by-step places a finished run's tower at its last step, a checkpoint's at its own, a saved tower nowhere
+    assert loc.tower_step(str(run)) == cfg.steps
+    assert loc.tower_step(str(run / "checkpoints" / "step_0000500")) == 500
+    assert loc.tower_step(str(tmp_path / "tower")) is None
 
     args = argparse.Namespace(suites=["object"], scenes=5, encoder="vit", camera="main", target="offset", size=64,
                               patch=8, steps=3, batch=4, lr=1e-3, eval_every=3, seed=0, window=[0.0, 0.4],
@@ -187,19 +191,21 @@ def test_a_short_run_writes_its_curve(tmp_path, monkeypatch):
 def test_frozen_probes_of_checkpoints_are_grouped_by_run_and_ordered_by_step(tmp_path):
     """--by-step reads only frozen probes: a checkpoint's goes to its run at its step (steps in order, however
     the files come), any other frozen tower is a reference line, and an unfrozen run is left out."""
-    def probe(name, init, rmse, frozen=True):
+    def probe(name, init, rmse, frozen=True, **extra):
         folder = tmp_path / name
         folder.mkdir()
         args = {"init_tower": init, "freeze_tower": frozen}
         (folder / "localization.json").write_text(json.dumps(
-            {"args": args, "blind_rmse_cm": 2.0, "curve": [{"step": 10, "test_rmse_cm": 9.0}, {"step": 20, "test_rmse_cm": rmse}]}))
+            {"args": args, "blind_rmse_cm": 2.0, "curve": [{"step": 10, "test_rmse_cm": 9.0}, {"step": 20, "test_rmse_cm": rmse}],
+             **extra}))
         return str(folder / "localization.json")
 
     files = [probe("a", "/r/tower-vision/checkpoints/step_2000", 1.2), probe("b", "/r/tower-vision/checkpoints/step_500", 1.0),
              probe("c", "/r/tower-none/checkpoints/step_1000", 1.6), probe("d", "/r/tower-loc4-8k", 1.0),
-             probe("e", None, 1.4), probe("f", "/r/tower-none/checkpoints/step_4000", 0.2, frozen=False)]
+             probe("e", None, 1.4), probe("f", "/r/tower-none/checkpoints/step_4000", 0.2, frozen=False),
+             probe("g", "/r/tower-vision", 1.4, tower_step=4000)]  # a finished run's final weights, at its last step
     runs, refs = loc.tower_curves(files)
-    assert runs == {"tower-none": [(1000, 0.8)], "tower-vision": [(500, 0.5), (2000, 0.6)]}
+    assert runs == {"tower-none": [(1000, 0.8)], "tower-vision": [(500, 0.5), (2000, 0.6), (4000, 0.7)]}
     assert refs == [("tower-loc4-8k", 0.5), ("random tower", 0.7)]
     loc.plot_by_step(files, str(tmp_path / "towers.png"))
     assert (tmp_path / "towers.png").stat().st_size > 1000
