@@ -37,6 +37,7 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("protocol", "score"): "predroute.stats.protocol_cli:score",
     ("eval", "policy"): "predroute.eval.evaluate:evaluate_policy",
     ("eval", "curve"): "predroute.eval.curve:learning_curve",
+    ("eval", "compare"): "predroute.eval.compare:compare",
     ("audit", "probes"): "predroute.diagnostics.policy_audit:audit_probes",
     ("report",): "predroute.report.cli:report",
 }
