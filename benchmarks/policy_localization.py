@@ -370,7 +370,7 @@ def plot_by_step(files: list[str], path: str) -> None:
     if not runs:
         raise SystemExit("--by-step: none of the files is a frozen probe of a policy checkpoint "
                          "(--init-tower RUN/checkpoints/step_N --freeze-tower)")
-    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    fig, ax = plt.subplots(figsize=(7.2, 3.6))
     for i, (run, points) in enumerate(runs.items()):
         ax.plot([s for s, _ in points], [v for _, v in points], color=f"C{i % 10}", marker="o", ms=4, label=run)
     for j, (name, value) in enumerate(refs):
@@ -380,7 +380,7 @@ def plot_by_step(files: list[str], path: str) -> None:
     ax.set_ylabel("frozen probe: held-out RMSE / blind")
     ax.set_title("the placement in the policy's vision tower", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the curves, not over them
     fig.tight_layout()
     save_figure(fig, Path(path))
 
