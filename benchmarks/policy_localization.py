@@ -322,13 +322,14 @@ def is_checkpoint(path: Path) -> bool:
 def tower_step(path: str) -> int | None:
     """The training step of the policy tower at `path`: a checkpoint's, or the last step of a finished
     policy run (its final weights); None for any other tower (a saved or a forecasting run's)."""
-    from predroute.train.checkpoint import checkpoint_step
+    from predroute.train.checkpoint import FINAL, WEIGHTS, checkpoint_step
+    from predroute.train.presets import load_config
 
     path = Path(path)
     if is_checkpoint(path):
         return checkpoint_step(path)
-    if (path / "norm_stats.json").is_file() and (path / "final").is_dir():  # what every policy run writes
-        return int(json.loads((path / "config.json").read_text())["steps"])
+    if (path / "norm_stats.json").is_file() and (path / FINAL / WEIGHTS).is_file():  # a finished policy run
+        return load_config(path / "config.json").steps  # as `eval curve` places a run's final weights
     return None
 
 
@@ -479,8 +480,9 @@ def main() -> None:
 
     started = provenance()  # the code that runs: read before training, not when the file is written
     result = run(args)
-    if args.init_tower and tower_step(args.init_tower) is not None:
-        result["tower_step"] = tower_step(args.init_tower)  # where --by-step places it, read while the run is here
+    step = tower_step(args.init_tower) if args.init_tower else None
+    if step is not None:
+        result["tower_step"] = step  # where --by-step places it, read while the run is here
     if args.out:
         from predroute.io import atomic_json
 

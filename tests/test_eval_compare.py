@@ -21,7 +21,7 @@ def write_eval(folder, outcomes, seed_of=lambda suite, task, trial: 1000 * task 
             f.write(json.dumps({"suite": suite, "task": task, "condition": condition, "trial": trial,
                                 "seed": seed_of(suite, task, trial), "success": success, "steps": 10,
                                 "first_success": 10 if success else -1, "instruction": "x"}) + "\n")
-    (folder / "results.json").write_text(json.dumps({"config": {"backend": backend, "seed": 0}}))
+    (folder / "config.json").write_text(json.dumps({"backend": backend, "seed": 0}))
     return folder
 
 
@@ -80,7 +80,7 @@ def test_unpaired_evaluations_are_refused(tmp_path):
     with pytest.raises(UserError, match=r"episode \('goal', 0, 'none', 0\).*same --seed"):
         compare([a, shifted])
     other_backend = write_eval(tmp_path / "c", {k: True for k in ks}, backend="tabletop-centring")
-    with pytest.raises(UserError, match=r"c/results.json: backend is 'tabletop-centring'"):
+    with pytest.raises(UserError, match=r"c/config.json: backend is 'tabletop-centring'"):
         compare([a, other_backend])
     (tmp_path / "empty").mkdir()
     with pytest.raises(UserError, match=r"empty: no episode records"):

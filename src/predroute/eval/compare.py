@@ -29,15 +29,15 @@ PAIRED_CONFIG = ("backend", "seed")  # what must agree for the same trial to be 
 
 
 def load_evaluation(folder: Path) -> tuple[dict, dict]:
-    """An evaluation's records by episode key, and its config (from results.json, {} if not written yet)."""
+    """An evaluation's records by episode key, and its config: the config.json the evaluator writes when it
+    starts (and checks a resume against), so a killed evaluation has one too; {} if absent."""
     folder = Path(folder)
     records = read_all(folder)
     if not records:
         raise UserError(f"{folder}: no episode records under {folder / 'records'} "
                         f"(expected the output folder of `predroute eval policy`)")
-    results = folder / "results.json"
-    config = json.loads(results.read_text()).get("config", {}) if results.is_file() else {}
-    return {episode_key(r): r for r in records}, config
+    path = folder / "config.json"
+    return {episode_key(r): r for r in records}, json.loads(path.read_text()) if path.is_file() else {}
 
 
 def paired_rows(reference: dict, other: dict, n_boot: int = N_BOOT, seed: int = 0) -> list[dict]:
@@ -117,8 +117,8 @@ def compare(evaluations: Annotated[list[Path], tyro.conf.Positional], names: lis
     for folder, name, (records, config) in zip(evaluations[1:], names[1:], loaded[1:], strict=True):
         for field in PAIRED_CONFIG:
             if field in config and field in ref_config and config[field] != ref_config[field]:
-                raise UserError(f"{folder / 'results.json'}: {field} is {config[field]!r}, and "
-                                f"{evaluations[0] / 'results.json'} has {ref_config[field]!r}: the trials are not "
+                raise UserError(f"{folder / 'config.json'}: {field} is {config[field]!r}, and "
+                                f"{evaluations[0] / 'config.json'} has {ref_config[field]!r}: the trials are not "
                                 f"the same episodes")
         comparisons[name] = paired_rows(reference, records, n_boot, seed)
         dropped[name] = len(reference.keys() ^ records.keys())
