@@ -202,3 +202,35 @@ def test_bad_arguments_are_one_line_user_errors(tmp_path):
     with pytest.raises(UserError, match="--jobs"):
         rq3.main(preset="smoke", seeds=(0,), jobs=0, out=str(tmp_path))
 
+
+QUICK_CENTRING = QuickBackend(grasp="centring")
+QUICK_CENTRING.name = "quick-centring"
+
+
+def test_a_centring_study_trains_banks_and_evaluates_under_the_centring_rule(study, tmp_path, monkeypatch):
+    """--grasp centring: the demonstrations, the probe bank's expert episodes and the evaluation all
+    use the centring world; the strict study's runs are not reused (another config)."""
+    import predroute.data.tabletop as tabletop
+
+    out, kw, first = study
+    monkeypatch.setitem(protocol.BACKENDS, "quick-centring", f"{__name__}:QUICK_CENTRING")
+    rules, generate = [], tabletop.generate_episode
+    monkeypatch.setattr(tabletop, "generate_episode", lambda *a, **k: rules.append(k.get("grasp")) or generate(*a, **k))
+    res = rq3.main(**{**kw, "out": str(tmp_path), "variants": ("vision",), "seeds": (0,), "grasp": "centring",
+                      "backend": "quick-centring"})
+    name = rq3.run_name("vision", 0)
+    assert res["study"]["grasp"] == "centring" and res["study"]["trained_now"] == [name]
+    assert res["train_config"][name]["grasp"] == "centring" and first["train_config"][name]["grasp"] == "strict"
+    assert res["eval_config"][name]["backend"] == "quick-centring"
+    assert json.loads((tmp_path / "runs" / name / "config.json").read_text())["grasp"] == "centring"
+    assert (tmp_path / "diagnostics" / "bank_centring.npz").is_file()
+    assert not (tmp_path / "diagnostics" / "bank.npz").exists()
+    assert rules and set(rules) == {"centring"}  # every bank episode drawn in the centring world
+
+
+def test_a_backend_of_another_grasp_rule_is_refused_before_anything_trains(tmp_path):
+    with pytest.raises(UserError, match="--backend tabletop: its grasp rule is 'strict'.*tabletop-centring"):
+        rq3.main(preset="smoke", seeds=(0,), variants=("none",), grasp="centring", backend="tabletop",
+                 out=str(tmp_path))
+    assert not (tmp_path / "runs").exists()
+    assert rq3.study_backend(None, "centring") == "tabletop-centring" and rq3.study_backend(None, "strict") == "tabletop"

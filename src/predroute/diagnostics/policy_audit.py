@@ -240,13 +240,13 @@ def _frame_targets(ep, ts: np.ndarray, horizon: int) -> dict[str, np.ndarray]:
 def frame_bank(size: int = 64, wrist: bool = True, suites: Sequence[str] = ("object", "spatial", "goal", "long"),
                conditions: Sequence[str] = CONDITIONS, episodes_per_task: int = 2, frames_per_episode: int = 8,
                horizon: int = 16, n_groups: int = 5, tasks_per_suite: int | None = None,
-               seed: int = 0) -> FrameBank:
+               seed: int = 0, grasp: str = "strict") -> FrameBank:
     """Build the probe bank once, seeded (Appendix D.4). For every suite, task and episode index, one
     scripted-expert episode per condition from the same seed (the perturbations draw from their own
     streams, so the three conditions share the base scene), `frames_per_episode` frames t drawn
     without replacement from 0..T-1-horizon. Task group = task_id % n_groups. conditions: "none" or
     perturbation specs NAME[:MAGNITUDE] (`tabletop.parse_perturbation`; the bank's `condition` keeps
-    the spec as given)."""
+    the spec as given). grasp: the world's grasp rule of the expert episodes (`World`)."""
     from predroute.data.tabletop import SUITES, generate_episode, parse_perturbation
 
     for name in suites:
@@ -262,7 +262,7 @@ def frame_bank(size: int = 64, wrist: bool = True, suites: Sequence[str] = ("obj
                 for cond in conditions:
                     name, magnitude = specs[cond]
                     ep = generate_episode(suite, task, ep_seed, size=size, wrist=wrist, perturb=name,
-                                          magnitude=magnitude if name else 1.0)
+                                          magnitude=magnitude if name else 1.0, grasp=grasp)
                     rows += _bank_rows(ep, suite, task % n_groups, cond, horizon, frames_per_episode,
                                        np.random.default_rng([seed, s_idx, task, i, conditions.index(cond)]))
     if not rows:
@@ -467,7 +467,8 @@ def audit_probes(
 
 
 def _bank_for(run: Path, path: Path | None, episodes_per_task: int, frames_per_episode: int, seed: int) -> FrameBank:
-    """The bank at `path` if it exists; else one built for `run` (its data size, wrist, horizon), saved at path."""
+    """The bank at `path` if it exists; else one built for `run` (its data size, wrist, horizon and grasp
+    rule), saved at path."""
     from predroute.policies.runner import run_and_weights
     from predroute.train.presets import load_config
 
@@ -475,7 +476,8 @@ def _bank_for(run: Path, path: Path | None, episodes_per_task: int, frames_per_e
         return load_bank(path)
     cfg = load_config(run_and_weights(run)[0] / "config.json")
     frames = frame_bank(cfg.data_size, cfg.model.wrist, episodes_per_task=episodes_per_task,
-                        frames_per_episode=frames_per_episode, horizon=cfg.model.horizon, seed=seed)
+                        frames_per_episode=frames_per_episode, horizon=cfg.model.horizon, seed=seed,
+                        grasp=getattr(cfg, "grasp", "strict"))
     if path is not None:
         save_bank(frames, path)
     return frames

@@ -56,13 +56,29 @@ def run_name(variant: str, seed: int) -> str:
     return f"{variant}_seed{seed}"
 
 
-def run_config(preset: str, variant: str, seed: int, data: str | None = None):
-    """PolicyTrainConfig of one variant and seed: the policy preset with this interface (Appendix D.1)."""
+def run_config(preset: str, variant: str, seed: int, data: str | None = None, grasp: str = "strict"):
+    """PolicyTrainConfig of one variant and seed: the policy preset with this interface (Appendix D.1),
+    on tabletop demonstrations of the `grasp` rule (or on `data`)."""
     from predroute.train.presets import get_policy_preset
 
     base = get_policy_preset(preset)
     return dataclasses.replace(base, model=dataclasses.replace(base.model, interface=variant), seed=seed,
-                               data=None if data is None else str(data))
+                               data=None if data is None else str(data), grasp=grasp)
+
+
+def study_backend(backend: str | None, grasp: str) -> str:
+    """The evaluation backend: the tabletop of the study's grasp rule when none is named; a named one
+    must use that rule (checked before anything trains, not at the first evaluation)."""
+    from predroute.eval.protocol import load_backend
+    from predroute.eval.tabletop import backend_name
+
+    if backend is None:
+        return backend_name(grasp)
+    rule = getattr(load_backend(backend), "grasp", None)
+    if rule is not None and rule != grasp:
+        raise UserError(f"--backend {backend}: its grasp rule is {rule!r} but the policies train on --grasp {grasp} "
+                        f"demonstrations; use --backend {backend_name(grasp)} or --grasp {rule}")
+    return backend
 
 
 Variant = Literal["none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled"]
@@ -72,7 +88,8 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
          variants: tuple[Variant, ...] = VARIANTS,
          data: str | None = None, out: str = "runs/rq3", jobs: int = 2, trials: int = 10,
          suites: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None,
-         backend: str = "tabletop", eval_seed: int = 0, videos: int = 0, device: str = "cpu",
+         grasp: Literal["strict", "centring"] = "strict", backend: str | None = None, eval_seed: int = 0,
+         videos: int = 0, device: str = "cpu",
          precision: Literal["fp32", "bf16"] = "fp32", diagnostics: bool = True) -> dict:
     """RQ3: train the six policy variants per seed, evaluate them closed loop, write Table 1, Table D.1
     and Figure D.2; with --diagnostics also Table D.3 (credit), Table D.4 (layer probes) and the association.
@@ -87,7 +104,11 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         trials: episodes per task in every evaluation cell (the paper: 10).
         suites: evaluated suites (default: the backend's four).
         conditions: evaluated conditions (default: none and the five LIBERO-PRO families).
-        backend: environment backend of the evaluation (tabletop; libero when installed).
+        grasp: the tabletop world's grasp rule of the generated demonstrations, the probe bank and the
+            evaluation: strict (the scenes' default) or centring (fingers centre an off-centre body, as
+            LIBERO's simulated gripper does; `docs/results/policy_precision`).
+        backend: environment backend of the evaluation (default: the tabletop of `grasp`; libero when
+            installed).
         eval_seed: evaluation seed: the same paired episodes for every variant and training seed.
         videos: rollout GIFs per evaluation cell.
         device: where the evaluated policies run (cpu, cuda).
@@ -100,9 +121,11 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
     from predroute.studies import rq3_audit
 
     check_args(preset, seeds, variants, jobs)
+    backend = study_backend(backend, grasp)
     start = time.perf_counter()
     root = Path(out)
-    planned = {(v, s): (root / "runs" / run_name(v, s), run_config(preset, v, s, data)) for s in seeds for v in variants}
+    planned = {(v, s): (root / "runs" / run_name(v, s), run_config(preset, v, s, data, grasp))
+               for s in seeds for v in variants}
     trained = train_runs(planned, root, jobs)
     evals, evaluated = evaluate_runs(planned, root, jobs, trials, suites, conditions, backend, eval_seed, videos, device,
                                      precision)
@@ -111,7 +134,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
     offsets = index_offsets(first_cfg.model, training_instructions(first_cfg))
     results = {
         "study": dict(preset=preset, seeds=list(seeds), variants=list(variants), data=data, trials=trials,
-                      backend=backend, eval_seed=eval_seed, precision=precision, jobs=jobs, commit=git_commit(),
+                      grasp=grasp, backend=backend, eval_seed=eval_seed, precision=precision, jobs=jobs, commit=git_commit(),
                       wall_s=None, trained_now=trained, evaluated_now=evaluated, audited_now=audited),
         "train_config": {run_name(*k): asdict(cfg) for k, (_, cfg) in planned.items()},
         "eval_config": {run_name(*k): asdict(e["cfg"]) for k, e in evals.items()},

@@ -11,8 +11,9 @@
   position-shift success over every run of the study (`association`), with its scatter plot.
 
 Per-run results are cached in OUT/diagnostics/<run>.json under the audit scale and the bank's seed,
-so a rerun recomputes nothing; the bank lives in OUT/diagnostics/bank.npz. The bank is drawn from the
-tabletop suites whatever `--data` the policies trained on.
+so a rerun recomputes nothing; the bank lives in OUT/diagnostics/bank.npz (bank_<rule>.npz under a
+grasp rule other than strict). The bank is drawn from the tabletop suites, under the policies' grasp
+rule, whatever `--data` the policies trained on.
 """
 
 from __future__ import annotations
@@ -59,26 +60,37 @@ def association_layer(depth: int) -> int:
     return min(default_layers(depth), key=lambda layer: (abs(layer - 2 * depth / 3), -layer))
 
 
+def bank_path(root: Path, grasp: str) -> Path:
+    return root / "diagnostics" / ("bank.npz" if grasp == "strict" else f"bank_{grasp}.npz")
+
+
+def audit_key(scale: AuditScale, grasp: str) -> dict:
+    """What a cached per-run record was computed under (the bank's rule only when not the default, so
+    the strict study's caches stay valid)."""
+    return {"scale": asdict(scale), "bank_seed": BANK_SEED, **({} if grasp == "strict" else {"bank_grasp": grasp})}
+
+
 def ensure_bank(root: Path, cfg, scale: AuditScale) -> Path:
-    """OUT/diagnostics/bank.npz, built (seeded) at the policies' camera size, wrist and horizon when missing."""
+    """OUT/diagnostics/bank[_<rule>].npz, built (seeded) at the policies' camera size, wrist, horizon and
+    grasp rule when missing."""
     from predroute.diagnostics.policy_audit import frame_bank, save_bank
 
-    path = root / "diagnostics" / "bank.npz"
+    path = bank_path(root, cfg.grasp)
     if not path.is_file():
         print(f"RQ3: building the probe frame bank {path}", flush=True)
         bank = frame_bank(cfg.data_size, cfg.model.wrist, scale.bank_suites, episodes_per_task=scale.bank_episodes,
                           frames_per_episode=scale.bank_frames, horizon=cfg.model.horizon,
-                          tasks_per_suite=scale.bank_tasks, seed=BANK_SEED)
+                          tasks_per_suite=scale.bank_tasks, seed=BANK_SEED, grasp=cfg.grasp)
         save_bank(bank, path)
     return path
 
 
-def audit_run(run_dir: str, variant: str, bank: str, scale: AuditScale, cache: str) -> dict:
+def audit_run(run_dir: str, variant: str, bank: str, scale: AuditScale, cache: str, grasp: str = "strict") -> dict:
     """{"probes": {layer: {probe: R^2}}, "credit": {layer: {...}} (forecasting variants)} of one run,
     read from `cache` when it was written under the same key."""
     from predroute.diagnostics.policy_audit import layer_probes, load_bank, policy_credit
 
-    key = {"scale": asdict(scale), "bank_seed": BANK_SEED}
+    key = audit_key(scale, grasp)
     cached = read_cached(Path(cache), key)
     if cached is not None:
         return cached
@@ -114,11 +126,12 @@ def audit_runs(planned: dict, root: Path, preset: str, jobs: int) -> tuple[dict,
     from predroute.studies.workers import run_tasks
 
     scale = SCALES[preset]
-    bank = ensure_bank(root, next(iter(planned.values()))[1], scale)
+    first = next(iter(planned.values()))[1]
+    bank = ensure_bank(root, first, scale)
     cache = lambda key: root / "diagnostics" / f"{run_name(*key)}.json"  # noqa: E731
-    key = {"scale": asdict(scale), "bank_seed": BANK_SEED}
+    key = audit_key(scale, first.grasp)
     records = {k: read_cached(cache(k), key) for k in planned}
-    todo = {k: (str(root / "logs" / f"{run_name(*k)}.log"), str(d), k[0], str(bank), scale, str(cache(k)))
+    todo = {k: (str(root / "logs" / f"{run_name(*k)}.log"), str(d), k[0], str(bank), scale, str(cache(k)), first.grasp)
             for k, (d, _) in planned.items() if records[k] is None}
     print(f"RQ3: {len(planned) - len(todo)}/{len(planned)} runs already diagnosed (credit, layer probes); "
           f"diagnosing {len(todo)}, {jobs} at a time", flush=True)
