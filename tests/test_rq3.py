@@ -209,10 +209,10 @@ QUICK_CENTRING.name = "quick-centring"
 
 def test_a_centring_study_trains_banks_and_evaluates_under_the_centring_rule(study, tmp_path, monkeypatch):
     """--grasp centring: the demonstrations, the probe bank's expert episodes and the evaluation all
-    use the centring world; the strict study's runs are not reused (another config)."""
+    use the centring world."""
     import predroute.data.tabletop as tabletop
 
-    out, kw, first = study
+    _, kw, first = study
     monkeypatch.setitem(protocol.BACKENDS, "quick-centring", f"{__name__}:QUICK_CENTRING")
     rules, generate = [], tabletop.generate_episode
     monkeypatch.setattr(tabletop, "generate_episode", lambda *a, **k: rules.append(k.get("grasp")) or generate(*a, **k))
@@ -226,6 +226,20 @@ def test_a_centring_study_trains_banks_and_evaluates_under_the_centring_rule(stu
     assert (tmp_path / "diagnostics" / "bank_centring.npz").is_file()
     assert not (tmp_path / "diagnostics" / "bank.npz").exists()
     assert rules and set(rules) == {"centring"}  # every bank episode drawn in the centring world
+
+
+def test_another_grasp_rule_in_a_study_folder_is_refused_before_anything_trains(study, tmp_path, monkeypatch):
+    """A strict study's folder rerun with --grasp centring names the differing field up front, instead
+    of failing inside a worker after other runs started."""
+    import shutil
+
+    out, kw, _ = study
+    shutil.copytree(out / "runs", tmp_path / "runs")
+    monkeypatch.setitem(protocol.BACKENDS, "quick-centring", f"{__name__}:QUICK_CENTRING")
+    with pytest.raises(UserError, match=r"none_seed0/config.json: .*another config \(fields grasp differ\)"):
+        rq3.main(**{**kw, "out": str(tmp_path), "variants": ("none", "vision"), "seeds": (0,), "grasp": "centring",
+                    "backend": "quick-centring"})
+    assert not (tmp_path / "logs").exists() and not (tmp_path / "diagnostics").exists()
 
 
 def test_a_backend_of_another_grasp_rule_is_refused_before_anything_trains(tmp_path):

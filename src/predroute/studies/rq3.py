@@ -126,6 +126,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
     root = Path(out)
     planned = {(v, s): (root / "runs" / run_name(v, s), run_config(preset, v, s, data, grasp))
                for s in seeds for v in variants}
+    check_run_configs(planned)
     trained = train_runs(planned, root, jobs)
     evals, evaluated = evaluate_runs(planned, root, jobs, trials, suites, conditions, backend, eval_seed, videos, device,
                                      precision)
@@ -184,6 +185,16 @@ def check_args(preset: str, seeds, variants, jobs: int) -> None:
 
 
 # ----------------------------------------------------------------------------- training and evaluation
+
+
+def check_run_configs(planned: dict) -> None:
+    """Every planned run folder that exists was started with the config planned for it (another
+    --grasp, --data or preset in the same --out is refused here, before any run trains)."""
+    from predroute.train.loop import CONFIG, check_config
+
+    for run_dir, cfg in planned.values():
+        if (run_dir / CONFIG).is_file():
+            check_config(run_dir, cfg)
 
 
 def _logged(log: str, fn, *args):
