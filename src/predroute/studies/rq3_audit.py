@@ -85,12 +85,11 @@ def ensure_bank(root: Path, cfg, scale: AuditScale) -> Path:
     return path
 
 
-def audit_run(run_dir: str, variant: str, bank: str, scale: AuditScale, cache: str, grasp: str = "strict") -> dict:
+def audit_run(run_dir: str, variant: str, bank: str, scale: AuditScale, cache: str, key: dict) -> dict:
     """{"probes": {layer: {probe: R^2}}, "credit": {layer: {...}} (forecasting variants)} of one run,
-    read from `cache` when it was written under the same key."""
+    read from `cache` when it was written under the same `key` (`audit_key`)."""
     from predroute.diagnostics.policy_audit import layer_probes, load_bank, policy_credit
 
-    key = audit_key(scale, grasp)
     cached = read_cached(Path(cache), key)
     if cached is not None:
         return cached
@@ -131,7 +130,7 @@ def audit_runs(planned: dict, root: Path, preset: str, jobs: int) -> tuple[dict,
     cache = lambda key: root / "diagnostics" / f"{run_name(*key)}.json"  # noqa: E731
     key = audit_key(scale, first.grasp)
     records = {k: read_cached(cache(k), key) for k in planned}
-    todo = {k: (str(root / "logs" / f"{run_name(*k)}.log"), str(d), k[0], str(bank), scale, str(cache(k)), first.grasp)
+    todo = {k: (str(root / "logs" / f"{run_name(*k)}.log"), str(d), k[0], str(bank), scale, str(cache(k)), key)
             for k, (d, _) in planned.items() if records[k] is None}
     print(f"RQ3: {len(planned) - len(todo)}/{len(planned)} runs already diagnosed (credit, layer probes); "
           f"diagnosing {len(todo)}, {jobs} at a time", flush=True)
