@@ -374,3 +374,45 @@ def test_table_1_over_the_families_a_backend_has():
     assert "environment, which this backend does not offer" in text and "Env." not in text
     with pytest.raises(UserError, match="families"):
         aggregate_suites(tables.cell_success(recs), families=("weather",))
+
+
+@pytest.mark.parametrize("caps, slow", [({"avx2": True}, True), ({"avx2": True, "avx512_bf16": True}, False),
+                                        ({"amx_bf16": True}, False)])
+def test_bf16_on_a_cpu_without_bf16_matrix_units_warns(tmp_path, monkeypatch, caps, slow):
+    import warnings
+
+    import torch
+
+    from predroute.policies.config import bf16_unsupported
+
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"cpu_name": "Test CPU", **caps})
+    monkeypatch.setattr(baselines, "policy_needs", lambda *a, **k: (64, False))  # no trained run needed
+    (tmp_path / "config.json").write_text(json.dumps({"grasp": "strict"}))
+    assert (bf16_unsupported("cpu") is not None) == slow
+    assert bf16_unsupported("cuda") is None  # only a CPU emulates bf16
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        config(None, run=str(tmp_path), precision="bf16")
+        config(None, run=str(tmp_path), precision="fp32")
+    said = [str(w.message) for w in seen if "bf16" in str(w.message)]
+    assert len(said) == int(slow)
+    if slow:
+        assert "Test CPU" in said[0] and "--precision fp32" in said[0]
+
+
+def test_bf16_matmul_benchmark_prints_both_dtypes_side_by_side():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root / "src")}
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "bf16_matmul.py"), "--sizes", "32", "64",
+                          "--repeats", "2"], capture_output=True, text=True, env=env, check=True).stdout
+    rows = [line.split("|")[1:-1] for line in out.splitlines() if re.match(r"\| \d+ \|", line)]
+    assert [int(r[0]) for r in rows] == [32, 64]
+    for _, f32, b16, ratio in rows:
+        assert float(f32) > 0 and float(b16) > 0
+        assert abs(float(ratio) - float(b16) / float(f32)) < 0.01 + 0.05 * float(ratio)
+    assert "--precision bf16 here:" in out

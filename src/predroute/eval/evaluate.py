@@ -19,6 +19,7 @@ import json
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from functools import partial
@@ -87,7 +88,7 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
         videos: rollout GIFs per cell (trial 0 of the first tasks).
         device: where a trained policy runs (cpu, cuda); the environment always runs on the CPU.
         precision: a trained policy's inference precision: fp32, or bf16 (bfloat16 autocast, about a third
-            faster on CPUs with bf16 matrix units; close to fp32 but not bit for bit, so it is recorded and
+            faster on CPUs with bf16 matrix units, far slower without them (a warning says so); close to fp32 but not bit for bit, so it is recorded and
             an evaluation folder holds one precision).
         launcher: local (--jobs worker processes here) or slurm (one submitit job per cell; --out must be
             on a disk the nodes share; this command waits for the jobs and writes the tables).
@@ -151,7 +152,7 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
                 device: str = "cpu", precision: str = "fp32") -> EvalConfig:
     """Check the command's arguments (one-line UserErrors) and resolve them into an EvalConfig."""
     from predroute.eval.baselines import policy_needs
-    from predroute.policies.config import PRECISIONS
+    from predroute.policies.config import PRECISIONS, bf16_unsupported
 
     if (run is None) == (policy is None):
         raise UserError("RUN / --policy: give either a trained policy's run directory or --policy expert|random")
@@ -168,6 +169,8 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
     if policy is not None and precision != "fp32":
         raise UserError(f"--precision {precision}: only a trained policy (RUN) has an inference precision; "
                         f"--policy {policy} is scripted")
+    if precision == "bf16" and (why := bf16_unsupported(device)):
+        warnings.warn(f"--precision bf16: {why}", stacklevel=2)
     env_backend = load_backend(backend)
     suites, conditions = suites or env_backend.suites, conditions or env_backend.default_conditions
     suites_, conds = _split(suites), [env_backend.condition(c) for c in _split(conditions)]

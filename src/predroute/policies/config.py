@@ -12,6 +12,23 @@ TIME_CONDITIONING = ("adanorm", "concat")
 PRECISIONS = ("fp32", "bf16")  # inference precisions of a trained policy (`runner.PolicyRunner`)
 
 
+def bf16_unsupported(device: str) -> str | None:
+    """Why bf16 autocast on `device` would be far slower than fp32, or None when it should not be: a CPU
+    without bf16 matrix instructions (AVX512-BF16 or AMX-BF16) emulates every bf16 product (measured on
+    an AVX2 EPYC: 1.1 GFLOP/s against 67 in fp32, one thread, 512 x 512; `benchmarks/bf16_matmul.py`)."""
+    if not str(device).startswith("cpu"):
+        return None
+    import torch
+
+    caps = torch.cpu.get_capabilities()
+    if caps.get("avx512_bf16") or caps.get("amx_bf16"):
+        return None
+    name = caps.get("cpu_name") or "this CPU"
+    return (f"{name} has no bf16 matrix instructions (AVX512-BF16 or AMX-BF16; torch reports "
+            f"{torch.backends.cpu.get_cpu_capability()}), so bf16 autocast emulates every matrix product and "
+            "runs many times slower than fp32; use --precision fp32 here")
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     """Shape, interface and losses of one policy (Appendix D.1; `paper` / `cpu` / `smoke` presets)."""
