@@ -75,7 +75,7 @@ def parse_variant(name: str) -> dict:
         key, _, value = part.partition("=")
         if key == "channels":
             out[key] = tuple(int(c) for c in value.split("/"))
-        elif key in ("steps", "batch_size", "max_fit_frames", "seed"):
+        elif key in ("steps", "batch_size", "max_fit_frames", "max_eval_clips", "seed"):
             out[key] = int(value)
         elif key in ("lr", "mse_weight", "edge_weight"):
             out[key] = float(value)
