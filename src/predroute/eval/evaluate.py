@@ -88,8 +88,8 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
         videos: rollout GIFs per cell (trial 0 of the first tasks).
         device: where a trained policy runs (cpu, cuda); the environment always runs on the CPU.
         precision: a trained policy's inference precision: fp32, or bf16 (bfloat16 autocast, about a third
-            faster on CPUs with bf16 matrix units, far slower without them (a warning says so); close to fp32 but not bit for bit, so it is recorded and
-            an evaluation folder holds one precision).
+            faster on CPUs with bf16 matrix units, far slower without them (a warning says so); close to
+            fp32 but not bit for bit, so it is recorded and an evaluation folder holds one precision).
         launcher: local (--jobs worker processes here) or slurm (one submitit job per cell; --out must be
             on a disk the nodes share; this command waits for the jobs and writes the tables).
         slurm_partition: Slurm partition.

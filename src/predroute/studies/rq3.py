@@ -113,7 +113,8 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         videos: rollout GIFs per evaluation cell.
         device: where the evaluated policies run (cpu, cuda).
         precision: policy inference of the evaluations: fp32, or bf16 autocast (faster on CPUs with
-            bf16 matrix units, far slower without them; part of each evaluation's identity, so switching re-evaluates).
+            bf16 matrix units, far slower without them; part of each evaluation's identity, so switching
+            re-evaluates).
         diagnostics: credit through the VLA, layer probes and the association for every run
             (`studies.rq3_audit`; cached per run); --no-diagnostics leaves them out.
     """
