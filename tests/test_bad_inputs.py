@@ -43,6 +43,19 @@ def snapshot(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
+def live_snapshot(folder: Path) -> dict[str, bytes]:
+    """`snapshot` of a folder a running trainer writes to: a file that is gone by the time it is read (a
+    checkpoint's temporary folder renamed into place, an old checkpoint pruned) is left out."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        try:
+            if p.is_file():
+                out[str(p.relative_to(folder))] = p.read_bytes()
+        except FileNotFoundError:
+            continue
+    return out
+
+
 def assert_one_line(stderr: str, prefix: str = "predroute: error:") -> str:
     """stderr holds no traceback and exactly one `predroute:` line, which starts with `prefix`."""
     assert "Traceback" not in stderr and "Exception ignored" not in stderr, stderr
@@ -309,7 +322,7 @@ def test_ctrl_c_stops_training_and_a_second_trainer_is_refused(tmp_path):
     assert f"already being trained by process {first.pid} on " in line
     while not list((run / "checkpoints").glob("step_*")):  # let it write a checkpoint first
         time.sleep(0.05)
-    before = snapshot(run)
+    before = live_snapshot(run)  # the trainer is still writing checkpoints
     first.send_signal(signal.SIGINT)
     _, stderr = first.communicate(timeout=TIMEOUT_S)
     assert first.returncode == 130, stderr
