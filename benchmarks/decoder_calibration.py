@@ -9,7 +9,8 @@ carry no ground truth) with its R^2 against the evaluation frames' mean image (0
 average scene there; 1: exact), and the fit time in CPU seconds on one thread.
 
     python benchmarks/decoder_calibration.py RUN_DIR [RUN_DIR ...] [--base cpu]
-        [--variants cpu,lr3e-3,...] [--out DIR]
+        [--variants cpu,lr3e-3,seed=1,...] [--out DIR]
+    python benchmarks/decoder_calibration.py --spread --out DIR   # DIR/spread.md: the slope over decoder seeds
 
 Tabletop runs read their data from the tabletop cache (set PREDROUTE_CACHE to the cache they
 trained with). Writes DIR/rows.json (one row per run x variant) when --out is given.
@@ -178,6 +179,41 @@ def write_report(out: Path, rows: list[dict]) -> None:
          "command": "benchmarks/decoder_calibration.py", "rows": rows}), indent=1, allow_nan=False))
 
 
+def spread_table(rows: list[dict], base: str = "cpu") -> str:
+    """The oracle-change slope's spread over the decoder's own seed: one line per (run, decoder config
+    apart from its seed) with the slope of every decoder seed, their mean and sample std; then per
+    interface, over the groups that use the base preset's other settings, the pooled mean ± std of every
+    fit, the mean within-run std and the std of the run means."""
+    base_cfg = json_safe(dataclasses.asdict(get_decoder_preset(base)))
+    groups: dict[tuple, dict] = {}
+    for r in rows:
+        cfg = {k: v for k, v in json_safe(r["config"]).items() if k not in ("seed", "horizon")}
+        diff = ";".join(f"{k}={v}" for k, v in sorted(cfg.items()) if base_cfg.get(k) != v) or base
+        g = groups.setdefault((r["run"], diff), {"interface": r["interface"], "slopes": {}})
+        g["slopes"][int(r["config"]["seed"])] = r["oracle_slope"]
+    seeds = sorted({s for g in groups.values() for s in g["slopes"]})
+    f = lambda x: "" if x is None else f"{x:.3f}"
+    lines = ["| run | decoder | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | std |",
+             "|---|---|" + "---:|" * (len(seeds) + 2)]
+    for (run, diff), g in groups.items():
+        v = np.array(list(g["slopes"].values()))
+        lines.append(f"| {run} | {diff} | " + " | ".join(f(g["slopes"].get(s)) for s in seeds)
+                     + f" | {v.mean():.3f} | {v.std(ddof=1) if len(v) > 1 else float('nan'):.3f} |")
+    lines += ["", f"| interface ({base} decoder, runs with 2+ decoder seeds) | fits | mean ± std | "
+                  "within-run std (mean) | std of run means |", "|---|---:|---:|---:|---:|"]
+    for iface in sorted({g["interface"] for g in groups.values()}):
+        runs = [np.array(list(g["slopes"].values())) for (_, diff), g in groups.items()
+                if g["interface"] == iface and diff == base and len(g["slopes"]) > 1]
+        if not runs:
+            continue
+        every = np.concatenate(runs)
+        means = np.array([v.mean() for v in runs])
+        between = f"{means.std(ddof=1):.3f}" if len(runs) > 1 else "n/a"
+        lines.append(f"| {iface} ({len(runs)} runs) | {len(every)} | {every.mean():.3f} ± {every.std(ddof=1):.3f} | "
+                     f"{np.mean([v.std(ddof=1) for v in runs]):.3f} | {between} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="*", type=Path, help="finished run directories (config.json, final/)")
@@ -188,7 +224,16 @@ def main(argv=None) -> None:
                     help="folder: rows.json gains this call's rows; table.md, results.json and "
                          "decoded_<figure>.png are rewritten")
     ap.add_argument("--figure", default="frames", help="name of this call's figure of decoded frames")
+    ap.add_argument("--spread", action="store_true",
+                    help="write --out's spread.md from its rows.json: the slope over decoder seeds (no fitting)")
     args = ap.parse_args(argv)
+    if args.spread:
+        if args.out is None or not (args.out / "rows.json").is_file():
+            raise SystemExit(f"--spread: expected --out DIR holding a rows.json, got {args.out}")
+        text = spread_table(json.loads((args.out / "rows.json").read_text()), args.base)
+        atomic_text(args.out / "spread.md", text)
+        print(text)
+        return
     from predroute.provenance import git_commit
 
     git_commit()  # read now, so the file written at the end names the code that ran

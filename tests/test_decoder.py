@@ -226,3 +226,27 @@ def test_a_fitted_decoder_recovers_the_oracle_change_slope(world, edge_weight):
         "oracle_change_slope"]
     assert 0.85 < slope(cfg) < 1.15
     assert slope(dataclasses.replace(cfg, steps=5)) < 0.5
+
+
+def test_calibration_spread_separates_the_decoders_draw_from_the_runs():
+    """benchmarks/decoder_calibration.py --spread: per (run, decoder config apart from its seed) the slope
+    of every decoder seed; per interface the pooled std, the within-run std and the std of run means."""
+    import importlib.util
+    from pathlib import Path
+
+    from predroute.diagnostics.decoder import get_decoder_preset
+
+    path = Path(__file__).parents[1] / "benchmarks" / "decoder_calibration.py"
+    spec = importlib.util.spec_from_file_location("decoder_calibration", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cpu = dataclasses.asdict(get_decoder_preset("cpu"))
+    row = lambda run, seed, slope, **over: {"run": run, "interface": "vision", "oracle_slope": slope,
+                                            "config": {**cpu, "seed": seed, **over}}
+    rows = [row("a", 0, 0.9), row("a", 1, 1.0), row("b", 0, 0.8), row("b", 1, 0.9),
+            row("a", 0, 0.5, max_eval_clips=640)]  # another decoder config: its own line, not pooled
+    text = bench.spread_table(rows)
+    assert "| a | cpu | 0.900 | 1.000 | 0.950 | 0.071 |" in text
+    assert "| a | max_eval_clips=640 | 0.500 |  | 0.500 | nan |" in text
+    # pooled over the four cpu fits: mean 0.9, std 0.082; within each run 0.071; run means 0.95, 0.85 -> 0.071
+    assert "| vision (2 runs) | 4 | 0.900 ± 0.082 | 0.071 | 0.071 |" in text
