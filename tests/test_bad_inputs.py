@@ -47,13 +47,14 @@ def live_snapshot(folder: Path) -> dict[str, bytes]:
     """`snapshot` of a folder a running trainer writes to: a file that is gone by the time it is read (a
     checkpoint's temporary folder renamed into place, an old checkpoint pruned) is left out."""
     out = {}
-    for p in sorted(folder.rglob("*")):
-        try:
-            if p.is_file():
+    for where, _, names in os.walk(folder):  # os.walk skips a folder that vanishes while it is listed
+        for name in names:
+            p = Path(where) / name
+            try:
                 out[str(p.relative_to(folder))] = p.read_bytes()
-        except FileNotFoundError:
-            continue
-    return out
+            except FileNotFoundError:
+                continue
+    return dict(sorted(out.items()))
 
 
 def assert_one_line(stderr: str, prefix: str = "predroute: error:") -> str:
