@@ -191,11 +191,10 @@ def check_args(preset: str, seeds, variants, jobs: int) -> None:
 def check_run_configs(planned: dict) -> None:
     """Every planned run folder that exists was started with the config planned for it (another
     --grasp, --data or preset in the same --out is refused here, before any run trains)."""
-    from predroute.train.loop import CONFIG, check_config
+    from predroute.train.loop import check_config
 
     for run_dir, cfg in planned.values():
-        if (run_dir / CONFIG).is_file():
-            check_config(run_dir, cfg)
+        check_config(run_dir, cfg)  # a folder with no config.json yet has nothing to differ from
 
 
 def _logged(log: str, fn, *args):
