@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from predroute.studies import rq2
@@ -75,7 +76,7 @@ def test_trained_tables_group_rows_and_show_missing_as_dashes():
     rows["Shared block weights: Credit blocked"]["gap_on"] = cell(None)
     table = rq2.table_backward({"study": {"seeds": [0, 1], "preset": "smoke"}, "rows": rows})
     lines = table.splitlines()
-    blank = " |" * 6  # one empty cell per column
+    blank = " |" * 7  # one empty cell per column
     assert lines.index("| *Untied special-token stream* |" + blank) < lines.index("| *Shared block weights* |" + blank)
     assert sum(line.startswith("| Native credit |") for line in lines) == 2
     assert "| Native credit | 60.0 ± 14.1 |" in table  # gap closure in percent, std with ddof = 1
@@ -91,10 +92,35 @@ def test_pool_part_trains_in_parallel_and_writes_table_c5(tmp_path):
     # Pool-1 delivers one global mean to every patch: its credit at initialization is at chance
     assert res["rows"]["Pool-1"]["init_share"]["mean"] == pytest.approx(1 / 16, abs=0.02)
     assert "| Pool-16 |" in (tmp_path / "table_pool.md").read_text()
+    # every record carries its decoder's oracle-change slope, the calibration a gap closure is read against
+    assert all(np.isfinite(row["oracle_slope"]["mean"]) for row in res["rows"].values())
+    assert "Oracle slope |" in (tmp_path / "table_pool.md").read_text().splitlines()[2]
     assert (tmp_path / "summary_pool.png").read_bytes()[:4] == b"\x89PNG"
     run = rq2.run_dir_of(tmp_path, "pool", conds[0], 0, steps=2).name  # a worker's log says what it did
     log = (tmp_path / "logs" / "pool" / f"{run}.log").read_text()
     assert f"train {run}: step 2/2" in log and f"{run}: record written" in log, log
+
+
+def test_a_record_carries_its_own_decoders_oracle_slope(tmp_path, monkeypatch):
+    from predroute.diagnostics import decoder
+    from predroute.studies.rq1 import SCALES, load_study_data
+    from predroute.train import train
+
+    fits = []
+
+    def run_decoder(*args, **kwargs):
+        fits.append(decoder_run(*args, **kwargs))
+        return fits[-1]
+
+    decoder_run = decoder.run_decoder
+    monkeypatch.setattr(decoder, "run_decoder", run_decoder)
+    gamma = next(c for c in rq2.conditions("aligned") if c.path_off)
+    cfg = rq2.run_config("smoke", gamma, seed=0, steps=2)
+    run_dir = train(cfg, tmp_path / "run")
+    rec = rq2.diagnose(run_dir, cfg, gamma, load_study_data(cfg), SCALES["smoke"], "cpu", "aligned")
+    assert len(fits) == 2  # path on, then off with the same decoder: one slope per record
+    fit = fits[0]["metrics"]["splits"]["all"]
+    assert rec["oracle_slope"] == fit["oracle_change_slope"] != fit["decoded_change_slope"]
 
 
 def test_finished_runs_with_an_equal_config_are_copied_not_retrained(tmp_path):

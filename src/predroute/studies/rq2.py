@@ -202,7 +202,7 @@ def credit_part(conds: list[Condition], preset: str, seeds, root: Path, jobs: in
 # ----------------------------------------------------------------------------- trained parts
 
 
-RECORD_VERSION = 2  # bump when `diagnose` records more or other fields: cached records are recomputed
+RECORD_VERSION = 3  # bump when `diagnose` records more or other fields: cached records are recomputed
 
 
 def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Path, steps, device: str,
@@ -347,7 +347,7 @@ def copy_equal_record(root: Path, run_dir: Path, cache: Path, key: dict) -> dict
 
 
 METRICS = ("init_share", "gap_on", "gap_off", "gap_moving_on", "gap_moving_off", "rank", "position", "action",
-           "identity", "displacement", "geometry", "diagonal_attention")
+           "identity", "displacement", "geometry", "diagonal_attention", "oracle_slope")
 
 
 def diagnose(run_dir: Path, cfg, cond: Condition, data, scale, device: str, part: str) -> dict:
@@ -364,7 +364,9 @@ def diagnose(run_dir: Path, cfg, cond: Condition, data, scale, device: str, part
     dec_cfg = dataclasses.replace(get_decoder_preset(scale.decoder), horizon=cfg.horizon)
     dec = run_decoder(model, episodes, val_ids, near, dec_cfg, device=device)
     every = dec["metrics"]["splits"]["all"]
-    rec = {"gap_on": every["gap_closure"], "gap_moving_on": every["gap_closure_moving"]}
+    # the decoder's own calibration (Table B.2's oracle-change slope): a gap closure is read against it
+    rec = {"gap_on": every["gap_closure"], "gap_moving_on": every["gap_closure_moving"],
+           "oracle_slope": every["oracle_change_slope"]}
     probes = run_probes(model, episodes, val_ids, near, ProbeConfig(horizon=cfg.horizon, n_clips=scale.probe_clips))
     for name in ("position", "action", "identity", "displacement", "geometry"):
         rec[name] = probes["streams"]["visual"][name]["tail"]
@@ -431,7 +433,9 @@ def _table(results: dict, title: str, columns: list[tuple[str, str, float, int]]
     gaps = any(key.startswith("gap") for key, *_ in columns)
     lines = [f"**{title}** (mean ± std over {n} seed(s), preset {results['study']['preset']})."
              + (" Gap closed: decoded-forecast gap closure on all pixels, as in the paper's tables; moving px: "
-                "on the moving pixels only (Appendix B.2)." if gaps else ""), "",
+                "on the moving pixels only (Appendix B.2); oracle slope: the run's decoder's oracle-change slope "
+                "(its calibration, Table B.2's measure; 1 = decodes true feature changes at full size)."
+                if gaps else ""), "",
              "| Condition | " + " | ".join(c[1] for c in columns) + " |", "|---|" + "---:|" * len(columns)]
     group = None
     for key, row in results["rows"].items():
@@ -447,7 +451,8 @@ def table_aligned(results: dict) -> str:
     c2 = _table(results, "Aligned-path rescue (Table C.2 layout)", [
         ("init_share", "Init. share", 1, 3), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 2),
         ("gap_on", "Gap closed, path on (%)", 100, 1), ("gap_off", "Gap closed, path off (%)", 100, 1),
-        ("gap_moving_on", "Moving px, path on (%)", 100, 1), ("gap_moving_off", "Moving px, path off (%)", 100, 1)])
+        ("gap_moving_on", "Moving px, path on (%)", 100, 1), ("gap_moving_off", "Moving px, path off (%)", 100, 1),
+        ("oracle_slope", "Oracle slope", 1, 3)])
     c3 = _table(results, "Spatial-tail probes (Table C.3 layout)", [
         ("identity", "Identity", 1, 2), ("displacement", "Future disp.", 1, 2), ("action", "Action chunk", 1, 2),
         ("geometry", "Geometry", 1, 2)])
@@ -459,7 +464,7 @@ def table_backward(results: dict) -> str:
     return _table(results, "Backward-only attention routing (Table C.4 layout)", [
         ("gap_on", "Gap closed (%)", 100, 1), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 3),
         ("action", "Action R² (tail)", 1, 3), ("gap_moving_on", "Gap closed, moving px (%)", 100, 1),
-        ("diagonal_attention", "Special i -> patch i", 1, 3)])
+        ("diagonal_attention", "Special i -> patch i", 1, 3), ("oracle_slope", "Oracle slope", 1, 3)])
 
 
 def table_pool(results: dict) -> str:
@@ -467,7 +472,7 @@ def table_pool(results: dict) -> str:
     return _table(results, "Spatial coarsening of vision-token credit (Table C.5 layout)", [
         ("gap_on", "Gap closed (%)", 100, 1), ("rank", "Eff. rank", 1, 1), ("position", "Position R² (tail)", 1, 2),
         ("action", "Action R² (tail)", 1, 2), ("gap_moving_on", "Gap closed, moving px (%)", 100, 1),
-        ("init_share", "Init. share", 1, 3)])
+        ("init_share", "Init. share", 1, 3), ("oracle_slope", "Oracle slope", 1, 3)])
 
 
 SUMMARY_PANELS = (("gap_moving_on", "gap closed, moving px (%)", 100), ("gap_on", "gap closed, all px (%)", 100),
