@@ -113,6 +113,26 @@ def test_diagnostics_write_tables_d3_d4_and_the_association(study):
         assert assoc["r"] == pytest.approx(np.corrcoef(x, y)[0, 1])
 
 
+def test_table_d5_sets_native_against_anchored_indices_layer_by_layer(study):
+    from predroute.diagnostics.policy_audit import POLICY_PROBES
+    from predroute.studies import rq3_audit
+
+    out, _, res = study
+    assert not (out / "table_d5.md").exists()  # the fixture has no native M = N variant to compare with
+    planted = {"special_full": (0.1, 0.3), "anchored_full": (0.5, 0.9)}  # seed 0, seed 1 at layer l: value * l
+    records = {(v, s): {"probes": {str(layer): {p: vals[s] * layer + (p == "object_position") for p in POLICY_PROBES}
+                                   for layer in (0, 2, 4)}} for v, vals in planted.items() for s in (0, 1)}
+    table = rq3_audit.table_d5(records, ("none", "special_full", "anchored_full"), (0, 1), depth=4)
+    head, _, variable, anchored = table.split("\n\n")[1].splitlines()
+    # the prefix input left out; position at the association layer (nearest 2/3 of the depth)
+    assert head == "| Variant | Future disp. L2 | Future disp. L4 | Position L2 |"
+    mean, std = seed_summary([0.5 * 4, 0.9 * 4])
+    assert anchored.split(" | ")[2] == f"{mean:.3f} ± {std:.3f}"
+    mean, std = seed_summary([0.1 * 2 + 1, 0.3 * 2 + 1])
+    assert variable.startswith("| Variable index |") and variable.split(" | ")[3] == f"{mean:.3f} ± {std:.3f} |"
+    assert rq3_audit.table_d5(records, ("special_full",), (0, 1), depth=4) is None
+
+
 def test_table_1_is_aggregate_suites_over_seeds(study):
     out, _, res = study
     for v in VARIANTS:

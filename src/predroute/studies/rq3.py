@@ -18,7 +18,8 @@ evaluation (results.json of the same config, no episode left) is read, not rerun
     summary.png                 success per condition and variant (bars: seed means, dots: seeds)
     anchored_index.png          Figure D.2: special-token-to-patch offsets, native against anchored
     table_d3.md, table_d4.md    with --diagnostics (`rq3_audit`): credit through the VLA per layer (Table
-    association.png             D.3), layer probes (Table D.4), displacement R^2 vs position-shift success
+    table_d5.md                 D.3), layer probes (Table D.4), native against anchored indices (Table D.5),
+    association.png             displacement R^2 vs position-shift success
     diagnostics/                the probe frame bank and each run's cached diagnostics
 """
 
@@ -157,7 +158,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
     return results
 
 
-AUDIT_OUTPUTS = ("table_d3.md", "table_d4.md", "association.png")
+AUDIT_OUTPUTS = ("table_d3.md", "table_d4.md", "table_d5.md", "association.png")
 
 
 def drop_stale_audit(root: Path) -> None:

@@ -52,6 +52,12 @@ PAPER_D3 = {"special16": "0.13, 0.10, 0.12, 0.12, 0.08", "special_full": "0.31, 
 PAPER_D4 = {"object_displacement": "0.360, 0.428, 0.504, 0.419", "eef_displacement": "0.738, 0.759, 0.793, 0.765",
             "object_position": "0.413, 0.450, 0.545, 0.539", "object_to_gripper": "0.508, 0.543, 0.621, 0.613"}
 
+# Table D.5 of the paper (the M = N = 256 controls, three matched seeds): future displacement R^2 at L10, L12,
+# L14 and object position R^2 at L12 (of 18 layers)
+PAPER_D5 = {"special_full": ("0.353 ± 0.040", "0.410 ± 0.052", "0.430 ± 0.035", "0.473 ± 0.101"),
+            "anchored_full": ("0.460 ± 0.040", "0.467 ± 0.025", "0.467 ± 0.025", "0.357 ± 0.025")}
+D5_ROWS = {"special_full": "Variable index", "anchored_full": "Anchored index"}
+
 
 def association_layer(depth: int) -> int:
     """The probed layer nearest two thirds of the depth (the paper's r = 0.82 reads layer 12 of 18)."""
@@ -182,6 +188,28 @@ def table_d4(records: dict, variants, seeds, labels: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def table_d5(records: dict, variants, seeds, depth: int) -> str | None:
+    """Table D.5's layout, the M = N controls with native (variable) against anchored rotary indices:
+    object-displacement R^2 at every probed layer after the prefix input, and object position at the
+    association layer as the control (the paper: L10, L12, L14 and L12 of 18); None unless both run."""
+    if not all(v in variants for v in D5_ROWS):
+        return None
+    layers = [layer for layer in _layers([records[v, s] for v in D5_ROWS for s in seeds], "probes") if int(layer) > 0]
+    at = str(association_layer(depth))
+    cell = lambda v, layer, p: format_cell(seed_cell([records[v, s]["probes"][layer][p] for s in seeds]))  # noqa: E731
+    lines = [f"**Representation probes for the M = N controls** (Table D.5 layout): held-out-task ridge R² under "
+             f"object-position shift, mean ± std over {len(seeds)} seed(s). Future displacement at every probed "
+             f"layer, current object position at {_layer_label(at)} as the control.", "",
+             "| Variant | " + " | ".join(f"Future disp. {_layer_label(layer)}" for layer in layers)
+             + f" | Position {_layer_label(at)} |", "|---|" + "---:|" * (len(layers) + 1)]
+    lines += [f"| {label} | " + " | ".join(cell(v, layer, "object_displacement") for layer in layers)
+              + f" | {cell(v, at, 'object_position')} |" for v, label in D5_ROWS.items()]
+    lines += ["", "Paper (pi0.5, 18 layers):", "", "| Variant | Future disp. L10 | L12 | L14 | Position L12 |",
+              "|---|---:|---:|---:|---:|"]
+    lines += [f"| {label} | " + " | ".join(PAPER_D5[v]) + " |" for v, label in D5_ROWS.items()]
+    return "\n".join(lines) + "\n"
+
+
 def study_association(records: dict, position_success: dict, layer: int, path: Path) -> dict:
     """Pearson r of layer `layer`'s object-displacement R^2 against position-shift success over every run
     (`policy_audit.association`, scatter at `path`); {"undefined": reason} when it has none (fewer than
@@ -201,11 +229,17 @@ def study_association(records: dict, position_success: dict, layer: int, path: P
 
 def write_audit(root: Path, records: dict, variants, seeds, labels: dict, position_success: dict | None,
                 depth: int) -> dict:
-    """table_d3.md, table_d4.md, association.png; returns {"records", "association"} for results.json."""
+    """table_d3.md, table_d4.md, table_d5.md (with both M = N variants), association.png; returns
+    {"records", "association"} for results.json."""
     forecasting = [v for v in variants if v != "none"]
     if forecasting:
         atomic_text(root / "table_d3.md", table_d3(records, variants, seeds, labels))
     atomic_text(root / "table_d4.md", table_d4(records, variants, seeds, labels))
+    d5 = table_d5(records, variants, seeds, depth)
+    if d5 is None:
+        (root / "table_d5.md").unlink(missing_ok=True)  # an earlier call's, of other variants
+    else:
+        atomic_text(root / "table_d5.md", d5)
     assoc = {"undefined": "the study has no position condition"} if position_success is None else \
         study_association(records, position_success, association_layer(depth), root / "association.png")
     if "r" in assoc:
