@@ -133,6 +133,22 @@ def test_table_d5_sets_native_against_anchored_indices_layer_by_layer(study):
     assert rq3_audit.table_d5(records, ("special_full",), (0, 1), depth=4) is None
 
 
+def test_status_reports_each_run_without_writing_anything(study, tmp_path, capsys):
+    out, kw, res = study
+    files = sorted((p, p.stat().st_mtime_ns) for p in out.rglob("*"))
+    rows = rq3.main(**kw, status=True)["status"]
+    assert sorted((p, p.stat().st_mtime_ns) for p in out.rglob("*")) == files
+    assert set(rows) == set(res["runs"])
+    episodes = {name: run["episodes"] for name, run in res["runs"].items()}
+    for name, row in rows.items():
+        assert row["training"] == "finished" and row["evaluated"] and row["diagnosed"]
+        assert row["episodes_done"] == row["episodes"] == episodes[name]
+    assert f"{len(rows)}/{len(rows)} trained, {len(rows)}/{len(rows)} evaluated" in capsys.readouterr().out
+    fresh = rq3.main(**{**kw, "out": str(tmp_path / "fresh")}, status=True)["status"]
+    assert all(r["training"] == "not started" and r["episodes"] is None for r in fresh.values())
+    assert not (tmp_path / "fresh").exists()
+
+
 def test_table_1_is_aggregate_suites_over_seeds(study):
     out, _, res = study
     for v in VARIANTS:
@@ -175,6 +191,8 @@ def test_a_killed_evaluation_resumes_with_only_its_missing_episodes(study):
     cell.write_text("".join(lines[:2]))  # the evaluation "killed" after two episodes of this cell
     (out / "eval" / name / "results.json").unlink()
     tables = {t: (out / t).read_text() for t in ("table_d3.md", "table_d4.md")}
+    row = rq3.main(**kw, status=True)["status"][name]
+    assert not row["evaluated"] and row["episodes"] - row["episodes_done"] == len(lines) - 2
     again = rq3.main(**{**kw, "diagnostics": False})
     assert again["study"]["evaluated_now"] == [name] and again["study"]["trained_now"] == []
     assert "diagnostics" not in again and again["study"]["audited_now"] == []

@@ -91,7 +91,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
          suites: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None,
          grasp: Literal["strict", "centring"] = "strict", backend: str | None = None, eval_seed: int = 0,
          videos: int = 0, device: str = "cpu",
-         precision: Literal["fp32", "bf16"] = "fp32", diagnostics: bool = True) -> dict:
+         precision: Literal["fp32", "bf16"] = "fp32", diagnostics: bool = True, status: bool = False) -> dict:
     """RQ3: train the six policy variants per seed, evaluate them closed loop, write Table 1, Table D.1
     and Figure D.2; with --diagnostics also Table D.3 (credit), Table D.4 (layer probes) and the association.
 
@@ -118,6 +118,8 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
             re-evaluates).
         diagnostics: credit through the VLA, layer probes and the association for every run
             (`studies.rq3_audit`; cached per run); --no-diagnostics leaves them out.
+        status: only print where every planned run stands (training step, evaluation episodes, cached
+            diagnostics) and return; nothing trains, evaluates or is written.
     """
     from predroute.provenance import git_commit
     from predroute.studies import rq3_audit
@@ -128,6 +130,11 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
     root = Path(out)
     planned = {(v, s): (root / "runs" / run_name(v, s), run_config(preset, v, s, data, grasp))
                for s in seeds for v in variants}
+    if status:
+        rows = study_status(planned, root, preset, trials, suites, conditions, backend, eval_seed, videos, device,
+                            precision)
+        print(status_table(root, rows))
+        return {"status": rows}
     check_run_configs(planned)
     trained = train_runs(planned, root, jobs)
     evals, evaluated = evaluate_runs(planned, root, jobs, trials, suites, conditions, backend, eval_seed, videos, device,
@@ -273,6 +280,62 @@ def evaluate_runs(planned: dict, root: Path, jobs: int, trials: int, suites, con
         for key, results in done.items():
             evals[key]["results"] = results
     return evals, [run_name(*k) for k in todo]
+
+
+def study_status(planned: dict, root: Path, preset: str, trials: int, suites, conditions, backend: str,
+                 eval_seed: int, videos: int, device: str, precision: str) -> dict:
+    """{run name: {"training", "step", "steps", "episodes", "episodes_done", "evaluated", "diagnosed"}}: where
+    each planned run stands, read from its folders (the newest checkpoint, the evaluation records, the
+    diagnostics cache) without training or writing anything."""
+    from predroute.eval.evaluate import make_config, plan
+    from predroute.studies import rq3_audit
+    from predroute.train.checkpoint import checkpoint_step, list_checkpoints
+    from predroute.train.loop import config_differences, is_finished_run_of
+
+    scale = rq3_audit.SCALES[preset]
+    audit_key = rq3_audit.audit_key(scale, next(iter(planned.values()))[1].grasp)
+    rows = {}
+    for key, (run_dir, cfg) in planned.items():
+        name = run_name(*key)
+        checkpoints = list_checkpoints(run_dir)
+        step = cfg.steps if is_finished_run_of(run_dir, cfg) else checkpoint_step(checkpoints[-1]) if checkpoints else 0
+        differ = config_differences(run_dir, cfg)
+        training = ("another config: " + ", ".join(differ) if differ else "finished" if step == cfg.steps
+                    else f"checkpoint {step}/{cfg.steps}" if step else "not started")
+        row = {"training": training, "step": step, "steps": cfg.steps, "episodes": None, "episodes_done": 0,
+               "evaluated": False, "diagnosed": False}
+        if training == "finished":
+            ecfg = make_config(str(run_dir), None, suites, conditions, trials, eval_seed, None, backend, 0, videos,
+                               device, precision)
+            eval_root = root / "eval" / name
+            left = sum(len(v) for v in plan(ecfg, eval_root).values())
+            row["episodes"] = _episodes(ecfg)
+            row["episodes_done"] = row["episodes"] - left
+            row["evaluated"] = finished_evaluation(ecfg, eval_root) is not None
+            row["diagnosed"] = rq3_audit.read_cached(root / "diagnostics" / f"{name}.json", audit_key) is not None
+        rows[name] = row
+    return rows
+
+
+def _episodes(ecfg) -> int:
+    from predroute.eval.protocol import load_backend
+
+    backend = load_backend(ecfg.backend)
+    return sum(backend.n_tasks(suite) for suite in ecfg.suites) * len(ecfg.conditions) * ecfg.trials
+
+
+def status_table(root: Path, rows: dict) -> str:
+    """`study_status` as a Markdown table, with a count of what is left."""
+    lines = [f"RQ3 study in {root}:", "", "| run | training | evaluation | diagnostics |", "|---|---|---|---|"]
+    for name, r in rows.items():
+        evaluation = ("--" if r["episodes"] is None else "finished" if r["evaluated"]
+                      else f"{r['episodes_done']}/{r['episodes']} episodes")
+        lines.append(f"| {name} | {r['training']} | {evaluation} | {'cached' if r['diagnosed'] else '--'} |")
+    left = lambda field: sum(not r[field] for r in rows.values())  # noqa: E731
+    trained = sum(r["training"] == "finished" for r in rows.values())
+    lines += ["", f"{trained}/{len(rows)} trained, {len(rows) - left('evaluated')}/{len(rows)} evaluated, "
+                  f"{len(rows) - left('diagnosed')}/{len(rows)} diagnosed"]
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- tables and figures
