@@ -331,10 +331,9 @@ def status_table(root: Path, rows: dict) -> str:
         evaluation = ("--" if r["episodes"] is None else "finished" if r["evaluated"]
                       else f"{r['episodes_done']}/{r['episodes']} episodes")
         lines.append(f"| {name} | {r['training']} | {evaluation} | {'cached' if r['diagnosed'] else '--'} |")
-    left = lambda field: sum(not r[field] for r in rows.values())  # noqa: E731
-    trained = sum(r["training"] == "finished" for r in rows.values())
-    lines += ["", f"{trained}/{len(rows)} trained, {len(rows) - left('evaluated')}/{len(rows)} evaluated, "
-                  f"{len(rows) - left('diagnosed')}/{len(rows)} diagnosed"]
+    n, trained = len(rows), sum(r["training"] == "finished" for r in rows.values())
+    evaluated, diagnosed = (sum(r[field] for r in rows.values()) for field in ("evaluated", "diagnosed"))
+    lines += ["", f"{trained}/{n} trained, {evaluated}/{n} evaluated, {diagnosed}/{n} diagnosed"]
     return "\n".join(lines)
 
 
