@@ -445,6 +445,8 @@ def plot_decoded_forecasts(examples: dict[str, dict[str, dict]], path: str | os.
 
     examples: {model label: {"near"|"tail": `example_arrays` output}}. Writes a PNG atomically.
     """
+    import textwrap
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -467,7 +469,8 @@ def plot_decoded_forecasts(examples: dict[str, dict[str, dict]], path: str | os.
             ax.set_xticks([]), ax.set_yticks([])
             if r == 0:
                 ax.set_title(title, fontsize=8)
-        axes[r, 0].set_ylabel(f"{model}\n{'near-center' if split == 'near' else 'spatial tail'}", fontsize=8)
+        label = textwrap.fill(model, 30)  # long labels (a benchmark's inline variants) wrap beside their row
+        axes[r, 0].set_ylabel(f"{label}\n{'near-center' if split == 'near' else 'spatial tail'}", fontsize=8)
     fig.tight_layout()
     return save_figure(fig, path)
 
