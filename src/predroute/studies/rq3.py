@@ -258,17 +258,24 @@ def finished_evaluation(cfg, eval_root: Path) -> dict | None:
     return results
 
 
+def eval_config(run_dir: Path, trials: int, suites, conditions, backend: str, eval_seed: int, videos: int,
+                device: str, precision: str):
+    """The EvalConfig of one run's evaluation in this study (`evaluate_runs` and `study_status` alike)."""
+    from predroute.eval.evaluate import make_config
+
+    return make_config(str(run_dir), None, suites, conditions, trials, eval_seed, None, backend, 0, videos, device,
+                       precision)
+
+
 def evaluate_runs(planned: dict, root: Path, jobs: int, trials: int, suites, conditions, backend: str,
                   eval_seed: int, videos: int, device: str, precision: str = "fp32") -> tuple[dict, list[str]]:
     """({(variant, seed): {"cfg", "root", "results"}}, names evaluated now): every run's evaluation,
     read where finished, else run (or resumed through its records) `jobs` at a time."""
-    from predroute.eval.evaluate import make_config
     from predroute.studies.workers import run_tasks
 
     evals, todo = {}, {}
     for key, (run_dir, _) in planned.items():
-        cfg = make_config(str(run_dir), None, suites, conditions, trials, eval_seed, None, backend, 0, videos, device,
-                          precision)
+        cfg = eval_config(run_dir, trials, suites, conditions, backend, eval_seed, videos, device, precision)
         eval_root = root / "eval" / run_name(*key)
         evals[key] = {"cfg": cfg, "root": eval_root, "results": finished_evaluation(cfg, eval_root)}
         if evals[key]["results"] is None:
@@ -287,7 +294,7 @@ def study_status(planned: dict, root: Path, preset: str, trials: int, suites, co
     """{run name: {"training", "step", "steps", "episodes", "episodes_done", "evaluated", "diagnosed"}}: where
     each planned run stands, read from its folders (the newest checkpoint, the evaluation records, the
     diagnostics cache) without training or writing anything."""
-    from predroute.eval.evaluate import make_config, plan
+    from predroute.eval.evaluate import plan
     from predroute.studies import rq3_audit
     from predroute.train.checkpoint import checkpoint_step, list_checkpoints
     from predroute.train.loop import config_differences, is_finished_run_of
@@ -305,8 +312,7 @@ def study_status(planned: dict, root: Path, preset: str, trials: int, suites, co
         row = {"training": training, "step": step, "steps": cfg.steps, "episodes": None, "episodes_done": 0,
                "evaluated": False, "diagnosed": False}
         if training == "finished":
-            ecfg = make_config(str(run_dir), None, suites, conditions, trials, eval_seed, None, backend, 0, videos,
-                               device, precision)
+            ecfg = eval_config(run_dir, trials, suites, conditions, backend, eval_seed, videos, device, precision)
             eval_root = root / "eval" / name
             left = sum(len(v) for v in plan(ecfg, eval_root).values())
             row["episodes"] = _episodes(ecfg)
