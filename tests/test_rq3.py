@@ -286,3 +286,52 @@ def test_a_backend_of_another_grasp_rule_is_refused_before_anything_trains(tmp_p
                  out=str(tmp_path))
     assert not (tmp_path / "runs").exists()
     assert rq3.study_backend(None, "centring") == "tabletop-centring" and rq3.study_backend(None, "strict") == "tabletop"
+
+
+def test_an_exported_study_copied_back_is_read_not_retrained(study, tmp_path):
+    import shutil
+
+    out, kw, _ = study
+    dest = tmp_path / "export"
+    dest.mkdir()
+    (dest / "export.json").write_text("{}")
+    (dest / "stale.txt").write_text("from an earlier export")  # an export folder is replaced whole
+    names = sorted(rq3.run_name(v, s) for v in VARIANTS for s in SEEDS)
+    assert sorted(rq3.main(**kw, export=str(dest))["exported"]) == names
+    assert not (dest / "stale.txt").exists() and json.loads((dest / "export.json").read_text())["runs"]
+    assert not list(dest.rglob("*.safetensors")) and not list(dest.rglob("checkpoints"))
+    assert not list(dest.rglob("*.npz"))  # no probe bank: rebuilt (seeded) only if a run is diagnosed again
+    for table in ("table_1.md", "table_d1.md", "table_d3.md", "table_d4.md"):
+        assert (dest / table).read_text() == (out / table).read_text()
+
+    moved = tmp_path / "elsewhere" / "rq3"  # another path: the evaluations name their policy's old folder
+    shutil.copytree(dest, moved)
+    rows = rq3.main(**{**kw, "out": str(moved)}, status=True)["status"]
+    assert all(r["training"] == rq3.KEPT and r["evaluated"] and r["diagnosed"] for r in rows.values())
+    again = rq3.main(**{**kw, "out": str(moved)})
+    assert again["study"]["trained_now"] == again["study"]["evaluated_now"] == again["study"]["audited_now"] == []
+    assert not list(moved.rglob("*.safetensors")) and not list(moved.rglob("*.npz"))
+    for table in ("table_1.md", "table_d1.md", "table_d3.md", "table_d4.md"):
+        assert (moved / table).read_text() == (out / table).read_text()
+
+    # a kept run that lacks a product trains again, deterministically: to the same diagnostics
+    name = rq3.run_name("vision", 1)
+    (moved / "diagnostics" / f"{name}.json").unlink()
+    third = rq3.main(**{**kw, "out": str(moved)})
+    assert third["study"]["trained_now"] == third["study"]["audited_now"] == [name]
+    assert third["study"]["evaluated_now"] == []
+    assert (moved / "diagnostics" / f"{name}.json").read_text() == (out / "diagnostics" / f"{name}.json").read_text()
+    assert (moved / "table_d3.md").read_text() == (out / "table_d3.md").read_text()
+
+
+def test_export_refuses_a_folder_it_would_clobber(study, tmp_path):
+    out, kw, _ = study
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "mine.txt").write_text("keep")
+    with pytest.raises(UserError, match="not an earlier export"):
+        rq3.main(**kw, export=str(tmp_path / "notes"))
+    assert (tmp_path / "notes" / "mine.txt").read_text() == "keep"
+    with pytest.raises(UserError, match="outside the study folder"):
+        rq3.main(**kw, export=str(out / "export"))
+    with pytest.raises(UserError, match="--status / --export"):
+        rq3.main(**kw, export=str(tmp_path / "x"), status=True)

@@ -149,8 +149,11 @@ def _split(values: tuple[str, ...]) -> list[str]:
 
 
 def make_config(run, policy, suites, conditions, trials, seed, replan, backend, batch, videos,
-                device: str = "cpu", precision: str = "fp32") -> EvalConfig:
-    """Check the command's arguments (one-line UserErrors) and resolve them into an EvalConfig."""
+                device: str = "cpu", precision: str = "fp32", needs: tuple[int, bool] | None = None) -> EvalConfig:
+    """Check the command's arguments (one-line UserErrors) and resolve them into an EvalConfig.
+
+    `needs`: the policy's (image_size, wrist) when the caller knows them from the run's config (a study
+    reading an evaluation whose run kept no weights); else they are read from the loaded policy."""
     from predroute.eval.baselines import policy_needs
     from predroute.policies.config import PRECISIONS, bf16_unsupported
 
@@ -181,7 +184,7 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
     conds = sorted(dict.fromkeys(conds), key=lambda c: c != "none")
     spec = run if run is not None else policy
     check_grasp(run, env_backend)
-    size, wrist = policy_needs(spec, device, replan, precision)
+    size, wrist = needs if needs is not None else policy_needs(spec, device, replan, precision)
     return EvalConfig(spec, backend, tuple(dict.fromkeys(suites_)), tuple(conds), int(trials), int(seed), replan,
                       int(size or DEFAULT_IMAGE_SIZE), bool(wrist), int(batch), int(videos),
                       {s: env_backend.max_steps(s) for s in dict.fromkeys(suites_)}, device, precision)

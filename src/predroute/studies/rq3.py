@@ -21,6 +21,10 @@ evaluation (results.json of the same config, no episode left) is read, not rerun
     table_d5.md                 D.3), layer probes (Table D.4), native against anchored indices (Table D.5),
     association.png             displacement R^2 vs position-shift success
     diagnostics/                the probe frame bank and each run's cached diagnostics
+
+`--export DIR` copies the weightless part (every finished run's config, metrics, log, evaluation and
+diagnostics; the tables and figures) into DIR. Copied back into an --out, those runs are read, not
+retrained: a study of many runs can then outlive the machine it ran on, one committed export at a time.
 """
 
 from __future__ import annotations
@@ -91,7 +95,8 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
          suites: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None,
          grasp: Literal["strict", "centring"] = "strict", backend: str | None = None, eval_seed: int = 0,
          videos: int = 0, device: str = "cpu",
-         precision: Literal["fp32", "bf16"] = "fp32", diagnostics: bool = True, status: bool = False) -> dict:
+         precision: Literal["fp32", "bf16"] = "fp32", diagnostics: bool = True, status: bool = False,
+         export: str | None = None) -> dict:
     """RQ3: train the six policy variants per seed, evaluate them closed loop, write Table 1, Table D.1
     and Figure D.2; with --diagnostics also Table D.3 (credit), Table D.4 (layer probes) and the association.
 
@@ -101,7 +106,8 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         variants: policy interfaces (default: all six of Appendix D.1).
         data: LIBERO-layout HDF5 file or folder; default: the generated tabletop demonstrations.
         out: the study's output folder (runs, evaluations, logs, tables, figures); rerun to resume.
-        jobs: runs trained (then evaluated) at a time, as one-thread local processes; 1: all here.
+        jobs: runs whose pipelines (train, evaluate, diagnose) go at a time, as one-thread local
+            processes; 1: all here.
         trials: episodes per task in every evaluation cell (the paper: 10).
         suites: evaluated suites (default: the backend's four).
         conditions: evaluated conditions (default: none and the five LIBERO-PRO families).
@@ -120,26 +126,42 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
             (`studies.rq3_audit`; cached per run); --no-diagnostics leaves them out.
         status: only print where every planned run stands (training step, evaluation episodes, cached
             diagnostics) and return; nothing trains, evaluates or is written.
+        export: only copy the study's weightless record into this folder and return: every finished run's
+            config, metrics, log, evaluation (records, results) and diagnostics, and the study's tables
+            and figures; no checkpoints, weights or probe bank. Copied back into an --out, its runs are
+            read, not retrained (the way a study outlives a machine whose disk does not persist).
     """
     from predroute.provenance import git_commit
     from predroute.studies import rq3_audit
+    from predroute.train.loop import config_differences
 
     check_args(preset, seeds, variants, jobs)
+    if status and export:
+        raise UserError("--status / --export: give one of them (each only reads the study folder)")
     backend = study_backend(backend, grasp)
     start = time.perf_counter()
     root = Path(out)
     planned = {(v, s): (root / "runs" / run_name(v, s), run_config(preset, v, s, data, grasp))
                for s in seeds for v in variants}
+    if not (status or export):
+        check_run_configs(planned)
+    ecfgs = {k: eval_config(run_dir, cfg, trials, suites, conditions, backend, eval_seed, videos, device, precision)
+             for k, (run_dir, cfg) in planned.items() if not config_differences(run_dir, cfg)}  # all, once checked
+    audit_key = rq3_audit.audit_key(rq3_audit.SCALES[preset], grasp) if diagnostics else None
     if status:
-        rows = study_status(planned, root, preset, trials, suites, conditions, backend, eval_seed, videos, device,
-                            precision)
+        rows = study_status(planned, root, ecfgs, rq3_audit.audit_key(rq3_audit.SCALES[preset], grasp), diagnostics)
         print(status_table(root, rows))
         return {"status": rows}
-    check_run_configs(planned)
-    trained = train_runs(planned, root, jobs)
-    evals, evaluated = evaluate_runs(planned, root, jobs, trials, suites, conditions, backend, eval_seed, videos, device,
-                                     precision)
-    audit, audited = rq3_audit.audit_runs(planned, root, preset, jobs) if diagnostics else (None, [])
+    if export:
+        names = export_study(root, ecfgs, audit_key, Path(export))
+        print(f"RQ3: exported {len(names)}/{len(planned)} finished runs ({', '.join(names) or 'none'}) and the "
+              f"study's tables to {export}, without weights or checkpoints")
+        return {"exported": names}
+    trained, evaluated, audited = run_pipelines(planned, root, ecfgs, rq3_audit.SCALES[preset], audit_key, jobs)
+    evals = {k: {"cfg": ecfgs[k], "root": root / "eval" / run_name(*k),
+                 "results": finished_evaluation(ecfgs[k], root / "eval" / run_name(*k))} for k in planned}
+    audit = None if audit_key is None else {
+        k: rq3_audit.read_cached(root / "diagnostics" / f"{run_name(*k)}.json", audit_key) for k in planned}
     first_cfg = next(iter(planned.values()))[1]
     offsets = index_offsets(first_cfg.model, training_instructions(first_cfg))
     results = {
@@ -212,28 +234,84 @@ def _logged(log: str, fn, *args):
         return fn(*args)
 
 
-def _train_run(cfg, run_dir: str, log: str) -> str:
-    from predroute.train.loop import train
+def _pipeline(cfg, run_dir: str, ecfg, eval_root: str, log: str, train: bool, evaluate: bool,
+              audit: tuple | None) -> None:
+    """One run's remaining work in one worker: train (resuming from its newest checkpoint), then evaluate
+    (resuming through its records), then diagnose (`rq3_audit.audit_run(*audit)`), each where asked."""
+    from predroute.studies.rq3_audit import audit_run
+    from predroute.train.loop import train as train_loop
 
-    return str(_logged(log, train, cfg, run_dir))
+    if train:
+        _logged(log, train_loop, cfg, run_dir)
+    if evaluate:
+        _evaluate_run(ecfg, eval_root, log)
+    if audit is not None:
+        _logged(log, audit_run, *audit)
 
 
-def train_runs(planned: dict, root: Path, jobs: int) -> list[str]:
-    """Train every planned (variant, seed) -> (run_dir, cfg) that has no finished run of its config
-    (the loop resumes a killed one from its newest checkpoint); returns the names trained now."""
+def run_pipelines(planned: dict, root: Path, ecfgs: dict, scale, audit_key: dict | None,
+                  jobs: int) -> tuple[list[str], list[str], list[str]]:
+    """(names trained, evaluated, diagnosed now): each planned (variant, seed) -> (run_dir, cfg) gets its
+    remaining work as one task, `jobs` runs at a time: training unless a finished run of its config is
+    there (or its results are kept without weights, `kept_runs`), evaluation unless finished (`ecfgs[key]`),
+    and diagnostics unless cached (`audit_key` None: none). A run is evaluated and diagnosed as soon as it
+    is trained, so no core waits on another run's training and each finished run can be exported at once."""
     from predroute.policies.data import policy_data_paths
+    from predroute.studies import rq3_audit
     from predroute.studies.workers import run_tasks
     from predroute.train.loop import is_finished_run_of
 
-    todo = {k: v for k, v in planned.items() if not is_finished_run_of(*v)}
-    print(f"RQ3: {len(planned) - len(todo)}/{len(planned)} runs already trained; training {len(todo)}, "
-          f"{jobs} at a time; logs: {root / 'logs'}/<run>.log", flush=True)
-    if todo:
-        for path in {str(p) for _, cfg in todo.values() for p in policy_data_paths(cfg)}:  # cached before workers
-            print(f"data: {path}", flush=True)
-        run_tasks(_train_run, {k: (cfg, str(d), str(root / "logs" / f"{run_name(*k)}.log"))
-                               for k, (d, cfg) in todo.items()}, jobs, label="runs trained", name=lambda k: run_name(*k))
-    return [run_name(*k) for k in todo]
+    kept = kept_runs(planned, root, ecfgs, audit_key)
+    need = {}
+    for key, (run_dir, cfg) in planned.items():
+        name = run_name(*key)
+        need[key] = (key not in kept and not is_finished_run_of(run_dir, cfg),
+                     finished_evaluation(ecfgs[key], root / "eval" / name) is None,
+                     audit_key is not None and rq3_audit.read_cached(root / "diagnostics" / f"{name}.json",
+                                                                     audit_key) is None)
+    n = len(planned)
+    left = [n - sum(flags[i] for flags in need.values()) for i in range(3)]
+    todo = [k for k, flags in need.items() if any(flags)]
+    print(f"RQ3: {left[0]}/{n} runs trained" + (f" ({len(kept)} kept without weights)" if kept else "")
+          + f", {left[1]}/{n} evaluated" + (f", {left[2]}/{n} diagnosed" if audit_key is not None else "")
+          + f"; {len(todo)} run(s) to go, {jobs} at a time; logs: {root / 'logs'}/<run>.log", flush=True)
+    if not todo:
+        return [], [], []
+    for path in sorted({str(p) for k in todo if need[k][0] for p in policy_data_paths(planned[k][1])}):
+        print(f"data: {path}", flush=True)  # generated and cached before the workers start
+    bank = None
+    if any(need[k][2] for k in todo):  # one probe bank for every run, built before the workers start
+        bank = rq3_audit.ensure_bank(root, next(iter(planned.values()))[1], scale)
+    tasks = {}
+    for key in todo:
+        (run_dir, cfg), name = planned[key], run_name(*key)
+        train, evaluate, audit = need[key]
+        tasks[key] = (cfg, str(run_dir), ecfgs[key], str(root / "eval" / name), str(root / "logs" / f"{name}.log"),
+                      train, evaluate, (str(run_dir), key[0], str(bank), scale,
+                                        str(root / "diagnostics" / f"{name}.json"), audit_key) if audit else None)
+    run_tasks(_pipeline, tasks, jobs, label="runs done", name=lambda k: run_name(*k))
+    return [[run_name(*k) for k in todo if need[k][i]] for i in range(3)]
+
+
+def kept_runs(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) -> set:
+    """The planned runs whose results outlive their weights: a run folder of the planned config without
+    final weights (an `--export`ed study copied back) whose evaluation is finished and, under
+    diagnostics (`audit_key` not None), whose diagnostics are cached. They are read, not retrained;
+    a run missing any of it trains again (deterministically, so to the same weights)."""
+    from predroute.studies.rq3_audit import read_cached
+    from predroute.train.checkpoint import FINAL, WEIGHTS
+    from predroute.train.loop import CONFIG, config_differences
+
+    kept = set()
+    for key, (run_dir, cfg) in planned.items():
+        if (run_dir / FINAL / WEIGHTS).is_file() or not (run_dir / CONFIG).is_file() or config_differences(run_dir, cfg):
+            continue
+        name = run_name(*key)
+        if finished_evaluation(ecfgs[key], root / "eval" / name) is None:
+            continue
+        if audit_key is None or read_cached(root / "diagnostics" / f"{name}.json", audit_key) is not None:
+            kept.add(key)
+    return kept
 
 
 def _evaluate_run(cfg, eval_root: str, log: str) -> dict:
@@ -243,7 +321,9 @@ def _evaluate_run(cfg, eval_root: str, log: str) -> dict:
 
 
 def finished_evaluation(cfg, eval_root: Path) -> dict | None:
-    """The results.json of a finished evaluation of `cfg` in eval_root (same config, no episode left), else None."""
+    """The results.json of a finished evaluation of `cfg` in eval_root (same config, no episode left), else
+    None. The policy is compared by its run folder's name, so a study folder that moved (copied back
+    from an `--export`) reads its evaluations."""
     import json
 
     from predroute.eval.evaluate import plan
@@ -253,44 +333,27 @@ def finished_evaluation(cfg, eval_root: Path) -> dict | None:
     if not path.is_file():
         return None
     results = json.loads(path.read_text())
-    if results.get("config") != json_safe(asdict(cfg)) or plan(cfg, eval_root):
+    stored, wanted = dict(results.get("config") or {}), json_safe(asdict(cfg))
+    same_run = Path(str(stored.pop("policy", ""))).name == Path(wanted.pop("policy")).name
+    if not same_run or stored != wanted or plan(cfg, eval_root):
         return None
     return results
 
 
-def eval_config(run_dir: Path, trials: int, suites, conditions, backend: str, eval_seed: int, videos: int,
+def eval_config(run_dir: Path, cfg, trials: int, suites, conditions, backend: str, eval_seed: int, videos: int,
                 device: str, precision: str):
-    """The EvalConfig of one run's evaluation in this study (`evaluate_runs` and `study_status` alike)."""
+    """The EvalConfig of one run's evaluation in this study (`run_pipelines`, `kept_runs` and `study_status`
+    alike), from the run's training config `cfg`: its cameras are known without loading its weights."""
     from predroute.eval.evaluate import make_config
 
     return make_config(str(run_dir), None, suites, conditions, trials, eval_seed, None, backend, 0, videos, device,
-                       precision)
+                       precision, needs=(cfg.model.image_size, cfg.model.wrist))
 
 
-def evaluate_runs(planned: dict, root: Path, jobs: int, trials: int, suites, conditions, backend: str,
-                  eval_seed: int, videos: int, device: str, precision: str = "fp32") -> tuple[dict, list[str]]:
-    """({(variant, seed): {"cfg", "root", "results"}}, names evaluated now): every run's evaluation,
-    read where finished, else run (or resumed through its records) `jobs` at a time."""
-    from predroute.studies.workers import run_tasks
-
-    evals, todo = {}, {}
-    for key, (run_dir, _) in planned.items():
-        cfg = eval_config(run_dir, trials, suites, conditions, backend, eval_seed, videos, device, precision)
-        eval_root = root / "eval" / run_name(*key)
-        evals[key] = {"cfg": cfg, "root": eval_root, "results": finished_evaluation(cfg, eval_root)}
-        if evals[key]["results"] is None:
-            todo[key] = (cfg, str(eval_root), str(root / "logs" / f"{run_name(*key)}.log"))
-    print(f"RQ3: {len(planned) - len(todo)}/{len(planned)} evaluations already done; evaluating {len(todo)}, "
-          f"{jobs} at a time", flush=True)
-    if todo:
-        done = run_tasks(_evaluate_run, todo, jobs, label="evaluations done", name=lambda k: run_name(*k))
-        for key, results in done.items():
-            evals[key]["results"] = results
-    return evals, [run_name(*k) for k in todo]
+KEPT = "finished (weights not kept)"  # study_status's training state of a kept run (`kept_runs`)
 
 
-def study_status(planned: dict, root: Path, preset: str, trials: int, suites, conditions, backend: str,
-                 eval_seed: int, videos: int, device: str, precision: str) -> dict:
+def study_status(planned: dict, root: Path, ecfgs: dict, audit_key: dict, diagnostics: bool = True) -> dict:
     """{run name: {"training", "step", "steps", "episodes", "episodes_done", "evaluated", "diagnosed"}}: where
     each planned run stands, read from its folders (the newest checkpoint, the evaluation records, the
     diagnostics cache) without training or writing anything."""
@@ -299,21 +362,20 @@ def study_status(planned: dict, root: Path, preset: str, trials: int, suites, co
     from predroute.train.checkpoint import checkpoint_step, list_checkpoints
     from predroute.train.loop import config_differences, is_finished_run_of
 
-    scale = rq3_audit.SCALES[preset]
-    audit_key = rq3_audit.audit_key(scale, next(iter(planned.values()))[1].grasp)
+    kept = kept_runs(planned, root, ecfgs, audit_key if diagnostics else None)
     rows = {}
     for key, (run_dir, cfg) in planned.items():
         name = run_name(*key)
         checkpoints = list_checkpoints(run_dir)
-        step = cfg.steps if is_finished_run_of(run_dir, cfg) else checkpoint_step(checkpoints[-1]) if checkpoints else 0
+        finished = is_finished_run_of(run_dir, cfg) or key in kept
+        step = cfg.steps if finished else checkpoint_step(checkpoints[-1]) if checkpoints else 0
         differ = config_differences(run_dir, cfg)
-        training = ("another config: " + ", ".join(differ) if differ else "finished" if step == cfg.steps
-                    else f"checkpoint {step}/{cfg.steps}" if step else "not started")
+        training = ("another config: " + ", ".join(differ) if differ else KEPT if key in kept
+                    else "finished" if step == cfg.steps else f"checkpoint {step}/{cfg.steps}" if step else "not started")
         row = {"training": training, "step": step, "steps": cfg.steps, "episodes": None, "episodes_done": 0,
                "evaluated": False, "diagnosed": False}
-        if training == "finished":
-            ecfg = eval_config(run_dir, trials, suites, conditions, backend, eval_seed, videos, device, precision)
-            eval_root = root / "eval" / name
+        if finished:
+            ecfg, eval_root = ecfgs[key], root / "eval" / name
             left = sum(len(v) for v in plan(ecfg, eval_root).values())
             row["episodes"] = _episodes(ecfg)
             row["episodes_done"] = row["episodes"] - left
@@ -321,6 +383,61 @@ def study_status(planned: dict, root: Path, preset: str, trials: int, suites, co
             row["diagnosed"] = rq3_audit.read_cached(root / "diagnostics" / f"{name}.json", audit_key) is not None
         rows[name] = row
     return rows
+
+
+STUDY_OUTPUTS = ("table_1.md", "table_d1.md", "results.json", "summary.png", "anchored_index.png")
+EXPORT_MARK = "export.json"  # written into every export folder; an existing folder without it is not replaced
+
+
+def export_study(root: Path, ecfgs: dict, audit_key: dict | None, dest: Path) -> list[str]:
+    """Copy the study's weightless record into `dest` (replaced whole, through a temporary sibling): for every
+    planned run (`ecfgs`: {(variant, seed): its EvalConfig}) whose evaluation is finished (and, when `audit_key` is given, whose diagnostics are cached)
+    its run folder without checkpoints or final weights, its evaluation folder, its diagnostics and log;
+    and the study's tables, figures and results.json where written. Returns the exported run names."""
+    import json
+    import shutil
+
+    from predroute.provenance import git_commit
+    from predroute.studies.rq3_audit import read_cached
+    from predroute.train.checkpoint import CHECKPOINTS, FINAL
+
+    dest, root = Path(dest), Path(root)
+    if dest.resolve() == root.resolve() or root.resolve() in dest.resolve().parents:
+        raise UserError(f"--export {dest}: expected a folder outside the study folder {root}")
+    if dest.exists() and (not dest.is_dir() or (any(dest.iterdir()) and not (dest / EXPORT_MARK).is_file())):
+        raise UserError(f"--export {dest}: exists and is not an earlier export (no {EXPORT_MARK}); "
+                        "choose a new or empty folder")
+    names = []
+    for key in ecfgs:  # the planned runs of the planned config
+        name = run_name(*key)
+        cache = root / "diagnostics" / f"{name}.json"
+        if finished_evaluation(ecfgs[key], root / "eval" / name) is None or (
+                audit_key is not None and read_cached(cache, audit_key) is None):
+            continue
+        names.append(name)
+    tmp = dest.with_name(f".{dest.name}.export-tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name in names:
+        top = root / "runs" / name  # its checkpoints/ and final/ (the weights) stay behind
+        shutil.copytree(top, tmp / "runs" / name, ignore=lambda d, files, top=top: [
+            f for f in files if Path(d) == top and f in (CHECKPOINTS, FINAL)])
+        shutil.copytree(root / "eval" / name, tmp / "eval" / name)
+        for path in (root / "diagnostics" / f"{name}.json", root / "logs" / f"{name}.log"):
+            if path.is_file():
+                (tmp / path.parent.name).mkdir(exist_ok=True)
+                shutil.copy2(path, tmp / path.parent.name / path.name)
+    for name in (*STUDY_OUTPUTS, *AUDIT_OUTPUTS):
+        if (root / name).is_file():
+            shutil.copy2(root / name, tmp / name)
+    (tmp / EXPORT_MARK).write_text(json.dumps({"commit": git_commit(), "from": str(root), "runs": names}, indent=1) + "\n")
+    old = dest.with_name(f".{dest.name}.export-old")
+    shutil.rmtree(old, ignore_errors=True)
+    if dest.exists():
+        dest.rename(old)
+    tmp.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
+    return names
 
 
 def _episodes(ecfg) -> int:
@@ -337,7 +454,7 @@ def status_table(root: Path, rows: dict) -> str:
         evaluation = ("--" if r["episodes"] is None else "finished" if r["evaluated"]
                       else f"{r['episodes_done']}/{r['episodes']} episodes")
         lines.append(f"| {name} | {r['training']} | {evaluation} | {'cached' if r['diagnosed'] else '--'} |")
-    n, trained = len(rows), sum(r["training"] == "finished" for r in rows.values())
+    n, trained = len(rows), sum(r["training"] in ("finished", KEPT) for r in rows.values())
     evaluated, diagnosed = (sum(r[field] for r in rows.values()) for field in ("evaluated", "diagnosed"))
     lines += ["", f"{trained}/{n} trained, {evaluated}/{n} evaluated, {diagnosed}/{n} diagnosed"]
     return "\n".join(lines)

@@ -119,32 +119,6 @@ def read_cached(path: Path, key: dict) -> dict | None:
     return record if {k: record.pop(k, None) for k in key} == json.loads(json.dumps(key)) else None
 
 
-def _audit_logged(log: str, *args) -> dict:
-    from predroute.studies.rq3 import _logged
-
-    return _logged(log, audit_run, *args)
-
-
-def audit_runs(planned: dict, root: Path, preset: str, jobs: int) -> tuple[dict, list[str]]:
-    """({(variant, seed): record}, names audited now) for every planned (variant, seed) -> (run_dir, cfg)."""
-    from predroute.studies.rq3 import run_name
-    from predroute.studies.workers import run_tasks
-
-    scale = SCALES[preset]
-    first = next(iter(planned.values()))[1]
-    bank = ensure_bank(root, first, scale)
-    cache = lambda key: root / "diagnostics" / f"{run_name(*key)}.json"  # noqa: E731
-    key = audit_key(scale, first.grasp)
-    records = {k: read_cached(cache(k), key) for k in planned}
-    todo = {k: (str(root / "logs" / f"{run_name(*k)}.log"), str(d), k[0], str(bank), scale, str(cache(k)), key)
-            for k, (d, _) in planned.items() if records[k] is None}
-    print(f"RQ3: {len(planned) - len(todo)}/{len(planned)} runs already diagnosed (credit, layer probes); "
-          f"diagnosing {len(todo)}, {jobs} at a time", flush=True)
-    if todo:
-        records.update(run_tasks(_audit_logged, todo, jobs, label="runs diagnosed", name=lambda k: run_name(*k)))
-    return records, [run_name(*k) for k in todo]
-
-
 def _layers(records, field: str) -> list[str]:
     return sorted({layer for r in records if field in r for layer in r[field]}, key=int)
 
