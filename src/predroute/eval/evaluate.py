@@ -214,17 +214,21 @@ def check_grasp(run: str | None, backend) -> None:
                         f"grasp rule; evaluate it with --backend {backend_name(trained)}")
 
 
+def wanted(cfg: EvalConfig) -> dict[tuple[str, str], list[tuple[int, int]]]:
+    """{(suite, condition): [(task, trial), ...]}: every episode the evaluation runs, trial-major."""
+    backend = load_backend(cfg.backend)
+    return {(suite, cond): [(t, k) for k in range(cfg.trials) for t in range(backend.n_tasks(suite))]
+            for suite in cfg.suites for cond in cfg.conditions}
+
+
 def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, int]]]:
     """{(suite, condition): [(task, trial), ...] still to run} (finished records are skipped)."""
-    backend = load_backend(cfg.backend)
     todo = {}
-    for suite in cfg.suites:
-        for cond in cfg.conditions:
-            done = {(int(r["task"]), int(r["trial"])) for r in rec.read_records(rec.cell_path(root, suite, cond))}
-            want = [(t, k) for k in range(cfg.trials) for t in range(backend.n_tasks(suite))]
-            left = [e for e in want if e not in done]
-            if left:
-                todo[(suite, cond)] = left
+    for (suite, cond), want in wanted(cfg).items():
+        done = {(int(r["task"]), int(r["trial"])) for r in rec.read_records(rec.cell_path(root, suite, cond))}
+        left = [e for e in want if e not in done]
+        if left:
+            todo[(suite, cond)] = left
     return todo
 
 
@@ -345,8 +349,8 @@ def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1, make_policy: Callable |
 
     check_resume(cfg, root)
     todo = plan(cfg, root)
-    cells = [(s, c) for s in cfg.suites for c in cfg.conditions]
-    total = sum(load_backend(cfg.backend).n_tasks(s) for s in cfg.suites) * len(cfg.conditions) * cfg.trials
+    episodes = wanted(cfg)
+    cells, total = list(episodes), sum(map(len, episodes.values()))
     print(f"eval {cfg.policy}: {len(cells)} cells, {total} episodes ({total - sum(map(len, todo.values()))} "
           f"already done), episode limits {cfg.limits}", flush=True)
     start = time.perf_counter()

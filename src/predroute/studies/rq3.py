@@ -357,7 +357,7 @@ def study_status(planned: dict, root: Path, ecfgs: dict, audit_key: dict, diagno
     """{run name: {"training", "step", "steps", "episodes", "episodes_done", "evaluated", "diagnosed"}}: where
     each planned run stands, read from its folders (the newest checkpoint, the evaluation records, the
     diagnostics cache) without training or writing anything."""
-    from predroute.eval.evaluate import plan
+    from predroute.eval.evaluate import plan, wanted
     from predroute.studies import rq3_audit
     from predroute.train.checkpoint import checkpoint_step, list_checkpoints
     from predroute.train.loop import config_differences, is_finished_run_of
@@ -377,7 +377,7 @@ def study_status(planned: dict, root: Path, ecfgs: dict, audit_key: dict, diagno
         if finished:
             ecfg, eval_root = ecfgs[key], root / "eval" / name
             left = sum(len(v) for v in plan(ecfg, eval_root).values())
-            row["episodes"] = _episodes(ecfg)
+            row["episodes"] = sum(len(v) for v in wanted(ecfg).values())
             row["episodes_done"] = row["episodes"] - left
             row["evaluated"] = finished_evaluation(ecfg, eval_root) is not None
             row["diagnosed"] = rq3_audit.read_cached(root / "diagnostics" / f"{name}.json", audit_key) is not None
@@ -438,13 +438,6 @@ def export_study(root: Path, ecfgs: dict, audit_key: dict | None, dest: Path) ->
     tmp.rename(dest)
     shutil.rmtree(old, ignore_errors=True)
     return names
-
-
-def _episodes(ecfg) -> int:
-    from predroute.eval.protocol import load_backend
-
-    backend = load_backend(ecfg.backend)
-    return sum(backend.n_tasks(suite) for suite in ecfg.suites) * len(ecfg.conditions) * ecfg.trials
 
 
 def status_table(root: Path, rows: dict) -> str:
