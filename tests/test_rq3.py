@@ -335,3 +335,36 @@ def test_export_refuses_a_folder_it_would_clobber(study, tmp_path):
         rq3.main(**kw, export=str(out / "export"))
     with pytest.raises(UserError, match="--status / --export"):
         rq3.main(**kw, export=str(tmp_path / "x"), status=True)
+
+
+def test_generated_demonstrations_instructions_are_read_from_their_tasks(study):
+    """Figure D.2's instructions without the files (training_instructions) are the files' own, in order."""
+    from predroute.data.hdf5 import describe
+    from predroute.policies.data import policy_data_paths
+
+    cfg = rq3.run_config("smoke", "none", SEEDS[0], None, "strict")
+    in_files = list(dict.fromkeys(info.instruction for p in policy_data_paths(cfg) for info in describe(p)))
+    assert len(in_files) > 1 and rq3.training_instructions(cfg) == in_files
+
+
+def test_the_committed_cpu_export_is_read_at_head_and_gives_its_tables(tmp_path, monkeypatch):
+    """docs/results/rq3_cpu/study, copied into an --out, is read by the code at HEAD: nothing trains,
+    evaluates, diagnoses or generates demonstrations, and every committed table comes out byte for byte."""
+    import shutil
+    from pathlib import Path
+
+    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / "rq3_cpu" / "study"
+    names = json.loads((committed / "export.json").read_text())["runs"]
+    keys = [name.rsplit("_seed", 1) for name in names]
+    variants = list(dict.fromkeys(v for v, _ in keys))
+    seeds = sorted({int(s) for _, s in keys})
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("PREDROUTE_CACHE", str(cache))
+    out = tmp_path / "rq3"
+    shutil.copytree(committed, out)
+    res = rq3.main(preset="cpu", seeds=seeds, variants=variants, grasp="centring", out=str(out), jobs=1)
+    assert res["study"]["trained_now"] == res["study"]["evaluated_now"] == res["study"]["audited_now"] == []
+    assert not cache.exists() or not any(cache.rglob("*"))  # no demonstrations were generated
+    for table in ("table_1.md", "table_d1.md", "table_d3.md", "table_d4.md"):
+        assert (out / table).read_text() == (committed / table).read_text(), table
+    assert res["table_1"] == json.loads((committed / "results.json").read_text())["table_1"]

@@ -524,10 +524,17 @@ def plot_summary(results: dict, evals: dict, variants, seeds, conditions, path: 
 
 
 def training_instructions(cfg) -> list[str]:
-    """The distinct instructions of the demonstrations a policy config trains on, in file order."""
+    """The distinct instructions of the demonstrations a policy config trains on, in file order. For the
+    generated tabletop demonstrations (no `cfg.data`) they are their tasks' instructions, in the files'
+    order (suite, then task), read from the task definitions: a study whose runs are all finished or
+    kept (`kept_runs`) writes its tables without generating the demonstrations."""
     from predroute.data.hdf5 import describe
     from predroute.policies.data import policy_data_paths
 
+    if cfg.data is None:
+        from predroute.data.tabletop import SUITES
+
+        return list(dict.fromkeys(task.instruction for suite in cfg.data_suites for task in SUITES[suite]))
     return list(dict.fromkeys(info.instruction for path in policy_data_paths(cfg) for info in describe(path)))
 
 
