@@ -390,10 +390,12 @@ EXPORT_MARK = "export.json"  # written into every export folder; an existing fol
 
 
 def export_study(root: Path, ecfgs: dict, audit_key: dict | None, dest: Path) -> list[str]:
-    """Copy the study's weightless record into `dest` (replaced whole, through a temporary sibling): for every
-    planned run (`ecfgs`: {(variant, seed): its EvalConfig}) whose evaluation is finished (and, when `audit_key` is given, whose diagnostics are cached)
-    its run folder without checkpoints or final weights, its evaluation folder, its diagnostics and log;
-    and the study's tables, figures and results.json where written. Returns the exported run names."""
+    """Copy the study's weightless record into `dest` (replaced whole, through a temporary sibling).
+
+    For every planned run (`ecfgs`: {(variant, seed): its EvalConfig}) whose evaluation is finished (and,
+    when `audit_key` is given, whose diagnostics are cached): its run folder without checkpoints or final
+    weights, its evaluation folder, its diagnostics and its log. Then the study's tables, figures and
+    results.json, as last written. Returns the exported run names."""
     import json
     import shutil
 
