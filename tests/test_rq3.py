@@ -362,7 +362,10 @@ def test_the_committed_cpu_export_is_read_at_head_and_gives_its_tables(tmp_path,
     monkeypatch.setenv("PREDROUTE_CACHE", str(cache))
     out = tmp_path / "rq3"
     shutil.copytree(committed, out)
-    res = rq3.main(preset="cpu", seeds=seeds, variants=variants, grasp="centring", out=str(out), jobs=1)
+    kw = dict(preset="cpu", seeds=seeds, variants=variants, grasp="centring", out=str(out), jobs=1)
+    rows = rq3.main(**kw, status=True)["status"]  # first, so a missing file fails here instead of retraining
+    assert all(r["training"] == rq3.KEPT and r["evaluated"] and r["diagnosed"] for r in rows.values()), rows
+    res = rq3.main(**kw)
     assert res["study"]["trained_now"] == res["study"]["evaluated_now"] == res["study"]["audited_now"] == []
     assert not cache.exists() or not any(cache.rglob("*"))  # no demonstrations were generated
     for table in ("table_1.md", "table_d1.md", "table_d3.md", "table_d4.md"):
