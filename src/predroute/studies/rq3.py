@@ -147,9 +147,10 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         check_run_configs(planned)
     ecfgs = {k: eval_config(run_dir, cfg, trials, suites, conditions, backend, eval_seed, videos, device, precision)
              for k, (run_dir, cfg) in planned.items() if not config_differences(run_dir, cfg)}  # all, once checked
-    audit_key = rq3_audit.audit_key(rq3_audit.SCALES[preset], grasp) if diagnostics else None
+    diagnostics_key = rq3_audit.audit_key(rq3_audit.SCALES[preset], grasp)  # status shows caches either way
+    audit_key = diagnostics_key if diagnostics else None
     if status:
-        rows = study_status(planned, root, ecfgs, rq3_audit.audit_key(rq3_audit.SCALES[preset], grasp), diagnostics)
+        rows = study_status(planned, root, ecfgs, diagnostics_key, diagnostics)
         print(status_table(root, rows))
         return {"status": rows}
     if export:
