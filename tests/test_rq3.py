@@ -301,6 +301,7 @@ def test_an_exported_study_copied_back_is_read_not_retrained(study, tmp_path):
     assert not (dest / "stale.txt").exists() and json.loads((dest / "export.json").read_text())["runs"]
     assert not list(dest.rglob("*.safetensors")) and not list(dest.rglob("checkpoints"))
     assert not list(dest.rglob("*.npz"))  # no probe bank: rebuilt (seeded) only if a run is diagnosed again
+    assert list((out / "runs").rglob(".lock")) and not list(dest.rglob(".lock"))  # training locks stay behind
     for table in ("table_1.md", "table_d1.md", "table_d3.md", "table_d4.md"):
         assert (dest / table).read_text() == (out / table).read_text()
 

@@ -266,10 +266,8 @@ def run_pipelines(planned: dict, root: Path, ecfgs: dict, scale, audit_key: dict
     need = {}
     for key, (run_dir, cfg) in planned.items():
         name = run_name(*key)
-        need[key] = (key not in kept and not is_finished_run_of(run_dir, cfg),
-                     finished_evaluation(ecfgs[key], root / "eval" / name) is None,
-                     audit_key is not None and rq3_audit.read_cached(root / "diagnostics" / f"{name}.json",
-                                                                     audit_key) is None)
+        evaluated, diagnosed = run_products(root, name, ecfgs[key], audit_key)
+        need[key] = (key not in kept and not is_finished_run_of(run_dir, cfg), not evaluated, not diagnosed)
     n = len(planned)
     left = [n - sum(flags[i] for flags in need.values()) for i in range(3)]
     todo = [k for k, flags in need.items() if any(flags)]
@@ -299,7 +297,6 @@ def kept_runs(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) ->
     final weights (an `--export`ed study copied back) whose evaluation is finished and, under
     diagnostics (`audit_key` not None), whose diagnostics are cached. They are read, not retrained;
     a run missing any of it trains again (deterministically, so to the same weights)."""
-    from predroute.studies.rq3_audit import read_cached
     from predroute.train.checkpoint import FINAL, WEIGHTS
     from predroute.train.loop import CONFIG, config_differences
 
@@ -307,12 +304,20 @@ def kept_runs(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) ->
     for key, (run_dir, cfg) in planned.items():
         if (run_dir / FINAL / WEIGHTS).is_file() or not (run_dir / CONFIG).is_file() or config_differences(run_dir, cfg):
             continue
-        name = run_name(*key)
-        if finished_evaluation(ecfgs[key], root / "eval" / name) is None:
-            continue
-        if audit_key is None or read_cached(root / "diagnostics" / f"{name}.json", audit_key) is not None:
+        if all(run_products(root, run_name(*key), ecfgs[key], audit_key)):
             kept.add(key)
     return kept
+
+
+def run_products(root: Path, name: str, ecfg, audit_key: dict | None) -> tuple[bool, bool]:
+    """(evaluated, diagnosed): whether run `name`'s evaluation of `ecfg` is finished in the study folder
+    `root`, and whether its diagnostics of `audit_key` are cached there (True when diagnostics are off,
+    `audit_key` None: nothing is wanted). `kept_runs`, `run_pipelines` and `export_study` all ask this."""
+    from predroute.studies.rq3_audit import read_cached
+
+    evaluated = finished_evaluation(ecfg, root / "eval" / name) is not None
+    diagnosed = audit_key is None or read_cached(root / "diagnostics" / f"{name}.json", audit_key) is not None
+    return evaluated, diagnosed
 
 
 def _evaluate_run(cfg, eval_root: str, log: str) -> dict:
@@ -359,7 +364,6 @@ def study_status(planned: dict, root: Path, ecfgs: dict, audit_key: dict, diagno
     each planned run stands, read from its folders (the newest checkpoint, the evaluation records, the
     diagnostics cache) without training or writing anything."""
     from predroute.eval.evaluate import plan, wanted
-    from predroute.studies import rq3_audit
     from predroute.train.checkpoint import checkpoint_step, list_checkpoints
     from predroute.train.loop import config_differences, is_finished_run_of
 
@@ -380,8 +384,7 @@ def study_status(planned: dict, root: Path, ecfgs: dict, audit_key: dict, diagno
             left = sum(len(v) for v in plan(ecfg, eval_root).values())
             row["episodes"] = sum(len(v) for v in wanted(ecfg).values())
             row["episodes_done"] = row["episodes"] - left
-            row["evaluated"] = finished_evaluation(ecfg, eval_root) is not None
-            row["diagnosed"] = rq3_audit.read_cached(root / "diagnostics" / f"{name}.json", audit_key) is not None
+            row["evaluated"], row["diagnosed"] = run_products(root, name, ecfg, audit_key)
         rows[name] = row
     return rows
 
@@ -394,15 +397,15 @@ def export_study(root: Path, ecfgs: dict, audit_key: dict | None, dest: Path) ->
     """Copy the study's weightless record into `dest` (replaced whole, through a temporary sibling).
 
     For every planned run (`ecfgs`: {(variant, seed): its EvalConfig}) whose evaluation is finished (and,
-    when `audit_key` is given, whose diagnostics are cached): its run folder without checkpoints or final
-    weights, its evaluation folder, its diagnostics and its log. Then the study's tables, figures and
+    when `audit_key` is given, whose diagnostics are cached; `run_products`): its run folder without
+    checkpoints, final weights or its training lock, its evaluation folder, its diagnostics and its log. Then the study's tables, figures and
     results.json, as last written. Returns the exported run names."""
     import json
     import shutil
 
     from predroute.provenance import git_commit
-    from predroute.studies.rq3_audit import read_cached
     from predroute.train.checkpoint import CHECKPOINTS, FINAL
+    from predroute.train.runlock import LOCK
 
     dest, root = Path(dest), Path(root)
     if dest.resolve() == root.resolve() or root.resolve() in dest.resolve().parents:
@@ -410,21 +413,15 @@ def export_study(root: Path, ecfgs: dict, audit_key: dict | None, dest: Path) ->
     if dest.exists() and (not dest.is_dir() or (any(dest.iterdir()) and not (dest / EXPORT_MARK).is_file())):
         raise UserError(f"--export {dest}: exists and is not an earlier export (no {EXPORT_MARK}); "
                         "choose a new or empty folder")
-    names = []
-    for key in ecfgs:  # the planned runs of the planned config
-        name = run_name(*key)
-        cache = root / "diagnostics" / f"{name}.json"
-        if finished_evaluation(ecfgs[key], root / "eval" / name) is None or (
-                audit_key is not None and read_cached(cache, audit_key) is None):
-            continue
-        names.append(name)
+    names = [run_name(*key) for key in ecfgs  # the planned runs of the planned config
+             if all(run_products(root, run_name(*key), ecfgs[key], audit_key))]
     tmp = dest.with_name(f".{dest.name}.export-tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     for name in names:
         top = root / "runs" / name  # its checkpoints/ and final/ (the weights) stay behind
         shutil.copytree(top, tmp / "runs" / name, ignore=lambda d, files, top=top: [
-            f for f in files if Path(d) == top and f in (CHECKPOINTS, FINAL)])
+            f for f in files if Path(d) == top and f in (CHECKPOINTS, FINAL, LOCK)])
         shutil.copytree(root / "eval" / name, tmp / "eval" / name)
         for path in (root / "diagnostics" / f"{name}.json", root / "logs" / f"{name}.log"):
             if path.is_file():
