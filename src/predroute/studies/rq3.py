@@ -468,6 +468,7 @@ def write_outputs(root: Path, results: dict, evals: dict, variants, seeds) -> No
     from predroute.eval import tables
 
     cfg = next(iter(evals.values()))["cfg"]
+    title = f"RQ3, {len(seeds)} seed" + "s" * (len(seeds) != 1)
     note = (f"Success (%) over {len(seeds)} training seed(s) ({', '.join(map(str, seeds))}), "
             f"{results['study']['preset']} preset: LIBERO mean, Position and PRO mean are mean ± sample std over "
             f"seeds, the other columns seed means; retention a fraction. {cfg.trials} trial(s) per task, evaluation "
@@ -478,9 +479,9 @@ def write_outputs(root: Path, results: dict, evals: dict, variants, seeds) -> No
     paper = ["", "**Paper** (Table 1, pi0.5 on LIBERO / LIBERO-PRO, three seeds, M = N = 256):", "",
              "| Variant | LIBERO mean | Lang. | Position | Object | Task | Env. | PRO mean | Ret. |",
              "|---|" + "---:|" * 8] + [f"| {LABELS[v]} | " + " | ".join(PAPER_T1[v]) + " |" for v in variants]
-    atomic_text(root / "table_1.md", tables.seed_rows_1(f"RQ3, {len(seeds)} seeds", rows, note) + "\n".join(paper) + "\n")
+    atomic_text(root / "table_1.md", tables.seed_rows_1(title, rows, note) + "\n".join(paper) + "\n")
     blocks = {LABELS[v]: [evals[v, s]["results"]["success"] for s in seeds] for v in variants}
-    atomic_text(root / "table_d1.md", tables.seed_blocks_d1(f"RQ3, {len(seeds)} seeds", blocks, cfg.conditions, note))
+    atomic_text(root / "table_d1.md", tables.seed_blocks_d1(title, blocks, cfg.conditions, note))
     atomic_json(root / "results.json", results, indent=1)
     plot_summary(results, evals, variants, seeds, cfg.conditions, root / "summary.png")
     plot_anchored_index(results["offsets"], root / "anchored_index.png")
