@@ -398,8 +398,8 @@ def export_study(root: Path, ecfgs: dict, audit_key: dict | None, dest: Path) ->
 
     For every planned run (`ecfgs`: {(variant, seed): its EvalConfig}) whose evaluation is finished (and,
     when `audit_key` is given, whose diagnostics are cached; `run_products`): its run folder without
-    checkpoints, final weights or its training lock, its evaluation folder, its diagnostics and its log. Then the study's tables, figures and
-    results.json, as last written. Returns the exported run names."""
+    checkpoints, final weights or its training lock, its evaluation folder, its diagnostics and its log.
+    Then the study's tables, figures and results.json, as last written. Returns the exported run names."""
     import json
     import shutil
 
