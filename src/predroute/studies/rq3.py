@@ -262,11 +262,11 @@ def run_pipelines(planned: dict, root: Path, ecfgs: dict, scale, audit_key: dict
     from predroute.studies.workers import run_tasks
     from predroute.train.loop import is_finished_run_of
 
-    kept = kept_runs(planned, root, ecfgs, audit_key)
+    products = study_products(planned, root, ecfgs, audit_key)
+    kept = kept_runs(planned, products)
     need = {}
     for key, (run_dir, cfg) in planned.items():
-        name = run_name(*key)
-        evaluated, diagnosed = run_products(root, name, ecfgs[key], audit_key)
+        evaluated, diagnosed = products[key]
         need[key] = (key not in kept and not is_finished_run_of(run_dir, cfg), not evaluated, not diagnosed)
     n = len(planned)
     left = [n - sum(flags[i] for flags in need.values()) for i in range(3)]
@@ -292,27 +292,29 @@ def run_pipelines(planned: dict, root: Path, ecfgs: dict, scale, audit_key: dict
     return [[run_name(*k) for k in todo if need[k][i]] for i in range(3)]
 
 
-def kept_runs(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) -> set:
+def kept_runs(planned: dict, products: dict) -> set:
     """The planned runs whose results outlive their weights: a run folder of the planned config without
-    final weights (an `--export`ed study copied back) whose evaluation is finished and, under
-    diagnostics (`audit_key` not None), whose diagnostics are cached. They are read, not retrained;
-    a run missing any of it trains again (deterministically, so to the same weights)."""
+    final weights (an `--export`ed study copied back) whose products (`study_products`: evaluation
+    finished, diagnostics cached or not wanted) are all there. They are read, not retrained; a run
+    missing any of it trains again (deterministically, so to the same weights)."""
     from predroute.train.checkpoint import FINAL, WEIGHTS
     from predroute.train.loop import CONFIG, config_differences
 
-    kept = set()
-    for key, (run_dir, cfg) in planned.items():
-        if (run_dir / FINAL / WEIGHTS).is_file() or not (run_dir / CONFIG).is_file() or config_differences(run_dir, cfg):
-            continue
-        if all(run_products(root, run_name(*key), ecfgs[key], audit_key)):
-            kept.add(key)
-    return kept
+    return {key for key, (run_dir, cfg) in planned.items()
+            if all(products[key]) and not (run_dir / FINAL / WEIGHTS).is_file() and (run_dir / CONFIG).is_file()
+            and not config_differences(run_dir, cfg)}
+
+
+def study_products(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) -> dict:
+    """{(variant, seed): (evaluated, diagnosed)} for every planned run (`run_products`), read once per call
+    and passed on to `kept_runs`."""
+    return {key: run_products(root, run_name(*key), ecfgs[key], audit_key) for key in planned}
 
 
 def run_products(root: Path, name: str, ecfg, audit_key: dict | None) -> tuple[bool, bool]:
     """(evaluated, diagnosed): whether run `name`'s evaluation of `ecfg` is finished in the study folder
     `root`, and whether its diagnostics of `audit_key` are cached there (True when diagnostics are off,
-    `audit_key` None: nothing is wanted). `kept_runs`, `run_pipelines` and `export_study` all ask this."""
+    `audit_key` None: nothing is wanted). `study_products` and `export_study` ask this."""
     from predroute.studies.rq3_audit import read_cached
 
     evaluated = finished_evaluation(ecfg, root / "eval" / name) is not None
@@ -367,7 +369,8 @@ def study_status(planned: dict, root: Path, ecfgs: dict, audit_key: dict, diagno
     from predroute.train.checkpoint import checkpoint_step, list_checkpoints
     from predroute.train.loop import config_differences, is_finished_run_of
 
-    kept = kept_runs(planned, root, ecfgs, audit_key if diagnostics else None)
+    products = study_products(planned, root, ecfgs, audit_key)
+    kept = kept_runs(planned, {k: (e, d or not diagnostics) for k, (e, d) in products.items()})
     rows = {}
     for key, (run_dir, cfg) in planned.items():
         name = run_name(*key)
@@ -381,10 +384,10 @@ def study_status(planned: dict, root: Path, ecfgs: dict, audit_key: dict, diagno
                "evaluated": False, "diagnosed": False}
         if finished:
             ecfg, eval_root = ecfgs[key], root / "eval" / name
-            left = sum(len(v) for v in plan(ecfg, eval_root).values())
+            row["evaluated"], row["diagnosed"] = products[key]
+            left = 0 if row["evaluated"] else sum(len(v) for v in plan(ecfg, eval_root).values())
             row["episodes"] = sum(len(v) for v in wanted(ecfg).values())
             row["episodes_done"] = row["episodes"] - left
-            row["evaluated"], row["diagnosed"] = run_products(root, name, ecfg, audit_key)
         rows[name] = row
     return rows
 
