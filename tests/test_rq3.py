@@ -369,6 +369,9 @@ def test_the_committed_cpu_export_is_read_at_head_and_gives_its_tables(tmp_path,
     res = rq3.main(**kw)
     assert res["study"]["trained_now"] == res["study"]["evaluated_now"] == res["study"]["audited_now"] == []
     assert not cache.exists() or not any(cache.rglob("*"))  # no demonstrations were generated
-    for table in ("table_1.md", "table_d1.md", "table_d3.md", "table_d4.md"):
+    tables = sorted(path.name for path in out.glob("table_*.md"))  # table_d5.md with both M = N variants
+    assert tables == sorted(path.name for path in committed.glob("table_*.md"))
+    assert {"table_1.md", "table_d1.md", "table_d3.md", "table_d4.md"} <= set(tables)
+    for table in tables:
         assert (out / table).read_text() == (committed / table).read_text(), table
     assert res["table_1"] == json.loads((committed / "results.json").read_text())["table_1"]
