@@ -19,6 +19,7 @@ import argparse
 import numpy as np
 import torch
 
+from predroute.diagnostics.credit import region_index
 from predroute.diagnostics.policy_audit import load_bank
 from predroute.errors import UserError
 from predroute.policies.model import key_mask
@@ -33,9 +34,7 @@ def attention_shares(run: str, bank, rows: np.ndarray, grid: int = 4, batch: int
     if m != n:
         raise UserError(f"{run}: special_attention needs an M = N policy (special_full, anchored_full); "
                         f"this one has {m} special tokens for {n} patches")
-    side = int(round(n ** 0.5))
-    cell = side // grid
-    region = torch.tensor([(i // side // cell) * grid + (i % side) // cell for i in range(n)])
+    region = region_index(n, grid)  # Table D.3's regions (the credit protocol's)
     same = (region[:, None] == region[None, :]).float()  # (M = N, N)
     tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions[rows]]))
     states = torch.from_numpy(runner.state_inputs({"state": bank.states[rows], "state_before": bank.states[rows]}))

@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 
 from predroute.routing import draw_permutation
+from predroute.targets import region_index as targets_region_index
 
 Terms = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]  # (obs_t, obs_th) -> (acts (B,N,D), loss (B,Nt))
 
@@ -48,9 +49,7 @@ def region_index(n: int, grid: int) -> Tensor:
     side = math.isqrt(n)
     if side * side != n or side % grid:
         raise ValueError(f"{n} cells do not form a square grid divisible into {grid}x{grid} regions")
-    s = side // grid
-    rows, cols = torch.arange(n) // side, torch.arange(n) % side
-    return (rows // s) * grid + cols // s
+    return targets_region_index(side, grid * grid)
 
 
 def region_masks(n: int, grid: int) -> Tensor:
