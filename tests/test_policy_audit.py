@@ -204,6 +204,92 @@ def test_layer_features_read_the_prefix_at_each_layer(bank):
     assert set(scores) == {0, 2} and all(np.isfinite(v) for s in scores.values() for v in s.values())
 
 
+# ----------------------------------------------------------------------------- special-token attention
+
+
+def test_attention_shares_of_planted_weights():
+    n, b, h, extra = 64, 3, 2, 12  # an 8 x 8 patch grid: 4 patches per region of the 4 x 4 grid
+    region = pa_region(n)
+
+    def weights(main: torch.Tensor, off_main: float = 0.0) -> torch.Tensor:
+        """(N, N) rows over the main patches, scaled to 1 - off_main, the rest spread over extra keys."""
+        rows = main / main.sum(-1, keepdim=True) * (1 - off_main)
+        tail = torch.full((n, extra), off_main / extra)
+        return torch.cat((rows, tail), -1).expand(b, h, n, n + extra)
+
+    own = pa.attention_shares(weights(torch.eye(n)), n)
+    assert torch.allclose(own["own_patch"], torch.ones(b)) and torch.allclose(own["same_region"], torch.ones(b))
+    even = pa.attention_shares(weights(torch.ones(n, n), off_main=0.5), n)
+    assert torch.allclose(even["same_region"], torch.full((b,), 1 / 16))
+    assert torch.allclose(even["own_patch"], torch.full((b,), 1 / n))
+    assert torch.allclose(even["on_main"], torch.full((b,), 0.5))
+    in_region = pa.attention_shares(weights((region[:, None] == region[None, :]).float()), n)
+    assert torch.allclose(in_region["same_region"], torch.ones(b))
+    assert torch.allclose(in_region["own_patch"], torch.full((b,), 0.25))
+    # patch k + 1 (row-major) shares k's 2 x 2 region when k's column is even: half the patches
+    neighbour = pa.attention_shares(weights(torch.eye(n).roll(1, dims=1)), n)
+    assert torch.allclose(neighbour["own_patch"], torch.zeros(b))
+    assert torch.allclose(neighbour["same_region"], torch.full((b,), 0.5))
+    with pytest.raises(ValueError, match="expected"):
+        pa.attention_shares(torch.ones(b, h, 16, n), n)
+
+
+def pa_region(n: int) -> torch.Tensor:
+    from predroute.diagnostics.credit import region_index
+
+    return region_index(n, 4)
+
+
+def runner_for(model, bank):
+    from predroute.policies.normalize import quantile_stats
+    from predroute.policies.runner import PolicyRunner
+    from predroute.policies.tokenizer import WordTokenizer
+
+    tok = WordTokenizer.fit(list(bank.instructions), SMOKE.max_lang, SMOKE.vocab_size)
+    return PolicyRunner(model, tok, {"actions": quantile_stats(np.eye(7)), "state": quantile_stats(bank.states)})
+
+
+def test_run_special_records_the_attention_it_applies(bank):
+    m = policy("anchored_full")
+    runner = runner_for(m, bank)
+    tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions[:5]]))
+    states = torch.from_numpy(runner.state_inputs({"state": bank.states[:5], "state_before": bank.states[:5]}))
+    with torch.no_grad():
+        main, _, _, kv, valid, pos = m._encode(bank.images[:5], tokens, states, bank.wrist[:5])
+        special = m.interface.special(5)
+        plain = m.run_special(special, kv, valid, pos[1])
+        weights: list = []
+        recorded = m.run_special(special, kv, valid, pos[1], attention=weights)
+    torch.testing.assert_close(recorded, plain, atol=1e-5, rtol=1e-5)  # the explicit path is SDPA's
+    assert len(weights) == SMOKE.depth
+    m_special = SMOKE.num_patches
+    for w in weights:
+        assert w.shape == (5, SMOKE.heads, m_special, valid.shape[1] + m_special)
+        torch.testing.assert_close(w.sum(-1), torch.ones(w.shape[:3]))
+        assert (w[..., :valid.shape[1]][~valid[:, None, None, :].expand_as(w[..., :valid.shape[1]])] == 0).all()
+
+
+def test_special_attention_of_a_query_free_block_is_spread_evenly(bank):
+    m = policy("special_full")
+    n = SMOKE.num_patches
+    with torch.no_grad():  # block 1's queries are zero: it attends uniformly over every valid key
+        m.blocks[0].attn.qkv.weight[:SMOKE.width].zero_()
+        m.blocks[0].attn.qkv.bias[:SMOKE.width].zero_()
+    runner = runner_for(m, bank)
+    rows = np.arange(len(bank))
+    shares = pa.special_attention(runner, bank, rows=rows, batch=7)
+    assert len(shares["same_region"]) == SMOKE.depth
+    tokens = runner.tokenizer.encode([str(s) for s in bank.instructions])
+    n_keys = 2 * n + (tokens != 0).sum(1) + 1 + n  # both cameras, the prompt, the state, the special tokens
+    assert shares["on_main"][0] == pytest.approx(float(np.mean(n / n_keys)), rel=1e-5)
+    assert shares["same_region"][0] == pytest.approx(1 / 16, rel=1e-5)  # N = 16: one patch per region
+    assert shares["own_patch"][0] == pytest.approx(1 / n, rel=1e-5)
+    unperturbed = np.nonzero(bank.condition == "none")[0]
+    assert pa.special_attention(runner, bank) == pa.special_attention(runner, bank, rows=unperturbed)
+    with pytest.raises(UserError, match="M = N"):
+        pa.special_attention(runner_for(policy("vision"), bank), bank)  # no special tokens
+
+
 # ----------------------------------------------------------------------------- the association
 
 

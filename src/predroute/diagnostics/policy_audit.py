@@ -13,6 +13,11 @@ Public API (what `predroute study rq3` calls):
   come from the run's own training data (`credit_batches`). -> {"interface", "grid", "chance",
   "n_samples", "layers": {l: {"same_region_share", "shuffled_reference_share", "centered_grad_rank",
   "undefined_samples"}}}.
+- `special_attention(policy, bank, rows=None, grid=4) -> {"same_region", "own_patch", "on_main"}`
+  The instrument check behind D.3's special-token rows: per prefix block, where an M = N policy's
+  special tokens attend over the main patches (`attention_shares` of the attention probabilities that
+  `VLAPolicy.run_special(..., attention=[])` records): the share on their own patch's region (chance
+  1/16) and on their own patch (chance 1/N). `benchmarks/special_attention.py` prints it for runs.
 - `frame_bank(size, wrist, suites, conditions, ...) -> FrameBank`
   The probe frame bank shared by every checkpoint (Appendix D.4): seeded tabletop episodes of the
   unperturbed, `position` and `environment` conditions, `frames_per_episode` frames each, with the four
@@ -205,6 +210,66 @@ def credit_table(results: dict[str, dict]) -> str:
     return "\n".join([f"| Same-region share | {cols} |", rule, *rows("same_region_share"), "",
                       f"| Centered gradient rank | {cols} |", rule, *rows("centered_grad_rank")]) + \
         f"\n\nChance {first['chance']:.4f}; samples: {', '.join(str(r['n_samples']) for r in results.values())}.\n"
+
+
+# ----------------------------------------------------------------------------- special-token attention
+
+
+def attention_shares(weights: Tensor, n: int, grid: int = 4) -> dict[str, Tensor]:
+    """Where M = N special tokens attend, per sample: weights (B, heads, N, Lk), one block's attention
+    probabilities with the N main-camera patches at keys 0..N-1 (`VLAPolicy.run_special(attention=...)`).
+
+    The head-mean attention of special token k on the main patches is split into the share on patch
+    k's region of the grid x grid regions (`credit.region_index`; chance 1/grid^2 when spread evenly
+    over the patches) and on patch k itself (chance 1/N), both relative to its attention on the main
+    patches, then averaged over k. -> {"same_region", "own_patch", "on_main"}: (B,) float.
+    """
+    from predroute.diagnostics.credit import region_index
+
+    if weights.ndim != 4 or weights.shape[2] != n or weights.shape[3] < n:
+        raise ValueError(f"attention weights {tuple(weights.shape)}: expected (B, heads, {n}, >= {n})")
+    region = region_index(n, grid).to(weights.device)
+    same = (region[:, None] == region[None, :]).to(weights.dtype)  # (N, N)
+    on_main = weights[..., :n].mean(1)  # (B, N special, N patches)
+    total = on_main.sum(-1)
+    return {"same_region": ((on_main * same).sum(-1) / total).mean(1),
+            "own_patch": (torch.diagonal(on_main, dim1=1, dim2=2) / total).mean(1),
+            "on_main": total.mean(1)}
+
+
+def special_attention(policy, bank: FrameBank, rows: np.ndarray | None = None, grid: int = 4,
+                      batch: int = 64) -> dict[str, list[float]]:
+    """Per prefix block, the mean over `rows` of the bank (default: its unperturbed frames) of
+    `attention_shares` of an M = N special-token policy (a PolicyRunner or a run directory): the
+    instrument check behind Table D.3's special-token rows. The credit share of a route can leave
+    chance only if its special tokens' attention does. -> {"same_region", "own_patch", "on_main"}:
+    lists of depth floats."""
+    runner = _as_runner(policy)
+    model = runner.model
+    n, m = model.cfg.num_patches, model.cfg.n_special
+    if m != n:
+        raise UserError(f"special attention needs an M = N special-token policy (special_full, anchored_full); "
+                        f"this one ({model.cfg.interface}) has {m} special tokens for {n} patches")
+    if model.cfg.wrist and bank.wrist is None:
+        raise UserError("special attention: this policy reads the wrist camera; the frame bank has none")
+    rows = np.nonzero(bank.condition == "none")[0] if rows is None else np.asarray(rows)
+    if not len(rows):
+        raise UserError("special attention: no frames (the bank has no unperturbed 'none' frames)")
+    tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions[rows]]))
+    states = torch.from_numpy(runner.state_inputs({"state": bank.states[rows], "state_before": bank.states[rows]}))
+    sums = {key: torch.zeros(model.cfg.depth, dtype=torch.float64) for key in ("same_region", "own_patch", "on_main")}
+    model.eval()
+    with torch.no_grad():
+        for start in range(0, len(rows), batch):
+            idx, sl = rows[start:start + batch], slice(start, start + batch)
+            wrist = bank.wrist[idx] if model.cfg.wrist else None
+            main, _, _, kv, valid, pos = model._encode(bank.images[idx], tokens[sl], states[sl], wrist)
+            weights: list[Tensor] = []
+            model.run_special(model.interface.special(main.shape[0]), kv, valid, pos[1], attention=weights)
+            for layer, w in enumerate(weights):
+                for key, value in attention_shares(w.float(), n, grid).items():
+                    sums[key][layer] += value.double().sum().cpu()
+    return {key: (value / len(rows)).tolist() for key, value in sums.items()}
 
 
 # ----------------------------------------------------------------------------- the frame bank

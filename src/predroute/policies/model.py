@@ -128,12 +128,18 @@ class JointKV:
         self.v = [torch.cat((v, v.new_empty(b, h, n, dh)), 2) for _, v in kv]
         self.mask = key_mask(torch.cat((valid, valid.new_ones(b, n)), dim=1))
 
-    def attend(self, layer: int, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-        """q (B, h, n, dh) over the prefix and the n own keys k, v (B, h, n, dh) of this layer."""
+    def attend(self, layer: int, q: Tensor, k: Tensor, v: Tensor, weights: list | None = None) -> Tensor:
+        """q (B, h, n, dh) over the prefix and the n own keys k, v (B, h, n, dh) of this layer. With a
+        `weights` list the attention is computed explicitly and its probabilities (B, h, n, n_prefix + n)
+        are appended to it (an audit's view; the same values as SDPA up to summation order)."""
         keys, values = self.k[layer], self.v[layer]
         keys[:, :, self.n_prefix:] = k
         values[:, :, self.n_prefix:] = v
-        return attend_masked(q, keys, values, self.mask)
+        if weights is None:
+            return attend_masked(q, keys, values, self.mask)
+        p = torch.softmax(q @ keys.transpose(-1, -2) / q.shape[-1] ** 0.5 + self.mask, dim=-1)
+        weights.append(p)
+        return p @ values
 
 
 class ExpertBlock(nn.Module):
@@ -276,11 +282,14 @@ class VLAPolicy(nn.Module):
         x = x if tap is None else tap(len(self.blocks), x)
         return self.norm(x), kv
 
-    def run_special(self, xs: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
-        """Special tokens through the prefix blocks, reading prefix + special keys: -> (B, M, D) normed."""
+    def run_special(self, xs: Tensor, kv: list, valid: Tensor, positions: Tensor,
+                    attention: list | None = None) -> Tensor:
+        """Special tokens through the prefix blocks, reading prefix + special keys: -> (B, M, D) normed.
+        `attention`, a list, receives each block's attention probabilities (B, heads, M, Lp + M), keys in
+        prefix order (main patches first) then the special tokens (`JointKV.attend`)."""
         rope, joint = self._rope(positions), JointKV(kv, valid, xs.shape[1])
         for i, blk in enumerate(self.blocks):
-            xs = blk.attn_out(xs, joint.attend(i, *blk.attn_in(xs, rope)))
+            xs = blk.attn_out(xs, joint.attend(i, *blk.attn_in(xs, rope), weights=attention))
         return self.norm(xs)
 
     # ------------------------------------------------------------------ suffix
