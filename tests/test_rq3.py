@@ -172,6 +172,36 @@ def test_table_1_is_aggregate_suites_over_seeds(study):
     assert len({round(res["table_1"][v][c]["mean"], 6) for v in VARIANTS for c in ("none", "position", "task")}) > 1
 
 
+def test_finished_only_writes_tables_over_each_variants_finished_seeds(study, tmp_path):
+    """Midway through a study: --finished-only trains and evaluates nothing and writes every table over
+    the runs that are finished, each variant over its own seeds, and says so."""
+    import shutil
+
+    out, kw, first = study
+    moved = tmp_path / "rq3"
+    shutil.copytree(out, moved)
+    name = rq3.run_name("vision", 1)
+    shutil.rmtree(moved / "runs" / name)
+    shutil.rmtree(moved / "eval" / name)
+    (moved / "diagnostics" / f"{name}.json").unlink()
+    partial = rq3.main(**{**kw, "out": str(moved)}, finished_only=True)
+    assert partial["study"]["trained_now"] == partial["study"]["evaluated_now"] == partial["study"]["audited_now"] == []
+    assert not (moved / "runs" / name).exists() and not (moved / "eval" / name).exists()
+    assert partial["study"]["seeds"] == {"none": [0, 1], "anchored_full": [0, 1], "vision": [0]}
+    assert name not in partial["runs"] and len(partial["runs"]) == len(first["runs"]) - 1
+    assert partial["table_1"]["none"] == first["table_1"]["none"]  # both seeds finished: the same cells
+    alone = aggregate_suites(first["runs"][rq3.run_name("vision", 0)]["success"])
+    assert partial["table_1"]["vision"]["position"]["mean"] == pytest.approx(alone["position"])
+    assert partial["table_1"]["vision"] != first["table_1"]["vision"]
+    for table in ("table_1.md", "table_d1.md", "table_d3.md", "table_d4.md"):
+        assert "vision 0)" in (moved / table).read_text().replace("\n", " "), table
+    assert "2 seed(s)" in (out / "table_d4.md").read_text()  # the whole study still says its seed count
+    with pytest.raises(UserError, match="no finished run"):
+        rq3.main(**{**kw, "out": str(tmp_path / "empty")}, finished_only=True)
+    with pytest.raises(UserError, match="give one of them"):
+        rq3.main(**kw, finished_only=True, status=True)
+
+
 def test_rerun_reuses_every_run_and_evaluation(study):
     out, kw, _ = study
     stamps = {p: p.stat().st_mtime_ns for p in [*out.glob("runs/*/final/model.safetensors"),
@@ -365,8 +395,10 @@ def test_the_committed_cpu_export_is_read_at_head_and_gives_its_tables(tmp_path,
     shutil.copytree(committed, out)
     kw = dict(preset="cpu", seeds=seeds, variants=variants, grasp="centring", out=str(out), jobs=1)
     rows = rq3.main(**kw, status=True)["status"]  # first, so a missing file fails here instead of retraining
+    rows = {name: rows[name] for name in names}  # midway through a study, the other planned runs are not there
     assert all(r["training"] == rq3.KEPT and r["evaluated"] and r["diagnosed"] for r in rows.values()), rows
-    res = rq3.main(**kw)
+    complete = len(names) == len(variants) * len(seeds)
+    res = rq3.main(**kw, finished_only=not complete)  # an export of part of the seeds: --finished-only
     assert res["study"]["trained_now"] == res["study"]["evaluated_now"] == res["study"]["audited_now"] == []
     assert not cache.exists() or not any(cache.rglob("*"))  # no demonstrations were generated
     tables = sorted(path.name for path in out.glob("table_*.md"))  # table_d5.md with both M = N variants

@@ -22,6 +22,7 @@ evaluation (results.json of the same config, no episode left) is read, not rerun
     association.png             displacement R^2 vs position-shift success
     diagnostics/                the probe frame bank and each run's cached diagnostics
 
+`--finished-only` writes the tables over the finished runs only, each variant over its finished seeds.
 `--export DIR` copies the weightless part (every finished run's config, metrics, log, evaluation and
 diagnostics; the tables and figures) into DIR. Copied back into an --out, those runs are read, not
 retrained: a study of many runs can then outlive the machine it ran on, one committed export at a time.
@@ -96,7 +97,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
          grasp: Literal["strict", "centring"] = "strict", backend: str | None = None, eval_seed: int = 0,
          videos: int = 0, device: str = "cpu",
          precision: Literal["fp32", "bf16"] = "fp32", diagnostics: bool = True, status: bool = False,
-         export: str | None = None) -> dict:
+         export: str | None = None, finished_only: bool = False) -> dict:
     """RQ3: train the six policy variants per seed, evaluate them closed loop, write Table 1, Table D.1
     and Figure D.2; with --diagnostics also Table D.3 (credit), Table D.4 (layer probes) and the association.
 
@@ -130,14 +131,17 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
             config, metrics, log, evaluation (records, results) and diagnostics, and the study's tables
             and figures; no checkpoints, weights or probe bank. Copied back into an --out, its runs are
             read, not retrained (the way a study outlives a machine whose disk does not persist).
+        finished_only: train and evaluate nothing; write the tables and figures over the planned runs that
+            are finished (trained or kept, evaluated, and diagnosed unless --no-diagnostics), each variant
+            over the seeds it has finished (the notes say which): a study's tables midway through its runs.
     """
     from predroute.provenance import git_commit
     from predroute.studies import rq3_audit
     from predroute.train.loop import config_differences
 
     check_args(preset, seeds, variants, jobs)
-    if status and export:
-        raise UserError("--status / --export: give one of them (each only reads the study folder)")
+    if sum(map(bool, (status, export, finished_only))) > 1:
+        raise UserError("--status / --export / --finished-only: give one of them")
     backend = study_backend(backend, grasp)
     start = time.perf_counter()
     root = Path(out)
@@ -158,7 +162,13 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         print(f"RQ3: exported {len(names)}/{len(planned)} finished runs ({', '.join(names) or 'none'}) and the "
               f"study's tables to {export}, without weights or checkpoints")
         return {"exported": names}
-    trained, evaluated, audited = run_pipelines(planned, root, ecfgs, rq3_audit.SCALES[preset], audit_key, jobs)
+    if finished_only:
+        planned = finished_runs(planned, root, ecfgs, audit_key)
+        variants = [v for v in variants if any(key[0] == v for key in planned)]
+        seeds = {v: [s for s in seeds if (v, s) in planned] for v in variants}
+        trained, evaluated, audited = [], [], []
+    else:
+        trained, evaluated, audited = run_pipelines(planned, root, ecfgs, rq3_audit.SCALES[preset], audit_key, jobs)
     evals = {k: {"cfg": ecfgs[k], "root": root / "eval" / run_name(*k),
                  "results": finished_evaluation(ecfgs[k], root / "eval" / run_name(*k))} for k in planned}
     audit = None if audit_key is None else {
@@ -166,7 +176,8 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
     first_cfg = next(iter(planned.values()))[1]
     offsets = index_offsets(first_cfg.model, training_instructions(first_cfg))
     results = {
-        "study": dict(preset=preset, seeds=list(seeds), variants=list(variants), data=data, trials=trials,
+        "study": dict(preset=preset, seeds=seeds if isinstance(seeds, dict) else list(seeds),
+                      variants=list(variants), data=data, trials=trials,
                       grasp=grasp, backend=backend, eval_seed=eval_seed, precision=precision, jobs=jobs, commit=git_commit(),
                       wall_s=None, trained_now=trained, evaluated_now=evaluated, audited_now=audited),
         "train_config": {run_name(*k): asdict(cfg) for k, (_, cfg) in planned.items()},
@@ -290,6 +301,21 @@ def run_pipelines(planned: dict, root: Path, ecfgs: dict, scale, audit_key: dict
                                         str(root / "diagnostics" / f"{name}.json"), audit_key) if audit else None)
     run_tasks(_pipeline, tasks, jobs, label="runs done", name=lambda k: run_name(*k))
     return [[run_name(*k) for k in todo if need[k][i]] for i in range(3)]
+
+
+def finished_runs(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) -> dict:
+    """The planned runs whose every product is there (trained or kept without weights, evaluation
+    finished, diagnostics cached unless `audit_key` is None), for --finished-only; a UserError if none is."""
+    from predroute.train.loop import is_finished_run_of
+
+    products = study_products(planned, root, ecfgs, audit_key)
+    kept = kept_runs(planned, products)
+    done = {key: planned[key] for key, (run_dir, cfg) in planned.items()
+            if all(products[key]) and (key in kept or is_finished_run_of(run_dir, cfg))}
+    if not done:
+        raise UserError(f"{root}: --finished-only found no finished run among the {len(planned)} planned "
+                        "(trained, evaluated and diagnosed); `--status` shows where each stands")
+    return done
 
 
 def kept_runs(planned: dict, products: dict) -> set:
@@ -461,18 +487,25 @@ def status_table(root: Path, rows: dict) -> str:
 
 def table_1_columns(evals: dict, variants, seeds) -> dict:
     """{variant: {column: seed_cell}} of Table 1 over the training seeds (`tables.seed_columns` of each
-    seed's `aggregate_suites` columns)."""
+    seed's `aggregate_suites` columns); `seeds` one sequence, or {variant: seeds} (`rq3_audit.seeds_of`)."""
     from predroute.eval import tables
+    from predroute.studies.rq3_audit import seeds_of
 
-    return {v: tables.seed_columns([evals[v, s]["results"]["table_1"] for s in seeds]) for v in variants}
+    return {v: tables.seed_columns([evals[v, s]["results"]["table_1"] for s in seeds_of(seeds, v)]) for v in variants}
 
 
 def write_outputs(root: Path, results: dict, evals: dict, variants, seeds) -> None:
     from predroute.eval import tables
+    from predroute.studies.rq3_audit import seeds_of, seeds_phrase
 
     cfg = next(iter(evals.values()))["cfg"]
-    title = f"RQ3, {len(seeds)} seed" + "s" * (len(seeds) != 1)
-    note = (f"Success (%) over {len(seeds)} training seed(s) ({', '.join(map(str, seeds))}), "
+    if isinstance(seeds, dict):  # --finished-only: each variant over the seeds it has finished
+        title = "RQ3, finished runs"
+        over = f"over {seeds_phrase(seeds, variants)}"
+    else:
+        title = f"RQ3, {len(seeds)} seed" + "s" * (len(seeds) != 1)
+        over = f"over {len(seeds)} training seed(s) ({', '.join(map(str, seeds))})"
+    note = (f"Success (%) {over}, "
             f"{results['study']['preset']} preset: LIBERO mean, Position and PRO mean are mean ± sample std over "
             f"seeds, the other columns seed means; retention a fraction. {cfg.trials} trial(s) per task, evaluation "
             f"seed {cfg.seed}, backend {cfg.backend}; episode limits (steps): "
@@ -483,7 +516,7 @@ def write_outputs(root: Path, results: dict, evals: dict, variants, seeds) -> No
              "| Variant | LIBERO mean | Lang. | Position | Object | Task | Env. | PRO mean | Ret. |",
              "|---|" + "---:|" * 8] + [f"| {LABELS[v]} | " + " | ".join(PAPER_T1[v]) + " |" for v in variants]
     atomic_text(root / "table_1.md", tables.seed_rows_1(title, rows, note) + "\n".join(paper) + "\n")
-    blocks = {LABELS[v]: [evals[v, s]["results"]["success"] for s in seeds] for v in variants}
+    blocks = {LABELS[v]: [evals[v, s]["results"]["success"] for s in seeds_of(seeds, v)] for v in variants}
     atomic_text(root / "table_d1.md", tables.seed_blocks_d1(title, blocks, cfg.conditions, note))
     atomic_json(root / "results.json", results, indent=1)
     plot_summary(results, evals, variants, seeds, cfg.conditions, root / "summary.png")
@@ -503,11 +536,13 @@ def plot_summary(results: dict, evals: dict, variants, seeds, conditions, path: 
     import matplotlib.pyplot as plt
 
     from predroute.eval.tables import D1_LABELS
+    from predroute.studies.rq3_audit import seeds_of
 
     width = 0.8 / len(variants)
     fig, ax = plt.subplots(figsize=(max(8.0, 1.6 + 1.3 * len(conditions)), 3.8))
     for i, v in enumerate(variants):
-        per_seed = np.array([condition_means(evals[v, s]["results"]["success"], conditions) for s in seeds])  # (S, C)
+        per_seed = np.array([condition_means(evals[v, s]["results"]["success"], conditions)
+                             for s in seeds_of(seeds, v)])  # (S, C)
         x = np.arange(len(conditions)) + (i - (len(variants) - 1) / 2) * width
         bars = ax.bar(x, per_seed.mean(0), width, alpha=0.55, label=LABELS[v])
         for row in per_seed:
@@ -517,7 +552,8 @@ def plot_summary(results: dict, evals: dict, variants, seeds, conditions, path: 
     ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("success (%), mean over suites")
     study = results["study"]
-    ax.set_title(f"RQ3 ({study['preset']} preset, {len(seeds)} seed(s), {study['trials']} trial(s) per task): "
+    n_seeds = f"{len(seeds)} seed(s)" if not isinstance(seeds, dict) else "finished runs"
+    ax.set_title(f"RQ3 ({study['preset']} preset, {n_seeds}, {study['trials']} trial(s) per task): "
                  "bars = seed means, dots = seeds", fontsize=9)
     ax.legend(fontsize=7, ncol=3, loc="upper center", frameon=False)
     fig.tight_layout()

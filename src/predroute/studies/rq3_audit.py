@@ -119,6 +119,21 @@ def read_cached(path: Path, key: dict) -> dict | None:
     return record if {k: record.pop(k, None) for k in key} == json.loads(json.dumps(key)) else None
 
 
+def seeds_of(seeds, variant: str) -> list[int]:
+    """A variant's training seeds: `seeds` is one sequence for every variant, or {variant: seeds} (a study
+    written with --finished-only, where each variant has the seeds it has finished)."""
+    return list(seeds[variant] if isinstance(seeds, dict) else seeds)
+
+
+def seeds_phrase(seeds, variants) -> str:
+    """'3 seed(s)' when every variant has as many seeds, else each variant's seeds ('none 0, 1; vision 0')."""
+    counts = {len(seeds_of(seeds, v)) for v in variants}
+    if len(counts) <= 1:
+        return f"{counts.pop() if counts else 0} seed(s)"
+    return "each variant's finished seeds (" + "; ".join(
+        f"{v} {', '.join(map(str, seeds_of(seeds, v)))}" for v in variants) + ")"
+
+
 def _layers(records, field: str) -> list[str]:
     return sorted({layer for r in records if field in r for layer in r[field]}, key=int)
 
@@ -130,15 +145,16 @@ def _layer_label(layer: str) -> str:
 def table_d3(records: dict, variants, seeds, labels: dict) -> str:
     """Table D.3's layout: same-region share per layer, one row per forecasting variant (mean ± std over seeds)."""
     rows = [v for v in variants if v != "none"]
-    layers = _layers([records[v, s] for v in rows for s in seeds], "credit")
+    layers = _layers([records[v, s] for v in rows for s in seeds_of(seeds, v)], "credit")
     head = "| Interface | " + " | ".join(_layer_label(layer) for layer in layers) + " | Paper (Prefix, L6, L11, L14, L17) |"
     lines = [head, "|---|" + "---:|" * (len(layers) + 1)]
     for v in rows:
-        cells = [format_cell(seed_cell([records[v, s]["credit"][layer]["same_region_share"] for s in seeds]))
+        cells = [format_cell(seed_cell([records[v, s]["credit"][layer]["same_region_share"]
+                                        for s in seeds_of(seeds, v)]))
                  for layer in layers]
         lines.append(f"| {labels[v]} | " + " | ".join(cells) + f" | {PAPER_D3.get(v, '--')} |")
     return ("**Spatial delivery of forecast supervision** (Table D.3 layout): same-region share of the forecast-"
-            f"loss gradient at the prefix input and prefix layers, mean ± std over {len(seeds)} seed(s); chance "
+            f"loss gradient at the prefix input and prefix layers, mean ± std over {seeds_phrase(seeds, rows)}; chance "
             "1/16 = 0.0625.\n\n" + "\n".join(lines) + "\n")
 
 
@@ -147,11 +163,12 @@ def table_d4(records: dict, variants, seeds, labels: dict) -> str:
     layers x targets), held-out-task R^2 under object-position shift, mean ± std over seeds."""
     from predroute.diagnostics.policy_audit import POLICY_PROBES
 
-    layers = _layers([records[v, s] for v in variants for s in seeds], "probes")
-    cell = lambda v, layer, p: format_cell(seed_cell([records[v, s]["probes"][layer][p] for s in seeds]))  # noqa: E731
+    layers = _layers([records[v, s] for v in variants for s in seeds_of(seeds, v)], "probes")
+    cell = lambda v, layer, p: format_cell(seed_cell([records[v, s]["probes"][layer][p]  # noqa: E731
+                                                      for s in seeds_of(seeds, v)]))
     last = layers[-1]
     lines = [f"**Visual-token probes under object-position shift** (Table D.4 layout, layer {last}, the last "
-             f"probed): held-out-task ridge R², mean ± std over {len(seeds)} seed(s).", "",
+             f"probed): held-out-task ridge R², mean ± std over {seeds_phrase(seeds, variants)}.", "",
              "| Target | " + " | ".join(labels[v] for v in variants) + " | Paper (baseline, M=16, vision, shuffled) |",
              "|---|" + "---:|" * (len(variants) + 1)]
     lines += [f"| {p} | " + " | ".join(cell(v, last, p) for v in variants) + f" | {PAPER_D4[p]} |" for p in POLICY_PROBES]
@@ -168,11 +185,13 @@ def table_d5(records: dict, variants, seeds, depth: int) -> str | None:
     association layer as the control (the paper: L10, L12, L14 and L12 of 18); None unless both run."""
     if not all(v in variants for v in D5_ROWS):
         return None
-    layers = [layer for layer in _layers([records[v, s] for v in D5_ROWS for s in seeds], "probes") if int(layer) > 0]
+    layers = [layer for layer in _layers([records[v, s] for v in D5_ROWS for s in seeds_of(seeds, v)], "probes")
+              if int(layer) > 0]
     at = str(association_layer(depth))
-    cell = lambda v, layer, p: format_cell(seed_cell([records[v, s]["probes"][layer][p] for s in seeds]))  # noqa: E731
+    cell = lambda v, layer, p: format_cell(seed_cell([records[v, s]["probes"][layer][p]  # noqa: E731
+                                                      for s in seeds_of(seeds, v)]))
     lines = [f"**Representation probes for the M = N controls** (Table D.5 layout): held-out-task ridge R² under "
-             f"object-position shift, mean ± std over {len(seeds)} seed(s). Future displacement at every probed "
+             f"object-position shift, mean ± std over {seeds_phrase(seeds, D5_ROWS)}. Future displacement at every probed "
              f"layer, current object position at {_layer_label(at)} as the control.", "",
              "| Variant | " + " | ".join(f"Future disp. {_layer_label(layer)}" for layer in layers)
              + f" | Position {_layer_label(at)} |", "|---|" + "---:|" * (len(layers) + 1)]
