@@ -250,13 +250,10 @@ def special_attention(policy, bank: FrameBank, rows: np.ndarray | None = None, g
     if m != n:
         raise UserError(f"special attention needs an M = N special-token policy (special_full, anchored_full); "
                         f"this one ({model.cfg.interface}) has {m} special tokens for {n} patches")
-    if model.cfg.wrist and bank.wrist is None:
-        raise UserError("special attention: this policy reads the wrist camera; the frame bank has none")
     rows = np.nonzero(bank.condition == "none")[0] if rows is None else np.asarray(rows)
     if not len(rows):
         raise UserError("special attention: no frames (the bank has no unperturbed 'none' frames)")
-    tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions[rows]]))
-    states = torch.from_numpy(runner.state_inputs({"state": bank.states[rows], "state_before": bank.states[rows]}))
+    tokens, states = bank_inputs(runner, bank, rows, "special attention")
     sums = {key: torch.zeros(model.cfg.depth, dtype=torch.float64) for key in ("same_region", "own_patch", "on_main")}
     model.eval()
     with torch.no_grad():
@@ -393,6 +390,18 @@ def _as_runner(policy):
     return policy if isinstance(policy, PolicyRunner) else load_policy(policy)
 
 
+def bank_inputs(runner, bank: FrameBank, rows, what: str) -> tuple[Tensor, Tensor]:
+    """(tokens, normalized state inputs) of the bank's `rows` (an index array or slice) under the policy's
+    own tokenizer and state normalization; a UserError (naming `what`) if the policy reads a wrist camera
+    the bank lacks."""
+    if runner.model.cfg.wrist and bank.wrist is None:
+        raise UserError(f"{what}: this policy reads the wrist camera; the frame bank has none (build it with wrist=True)")
+    tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions[rows]]))
+    # a state_history policy reads the bank's frames as episode starts (no change of state yet)
+    states = torch.from_numpy(runner.state_inputs({"state": bank.states[rows], "state_before": bank.states[rows]}))
+    return tokens, states
+
+
 def layer_features(policy, bank: FrameBank, layers: Sequence[int] | None = None,
                    batch: int = 64) -> dict[int, Tensor]:
     """Main-camera tokens {l: (n, N, D) float32} of `policy` (a PolicyRunner or a run directory) on
@@ -400,11 +409,7 @@ def layer_features(policy, bank: FrameBank, layers: Sequence[int] | None = None,
     runner = _as_runner(policy)
     model = runner.model
     layers = _check_layers(layers, model.cfg.depth)
-    if model.cfg.wrist and bank.wrist is None:
-        raise UserError("probes: this policy reads the wrist camera; the frame bank has none (build it with wrist=True)")
-    tokens = torch.from_numpy(runner.tokenizer.encode([str(s) for s in bank.instructions]))
-    # a state_history policy reads the bank's frames as episode starts (no change of state yet)
-    states = torch.from_numpy(runner.state_inputs({"state": bank.states, "state_before": bank.states}))
+    tokens, states = bank_inputs(runner, bank, slice(None), "probes")
     parts: dict[int, list[Tensor]] = {x: [] for x in layers}
     model.eval()
     for start in range(0, len(bank), batch):

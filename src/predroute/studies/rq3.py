@@ -271,14 +271,8 @@ def run_pipelines(planned: dict, root: Path, ecfgs: dict, scale, audit_key: dict
     from predroute.policies.data import policy_data_paths
     from predroute.studies import rq3_audit
     from predroute.studies.workers import run_tasks
-    from predroute.train.loop import is_finished_run_of
 
-    products = study_products(planned, root, ecfgs, audit_key)
-    kept = kept_runs(planned, products)
-    need = {}
-    for key, (run_dir, cfg) in planned.items():
-        evaluated, diagnosed = products[key]
-        need[key] = (key not in kept and not is_finished_run_of(run_dir, cfg), not evaluated, not diagnosed)
+    need, kept = study_needs(planned, root, ecfgs, audit_key)
     n = len(planned)
     left = [n - sum(flags[i] for flags in need.values()) for i in range(3)]
     todo = [k for k, flags in need.items() if any(flags)]
@@ -303,15 +297,24 @@ def run_pipelines(planned: dict, root: Path, ecfgs: dict, scale, audit_key: dict
     return [[run_name(*k) for k in todo if need[k][i]] for i in range(3)]
 
 
-def finished_runs(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) -> dict:
-    """The planned runs whose every product is there (trained or kept without weights, evaluation
-    finished, diagnostics cached unless `audit_key` is None), for --finished-only; a UserError if none is."""
+def study_needs(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) -> tuple[dict, set]:
+    """({(variant, seed): (train, evaluate, diagnose)}, kept): what each planned run still needs, from
+    its products (`study_products`; diagnostics only with an `audit_key`), and the runs kept without
+    weights (`kept_runs`), which need no training."""
     from predroute.train.loop import is_finished_run_of
 
     products = study_products(planned, root, ecfgs, audit_key)
     kept = kept_runs(planned, products)
-    done = {key: planned[key] for key, (run_dir, cfg) in planned.items()
-            if all(products[key]) and (key in kept or is_finished_run_of(run_dir, cfg))}
+    need = {key: (key not in kept and not is_finished_run_of(run_dir, cfg), not products[key][0], not products[key][1])
+            for key, (run_dir, cfg) in planned.items()}
+    return need, kept
+
+
+def finished_runs(planned: dict, root: Path, ecfgs: dict, audit_key: dict | None) -> dict:
+    """The planned runs that need nothing more (`study_needs`: trained or kept without weights, evaluation
+    finished, diagnostics cached unless `audit_key` is None), for --finished-only; a UserError if none is."""
+    need, _ = study_needs(planned, root, ecfgs, audit_key)
+    done = {key: planned[key] for key, flags in need.items() if not any(flags)}
     if not done:
         raise UserError(f"{root}: --finished-only found no finished run among the {len(planned)} planned "
                         "(trained, evaluated and diagnosed); `--status` shows where each stands")
