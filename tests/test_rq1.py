@@ -108,6 +108,28 @@ def test_sources_side_by_side_states_orderings_and_agreement(tmp_path):
         rq1_sources.main(("no-label",))
 
 
+def test_sources_side_by_side_marks_decoder_rows_when_the_decoders_differ(tmp_path):
+    """Gap closure and slopes are readings of the decoder: two sources fitted with different decoder
+    configs get their decoder comparisons marked, and the note names the differing field."""
+    from predroute.studies import rq1_sources
+
+    def with_decoder(res, steps):
+        return {**res, "provenance": {"commit": "abc", "configs": {"decoder": {"steps": steps, "batch_size": 32}}}}
+
+    for name, steps in {"tab": 3200, "lib": 800, "same": 3200}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(with_decoder(_fake_results(12.0, 4.0, 0.3, 0.1), steps)))
+    data = rq1_sources.main((f"tabletop={tmp_path / 'tab'}", f"libero={tmp_path / 'lib'}"), out=str(tmp_path / "out"))
+    assert data["decoder_configs_differ"] == ["steps"]
+    assert data["orderings"]["gap_closure (vision vs special)"]["sources_agree"] == "yes (decoders differ)"
+    assert data["orderings"]["rank (vision/visual vs special/visual)"]["sources_agree"] == "yes"
+    text = (tmp_path / "out" / "side_by_side.md").read_text()
+    assert "steps: tabletop 3200, libero 800" in text
+    same = rq1_sources.main((f"a={tmp_path / 'tab'}", f"b={tmp_path / 'same'}"), out=str(tmp_path / "out2"))
+    assert same["decoder_configs_differ"] == []
+    assert same["orderings"]["gap_closure (vision vs special)"]["sources_agree"] == "yes"
+
+
 def test_recalibrated_decoder_preset_recomputes_cached_diagnostics(tmp_path, monkeypatch):
     """The cache key holds the decoder's config, not only its preset name."""
     import dataclasses

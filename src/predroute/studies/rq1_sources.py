@@ -102,9 +102,21 @@ def _seeds(results: dict) -> str:
     return f"{n} seed" + ("" if n == 1 else "s")
 
 
+def decoder_configs(studies: dict[str, dict]) -> tuple[dict[str, dict | None], list[str]]:
+    """({label: the decoder config its results.json records, or None}, the config fields on which two
+    recording sources differ). Gap closure and the change slopes are readings of that decoder, so they
+    compare across sources only when the decoders are the same (a recalibrated preset keeps its name)."""
+    configs = {lab: res.get("provenance", {}).get("configs", {}).get("decoder") for lab, res in studies.items()}
+    known = [c for c in configs.values() if c]
+    fields = sorted({k for c in known for k in c})
+    differ = [k for k in fields if len({json.dumps(c.get(k), sort_keys=True) for c in known}) > 1]
+    return configs, differ
+
+
 def side_by_side(studies: dict[str, dict]) -> tuple[str, dict]:
     """(markdown, json) of the RQ1 studies {label: results.json} beside the paper."""
     labels = list(studies)
+    configs, differ = decoder_configs(studies)
     head = "| Statistic | " + " | ".join(f"{lab} ({_seeds(studies[lab])})" for lab in labels) + " | Paper |"
     lines = [head, "|---|" + "---:|" * (len(labels) + 1)]
     table = {}
@@ -123,6 +135,8 @@ def side_by_side(studies: dict[str, dict]) -> tuple[str, dict]:
         paper = ">" if pv > ps else "<"
         known = [o for o in got.values() if o is not None]
         agree = "n/a" if len(known) < 2 else ("yes" if len(set(known)) == 1 else "no")
+        if differ and stat in DECODER_STATS and len(known) >= 2:
+            agree += " (decoders differ)"
         name = f"{stat} ({cv} vs {cs})"
         lines.append(f"| {name} | " + " | ".join(o or "n/a" for o in got.values()) + f" | {paper} | {agree} |")
         orders[name] = {**got, "paper": paper, "sources_agree": agree}
@@ -130,7 +144,13 @@ def side_by_side(studies: dict[str, dict]) -> tuple[str, dict]:
             "(n/a for one seed). Sources: " + "; ".join(f"{lab}: data {studies[lab]['study'].get('data') or 'embedded tabletop'}, "
                                                         f"commit {studies[lab].get('provenance', {}).get('commit', 'not recorded')}"
                                                         for lab in labels) + ".")
-    return "\n".join(lines) + f"\n\n{note}\n", {"rows": table, "orderings": orders}
+    if differ:
+        what = "; ".join(f"{k}: " + ", ".join(f"{lab} {json.dumps(c.get(k)) if c else 'not recorded'}"
+                                              for lab, c in configs.items()) for k in differ)
+        note += ("\n\nThe sources' decoders differ, so the gap-closure and change-slope rows read different "
+                 f"instruments and their cross-source agreement is marked: {what}.")
+    return "\n".join(lines) + f"\n\n{note}\n", {"rows": table, "orderings": orders,
+                                                  "decoder_configs": configs, "decoder_configs_differ": differ}
 
 
 def main(studies: tuple[str, ...], out: str = "runs/rq1_sources") -> dict:
