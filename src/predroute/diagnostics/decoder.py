@@ -64,10 +64,10 @@ class DecoderConfig:
 
 PRESETS = {
     "paper": DecoderConfig(),
-    # cpu: 3,200 steps, chosen in docs/results/decoder_calibration (session 20): four times the
-    # 800 steps of before lifts the gripper-window R^2 from 0.25 to 0.56 (vision) and 0.13 to 0.50
-    # (special) and the oracle-change slope to 0.97 / 1.02, for about 10 more CPU minutes a fit
-    "cpu": DecoderConfig(steps=3200, batch_size=32, channels=(96, 64, 32, 16), max_fit_frames=2048,
+    # cpu: 6,400 steps of batch 8 (docs/results/decoder_calibration, session 26): the same 51,200
+    # samples as 1,600 of batch 32, and more updates is what the underfit decoder needed: gripper-window
+    # R^2 0.59 / 0.61 (vision / special) against 0.25 / 0.13 with 800 of 32, in about 325 CPU s a fit
+    "cpu": DecoderConfig(steps=6400, batch_size=8, channels=(96, 64, 32, 16), max_fit_frames=2048,
                          max_eval_clips=256),
     "smoke": DecoderConfig(steps=8, batch_size=8, channels=(16, 8), max_fit_frames=32, max_eval_clips=12),
 }
