@@ -54,10 +54,15 @@ def test_rope_control_anchors_special_tokens(interface):
 
 
 def test_parallel_training_and_diagnostics_equal_one_process(tmp_path):
-    """--jobs 2 trains and diagnoses in worker processes; the results must not depend on it."""
+    """--jobs 2 trains and diagnoses each run in one worker process (the diagnosis right after the
+    training, logged to RUN/train.log); the results must not depend on it."""
     one = rq1.main(preset="smoke", seeds=(0,), out=str(tmp_path / "one"), jobs=1)
     two = rq1.main(preset="smoke", seeds=(0,), out=str(tmp_path / "two"), jobs=2)
     assert json.dumps(one["aggregate"], sort_keys=True) == json.dumps(two["aggregate"], sort_keys=True)
+    for run in (tmp_path / "two" / "runs").iterdir():
+        log = (run / "train.log").read_text()
+        assert f"diagnosing {run.name}" in log
+        assert (tmp_path / "two" / "diagnostics" / run.name / "diagnostics.json").is_file()
 
 
 def test_small_real_set_runs_and_states_what_it_could_not_compute(tmp_path):

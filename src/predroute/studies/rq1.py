@@ -92,8 +92,9 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
         positions: learned | rope (1-D RoPE, special tokens anchored at N + i).
         device: auto | cpu | cuda, for the frozen diagnostics.
         steps: training steps instead of the preset's (a shorter study; runs are named by it).
-        jobs: training runs at a time, each a one-thread local process (2 = both interfaces at once
-            on a 2-core laptop); 1 trains in this process.
+        jobs: runs at a time, each a one-thread local process (2 = both interfaces at once on a
+            2-core laptop); 1 trains in this process. On the CPU with EMA targets each worker diagnoses
+            its run as soon as it has trained it, so no core waits on another run's training.
     """
     from predroute.train import train
 
@@ -104,10 +105,13 @@ def main(preset: str = "cpu", seeds: tuple[int, ...] = (0,), data: str | None = 
     planned = {(interface, seed): (root / "runs" / run_name(interface, seed, target, positions, steps),
                                    run_config(preset, interface, seed, data, target, positions, steps))
                for seed in seeds for interface in INTERFACES}
-    if jobs > 1:
+    device = resolve_device(device)
+    if jobs > 1 and device == "cpu" and target == "ema":
+        train_and_diagnose_in_parallel(planned, SCALES[preset], root, jobs)
+    elif jobs > 1:
         train_in_parallel(list(planned.values()), jobs)
     runs = {key: (train(cfg, run_dir), cfg) for key, (run_dir, cfg) in planned.items()}
-    per_run = diagnose_runs(runs, SCALES[preset], root, resolve_device(device), jobs)
+    per_run = diagnose_runs(runs, SCALES[preset], root, device, jobs)
     results = summarize_study(per_run, dict(preset=preset, seeds=list(seeds), data=data, target=target,
                                             positions=positions, steps=steps or runs[(INTERFACES[0], seeds[0])][1].steps))
     results["provenance"] = study_provenance(runs, SCALES[preset])
@@ -164,6 +168,43 @@ def train_in_parallel(planned: list, jobs: int) -> None:
     names = ", ".join(run_dir.name for run_dir, _ in todo)
     print(f"training {len(todo)} runs, {jobs} at a time ({names}); logs: RUN/train.log", flush=True)
     launch_local(prepare_runs([cfg for _, cfg in todo], [run_dir for run_dir, _ in todo]), jobs=jobs)
+
+
+def train_and_diagnose_in_parallel(planned: dict, scale: DiagnosticScale, root: Path, jobs: int) -> None:
+    """Each planned run not yet trained or not yet diagnosed at this scale as one task of `jobs`
+    one-thread worker processes: train it (resuming a checkpoint), then diagnose it into the cache that
+    `diagnose_runs` reads. EMA targets only: each run is its own decoder's feature space, so no run's
+    diagnosis waits on another's. A worker's output goes to RUN/train.log, as a training subprocess's does."""
+    from predroute.studies.workers import run_tasks
+    from predroute.train.loop import check_config
+
+    todo = {key: (run_dir, cfg) for key, (run_dir, cfg) in planned.items()
+            if not (run_dir / "final" / "model.safetensors").is_file()
+            or _read_cached(root / "diagnostics" / run_dir.name, _cache_key(run_dir, scale)) is None}
+    if not todo:
+        return
+    for run_dir, cfg in todo.values():  # a started run of another config is refused before any worker starts
+        check_config(run_dir, cfg)
+    fill_data_caches([cfg for _, cfg in todo.values()])
+    names = ", ".join(run_dir.name for run_dir, _ in todo.values())
+    print(f"training and diagnosing {len(todo)} runs, {jobs} at a time ({names}); logs: RUN/train.log", flush=True)
+    run_tasks(_train_and_diagnose, {key: (run_dir, cfg, scale, root) for key, (run_dir, cfg) in todo.items()},
+              jobs, label="trained and diagnosed", name=lambda key: todo[key][0].name)
+
+
+def _train_and_diagnose(run_dir: Path, cfg, scale: DiagnosticScale, root: Path) -> None:
+    """One run's training (a finished run returns at once) and, unless cached, its diagnostics."""
+    import contextlib
+
+    from predroute.train import train
+    from predroute.train.launch import LOG
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / LOG, "a", buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        train(cfg, run_dir)
+        if _read_cached(root / "diagnostics" / run_dir.name, _cache_key(run_dir, scale)) is None:
+            print(f"diagnosing {run_dir.name}: decoder, probes, effective rank", flush=True)
+            _diagnose_and_cache(run_dir, cfg, scale, root, "cpu")
 
 
 def resolve_device(device: str) -> str:
