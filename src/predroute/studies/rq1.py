@@ -180,7 +180,7 @@ def train_and_diagnose_in_parallel(planned: dict, scale: DiagnosticScale, root: 
 
     todo = {key: (run_dir, cfg) for key, (run_dir, cfg) in planned.items()
             if not (run_dir / "final" / "model.safetensors").is_file()
-            or _read_cached(root / "diagnostics" / run_dir.name, _cache_key(run_dir, scale)) is None}
+            or not _is_cached(root, run_dir, scale)}
     if not todo:
         return
     for run_dir, cfg in todo.values():  # a started run of another config is refused before any worker starts
@@ -202,7 +202,7 @@ def _train_and_diagnose(run_dir: Path, cfg, scale: DiagnosticScale, root: Path) 
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / LOG, "a", buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         train(cfg, run_dir)
-        if _read_cached(root / "diagnostics" / run_dir.name, _cache_key(run_dir, scale)) is None:
+        if not _is_cached(root, run_dir, scale):
             print(f"diagnosing {run_dir.name}: decoder, probes, effective rank", flush=True)
             _diagnose_and_cache(run_dir, cfg, scale, root, "cpu")
 
@@ -309,12 +309,23 @@ def _cache_key(run_dir: Path, scale: DiagnosticScale) -> dict:
     return json.loads(json.dumps(json_safe(key)))  # as it reads back from diagnostics.json (tuples -> lists)
 
 
-def _read_cached(folder: Path, key: dict) -> dict | None:
+def _cached_record(folder: Path, key: dict) -> dict | None:
+    """diagnostics.json of `folder` when it was written under `key`, else None (the arrays not read)."""
     path = folder / "diagnostics.json"
     if not path.is_file():
         return None
     record = json.loads(path.read_text())
-    if record.get("cache_key") != key:
+    return record if record.get("cache_key") == key else None
+
+
+def _is_cached(root: Path, run_dir: Path, scale: DiagnosticScale) -> bool:
+    """Whether the study in `root` holds this trained run's diagnostics at `scale` (`_cache_key`)."""
+    return _cached_record(root / "diagnostics" / Path(run_dir).name, _cache_key(run_dir, scale)) is not None
+
+
+def _read_cached(folder: Path, key: dict) -> dict | None:
+    record = _cached_record(folder, key)
+    if record is None:
         return None
     with np.load(folder / "samples.npz") as f:
         record["samples"] = {k: f[k] for k in f.files}
