@@ -11,7 +11,10 @@ dynamic. It prints one table, variant by variant, and writes `sensitivity.json` 
     OMP_NUM_THREADS=1 python benchmarks/preset_sensitivity.py --data DIR --out runs/sens --jobs 1 \
         --variants base warmup5 steps2000 batch32
 
-A variant is `name` from VARIANTS; `base` is the `cpu` preset itself.
+A variant is `name` from VARIANTS; `base` is the `cpu` preset itself. `--interfaces` picks the models:
+`vision` and `special` (RQ1's two, the default) and `gamma=G`, RQ2's aligned path at coupling G (its
+`study rq2 --part aligned` run config), e.g. `--interfaces gamma=1 --variants base steps2000` asks whether
+the gamma = 1 rank is a property of the preset's length.
 """
 
 from __future__ import annotations
@@ -32,11 +35,37 @@ VARIANTS = {  # name -> TrainConfig fields changed from the cpu preset
 }
 
 
-def variant_config(name: str, interface: str, seed: int, data: str | None, preset: str = "cpu"):
-    from predroute.studies.rq1 import run_config
+def aligned_gamma(interface: str) -> float | None:
+    """`gamma=G` -> G (RQ2's aligned path), `vision` / `special` -> None; anything else is an error."""
+    if interface in ("vision", "special"):
+        return None
+    try:
+        if interface.startswith("gamma="):
+            return float(interface.split("=", 1)[1])
+    except ValueError:
+        pass
+    raise ValueError(f"--interfaces: {interface!r} is not vision, special or gamma=G (a number, e.g. gamma=1)")
 
-    cfg = run_config(preset, interface, seed, data, "ema", "learned")
+
+def variant_config(name: str, interface: str, seed: int, data: str | None, preset: str = "cpu"):
+    """The TrainConfig of one variant run: RQ1's (vision, special) or RQ2's aligned (gamma=G) run config
+    of the preset, with the variant's fields changed."""
+    gamma = aligned_gamma(interface)
+    if gamma is None:
+        from predroute.studies.rq1 import run_config
+
+        cfg = run_config(preset, interface, seed, data, "ema", "learned")
+    else:
+        from predroute.studies import rq2
+
+        cfg = rq2.run_config(preset, rq2.Condition(interface, dict(interface="aligned", gamma=gamma)), seed)
+        cfg = cfg if data is None else dataclasses.replace(cfg, data=data)
     return dataclasses.replace(cfg, **VARIANTS[name])
+
+
+def run_name(name: str, interface: str, seed: int) -> str:
+    """A variant run's folder name: gamma=1 -> gamma-1 (RQ1's interfaces keep their earlier names)."""
+    return f"{name}_{interface.replace('=', '-')}_seed{seed}"
 
 
 def train_and_rank(name: str, interface: str, seed: int, data: str | None, root: str, preset: str = "cpu") -> dict:
@@ -50,7 +79,7 @@ def train_and_rank(name: str, interface: str, seed: int, data: str | None, root:
 
     torch.set_num_threads(1)
     cfg = variant_config(name, interface, seed, data, preset)
-    run_dir = Path(root) / "runs" / f"{name}_{interface}_seed{seed}"
+    run_dir = Path(root) / "runs" / run_name(name, interface, seed)
     t0 = time.process_time()
     train(cfg, run_dir)
     train_cpu_s = time.process_time() - t0
@@ -64,12 +93,30 @@ def train_and_rank(name: str, interface: str, seed: int, data: str | None, root:
             "final_loss": log[-1].get("loss") if log else None, "train_cpu_s_this_call": train_cpu_s}
 
 
+def rank_table(rows: dict, variants, interfaces, seeds) -> str:
+    """One line per variant and seed, a rank column per interface, and vision / special where both ran."""
+    ratio = "vision" in interfaces and "special" in interfaces
+    head = ["Variant", "steps", "batch", "warm-up", "seed", *[f"rank {i}" for i in interfaces], *(["ratio"] if ratio else [])]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for v in variants:
+        for s in seeds:
+            cells = [rows[(v, i, s)] for i in interfaces]
+            a = cells[0]
+            line = [v, str(a["steps"]), str(a["batch"]), str(a["warmup"]), str(s), *[f"{c['rank']:.1f}" for c in cells]]
+            if ratio:
+                line.append(f"{rows[(v, 'vision', s)]['rank'] / max(rows[(v, 'special', s)]['rank'], 1e-9):.2f}")
+            lines.append("| " + " | ".join(line) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default=None, help="LIBERO-layout file or folder (default: the tabletop cache)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--variants", nargs="+", default=["base", "warmup5", "steps2000", "batch32"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--interfaces", nargs="+", default=["vision", "special"],
+                    help="vision, special (RQ1) and gamma=G (RQ2's aligned path at coupling G)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--preset", default="cpu", help="the preset the variants change (smoke: a quick check)")
     args = ap.parse_args()
@@ -84,19 +131,17 @@ def main() -> None:
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"--variants: unknown {unknown}; expected some of {sorted(VARIANTS)}")
-    tasks = {(v, i, s): (v, i, s, args.data, args.out, args.preset) for v in args.variants for i in ("vision", "special")
+    try:
+        [aligned_gamma(i) for i in args.interfaces]
+    except ValueError as err:
+        raise SystemExit(str(err)) from err
+    tasks = {(v, i, s): (v, i, s, args.data, args.out, args.preset) for v in args.variants for i in args.interfaces
              for s in args.seeds}
     try:
         rows = run_tasks(train_and_rank, tasks, args.jobs, label="variant runs", name=lambda k: f"{k[0]} {k[1]} seed {k[2]}")
     except UserError as err:
         raise SystemExit(f"preset_sensitivity: {err}") from err
-    lines = ["| Variant | steps | batch | warm-up | seed | rank vision | rank special | ratio |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for v in args.variants:
-        for s in args.seeds:
-            a, b = rows[(v, "vision", s)], rows[(v, "special", s)]
-            lines.append(f"| {v} | {a['steps']} | {a['batch']} | {a['warmup']} | {s} | {a['rank']:.1f} | "
-                         f"{b['rank']:.1f} | {a['rank'] / max(b['rank'], 1e-9):.2f} |")
-    table = "\n".join(lines)
+    table = rank_table(rows, args.variants, args.interfaces, args.seeds)
     print(table)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
