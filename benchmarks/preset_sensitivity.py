@@ -131,10 +131,11 @@ def main() -> None:
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"--variants: unknown {unknown}; expected some of {sorted(VARIANTS)}")
-    try:
-        [aligned_gamma(i) for i in args.interfaces]
-    except ValueError as err:
-        raise SystemExit(str(err)) from err
+    for interface in args.interfaces:  # refuse a misspelt one before any training
+        try:
+            aligned_gamma(interface)
+        except ValueError as err:
+            raise SystemExit(str(err)) from err
     tasks = {(v, i, s): (v, i, s, args.data, args.out, args.preset) for v in args.variants for i in args.interfaces
              for s in args.seeds}
     try:
