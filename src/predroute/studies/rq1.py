@@ -153,6 +153,13 @@ def fill_data_caches(cfgs) -> None:
         print(f"data: {path}", flush=True)
 
 
+def final_weights(run_dir: Path) -> Path:
+    """Where a finished run keeps its final weights (the train loop's `final/model.safetensors`)."""
+    from predroute.train import checkpoint as ckpt
+
+    return Path(run_dir) / ckpt.FINAL / ckpt.WEIGHTS
+
+
 def train_in_parallel(planned: list, jobs: int) -> None:
     """Train the unfinished runs as `jobs` local processes (predroute.train.launch; the presets use one
     torch thread per process).
@@ -161,7 +168,7 @@ def train_in_parallel(planned: list, jobs: int) -> None:
     """
     from predroute.train.launch import launch_local, prepare_runs
 
-    todo = [(run_dir, cfg) for run_dir, cfg in planned if not (run_dir / "final" / "model.safetensors").is_file()]
+    todo = [(run_dir, cfg) for run_dir, cfg in planned if not final_weights(run_dir).is_file()]
     if not todo:
         return
     fill_data_caches([cfg for _, cfg in todo])
@@ -179,8 +186,7 @@ def train_and_diagnose_in_parallel(planned: dict, scale: DiagnosticScale, root: 
     from predroute.train.loop import check_config
 
     todo = {key: (run_dir, cfg) for key, (run_dir, cfg) in planned.items()
-            if not (run_dir / "final" / "model.safetensors").is_file()
-            or not _is_cached(root, run_dir, scale)}
+            if not final_weights(run_dir).is_file() or not _is_cached(root, run_dir, scale)}
     if not todo:
         return
     for run_dir, cfg in todo.values():  # a started run of another config is refused before any worker starts
@@ -303,7 +309,7 @@ def _cache_key(run_dir: Path, scale: DiagnosticScale) -> dict:
     recalibrated decoder preset keeps its name) and the same final weights."""
     from predroute.diagnostics.decoder import get_decoder_preset
 
-    weights = Path(run_dir) / "final" / "model.safetensors"
+    weights = final_weights(run_dir)
     key = {"scale": dataclasses.asdict(scale), "decoder": dataclasses.asdict(get_decoder_preset(scale.decoder)),
            "weights_mtime_ns": weights.stat().st_mtime_ns}
     return json.loads(json.dumps(json_safe(key)))  # as it reads back from diagnostics.json (tuples -> lists)
