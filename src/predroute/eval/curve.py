@@ -28,7 +28,7 @@ def checkpoints(run: Path, every: int = 1) -> list[tuple[int, Path]]:
 
     found = [(ckpt.checkpoint_step(p), p) for p in ckpt.list_checkpoints(run)]
     found = [(step, p) for step, p in found if step % every == 0]
-    if (run / ckpt.FINAL / ckpt.WEIGHTS).is_file():
+    if ckpt.final_weights(run).is_file():
         found.append((load_config(run / "config.json").steps, run))
     if not found:
         raise UserError(f"{run}: no checkpoints and no final weights yet (expected a policy run directory)")

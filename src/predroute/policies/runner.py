@@ -117,10 +117,12 @@ class PolicyRunner:
 def run_and_weights(path: str | Path) -> tuple[Path, Path]:
     """(run directory, weights file) of a run directory (its final weights) or of one of its checkpoints
     (`RUN/checkpoints/step_N`, for learning curves of a run still training)."""
+    from predroute.train import checkpoint as ckpt
+
     path = Path(path)
-    if path.parent.name == "checkpoints" and path.name.startswith("step_"):
-        return path.parent.parent, path / "model.safetensors"
-    return path, path / "final" / "model.safetensors"
+    if path.parent.name == ckpt.CHECKPOINTS and path.name.startswith("step_"):
+        return path.parent.parent, path / ckpt.WEIGHTS
+    return path, ckpt.final_weights(path)
 
 
 def load_model(run_dir: str | Path):

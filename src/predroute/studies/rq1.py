@@ -153,19 +153,13 @@ def fill_data_caches(cfgs) -> None:
         print(f"data: {path}", flush=True)
 
 
-def final_weights(run_dir: Path) -> Path:
-    """Where a finished run keeps its final weights (the train loop's `final/model.safetensors`)."""
-    from predroute.train import checkpoint as ckpt
-
-    return Path(run_dir) / ckpt.FINAL / ckpt.WEIGHTS
-
-
 def train_in_parallel(planned: list, jobs: int) -> None:
     """Train the unfinished runs as `jobs` local processes (predroute.train.launch; the presets use one
     torch thread per process).
 
     The data cache is filled first, in this process, so the workers never generate it concurrently.
     """
+    from predroute.train.checkpoint import final_weights
     from predroute.train.launch import launch_local, prepare_runs
 
     todo = [(run_dir, cfg) for run_dir, cfg in planned if not final_weights(run_dir).is_file()]
@@ -183,6 +177,7 @@ def train_and_diagnose_in_parallel(planned: dict, scale: DiagnosticScale, root: 
     `diagnose_runs` reads. EMA targets only: each run is its own decoder's feature space, so no run's
     diagnosis waits on another's. A worker's output goes to RUN/train.log, as a training subprocess's does."""
     from predroute.studies.workers import run_tasks
+    from predroute.train.checkpoint import final_weights
     from predroute.train.loop import check_config
 
     todo = {key: (run_dir, cfg) for key, (run_dir, cfg) in planned.items()
@@ -308,6 +303,7 @@ def _cache_key(run_dir: Path, scale: DiagnosticScale) -> dict:
     """Cached diagnostics are reused only for the same scale, the same decoder and probe configs (a
     recalibrated decoder preset keeps its name) and the same final weights."""
     from predroute.diagnostics.decoder import get_decoder_preset
+    from predroute.train.checkpoint import final_weights
 
     weights = final_weights(run_dir)
     key = {"scale": dataclasses.asdict(scale), "decoder": dataclasses.asdict(get_decoder_preset(scale.decoder)),

@@ -325,14 +325,16 @@ def copy_equal_record(root: Path, run_dir: Path, cache: Path, key: dict) -> dict
     no part-specific field) of a run whose final weights are byte-identical to run_dir's. The
     diagnostics are deterministic given the weights, so recomputing them would give the same record.
     Returns the record, or None when there is no such twin."""
-    weights = run_dir / "final" / "model.safetensors"
+    from predroute.train.checkpoint import final_weights
+
+    weights = final_weights(run_dir)
     if not weights.is_file():
         return None
     size, mine = weights.stat().st_size, None
     for record_path in sorted((root / "diagnostics").glob("*/*.json")):
         if record_path == cache:
             continue
-        other = root / "runs" / record_path.parent.name / record_path.stem / "final" / "model.safetensors"
+        other = final_weights(root / "runs" / record_path.parent.name / record_path.stem)
         if not other.is_file() or other.stat().st_size != size:
             continue
         record = _read_json(record_path, key)

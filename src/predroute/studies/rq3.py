@@ -326,11 +326,11 @@ def kept_runs(planned: dict, products: dict) -> set:
     final weights (an `--export`ed study copied back) whose products (`study_products`: evaluation
     finished, diagnostics cached or not wanted) are all there. They are read, not retrained; a run
     missing any of it trains again (deterministically, so to the same weights)."""
-    from predroute.train.checkpoint import FINAL, WEIGHTS
+    from predroute.train.checkpoint import final_weights
     from predroute.train.loop import CONFIG, config_differences
 
     return {key for key, (run_dir, cfg) in planned.items()
-            if all(products[key]) and not (run_dir / FINAL / WEIGHTS).is_file() and (run_dir / CONFIG).is_file()
+            if all(products[key]) and not final_weights(run_dir).is_file() and (run_dir / CONFIG).is_file()
             and not config_differences(run_dir, cfg)}
 
 

@@ -121,9 +121,13 @@ def load_latest(checkpoints: list[Path], model: torch.nn.Module) -> tuple[Path, 
     return None
 
 
+def final_weights(run_dir: Path) -> Path:
+    """Where a finished run keeps its final weights: `RUN/final/model.safetensors`."""
+    return Path(run_dir) / FINAL / WEIGHTS
+
+
 def save_final(run_dir: Path, model: torch.nn.Module) -> Path:
     """Write `final/model.safetensors` atomically; returns the weights file."""
-    final = Path(run_dir) / FINAL
-    with atomic_dir(final, fsync=True) as tmp:
+    with atomic_dir(Path(run_dir) / FINAL, fsync=True) as tmp:
         _write_weights(model, tmp)
-    return final / WEIGHTS
+    return final_weights(run_dir)

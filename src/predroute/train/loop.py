@@ -72,7 +72,7 @@ def train(cfg: TrainConfig, out_dir: str | Path) -> Path:
 def _train(cfg: TrainConfig, run: Path, env: DistEnv) -> Path:
     local_batch_size(cfg.batch_size, env)  # fail early when the global batch does not split evenly
     check_config(run, cfg)
-    if (run / ckpt.FINAL / ckpt.WEIGHTS).is_file():
+    if ckpt.final_weights(run).is_file():
         return run
     recipe = _recipe(cfg)
     with hold_run(run, env):  # one trainer per folder; a folder a failed start made is removed again
@@ -192,7 +192,7 @@ def _same_value(field: str, a, b) -> bool:
 
 def is_finished_run_of(run: Path, cfg: TrainConfig) -> bool:
     """Whether `run` holds the final weights of a run trained with `cfg` (up to runtime fields)."""
-    return (run / ckpt.FINAL / ckpt.WEIGHTS).is_file() and (run / CONFIG).is_file() and not config_differences(run, cfg)
+    return ckpt.final_weights(run).is_file() and (run / CONFIG).is_file() and not config_differences(run, cfg)
 
 
 def check_config(run: Path, cfg: TrainConfig) -> None:
@@ -358,7 +358,7 @@ def load_run(run_dir: str | Path) -> torch.nn.Module:
 
     run = Path(run_dir)
     cfg = load_config(run_config_path(run))
-    weights = run / ckpt.FINAL / ckpt.WEIGHTS
+    weights = ckpt.final_weights(run)
     if not weights.is_file():
         raise UserError(f"{weights}: no final weights (has the run in {run} finished? train it again to resume)")
     model = build_model(cfg.model)
