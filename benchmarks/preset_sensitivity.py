@@ -68,6 +68,15 @@ def run_name(name: str, interface: str, seed: int) -> str:
     return f"{name}_{interface.replace('=', '-')}_seed{seed}"
 
 
+def log_summary(log: list[dict], every: int = 1000) -> dict:
+    """From a run's `metrics.jsonl` records: the last loss and target-residual norm, and the residual norm at
+    every `every`-th step (whether the EMA target has settled by the end of the run)."""
+    last = log[-1] if log else {}
+    return {"final_loss": last.get("loss"), "final_residual_norm": last.get("residual_norm"),
+            "residual_norm_by_step": {r["step"]: r["residual_norm"] for r in log
+                                      if r.get("step", 0) % every == 0 and r.get("residual_norm") is not None}}
+
+
 def train_and_rank(name: str, interface: str, seed: int, data: str | None, root: str, preset: str = "cpu") -> dict:
     """Train one variant run (or find it finished) and return its visual-stream effective rank."""
     import torch
@@ -89,8 +98,8 @@ def train_and_rank(name: str, interface: str, seed: int, data: str | None, root:
     rank = encoder_rank(model, episodes, starts, "visual", n_clips=min(128, len(starts)))
     log = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     return {"variant": name, "interface": interface, "seed": seed, "rank": rank.rank, "n_tokens": rank.n_tokens,
-            "steps": cfg.steps, "batch": cfg.batch_size, "warmup": cfg.warmup, "lr": cfg.lr,
-            "final_loss": log[-1].get("loss") if log else None, "train_cpu_s_this_call": train_cpu_s}
+            "steps": cfg.steps, "batch": cfg.batch_size, "warmup": cfg.warmup, "lr": cfg.lr, **log_summary(log),
+            "train_cpu_s_this_call": train_cpu_s}
 
 
 def rank_table(rows: dict, variants, interfaces, seeds) -> str:

@@ -44,3 +44,14 @@ def test_rank_table_has_a_column_per_interface_and_the_ratio_only_for_vision_and
     assert both.splitlines()[2] == "| base | 1000 | 64 | 200 | 0 | 18.0 | 6.0 | 3.00 |"
     aligned = bench.rank_table(rows, ["base", "steps2000"], ["gamma=1"], [0])
     assert "ratio" not in aligned and aligned.splitlines()[3] == "| steps2000 | 2000 | 64 | 200 | 0 | 7.2 |"
+
+
+def test_log_summary_reads_the_last_record_and_the_residual_every_thousand_steps():
+    bench = _bench()
+    log = [{"step": k, "loss": 1.0 / k, "residual_norm": float(k)} for k in range(100, 2100, 100)]
+    log[9].pop("residual_norm")  # step 1000 logged without it: left out, not a None
+    summary = bench.log_summary(log)
+    assert summary["final_loss"] == 1.0 / 2000 and summary["final_residual_norm"] == 2000.0
+    assert summary["residual_norm_by_step"] == {2000: 2000.0}
+    assert bench.log_summary(log, every=500)["residual_norm_by_step"] == {500: 500.0, 1500: 1500.0, 2000: 2000.0}
+    assert bench.log_summary([]) == {"final_loss": None, "final_residual_norm": None, "residual_norm_by_step": {}}
