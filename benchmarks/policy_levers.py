@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 VARIANTS = {  # name -> (model fields, PolicyTrainConfig fields) changed from the cpu preset
@@ -68,14 +67,14 @@ def train_and_curve(name: str, steps: int, seed: int, root: str, every: int, tri
     import torch
 
     from predroute.eval.curve import learning_curve
-    from predroute.train.loop import train
+    from predroute.train.loop import read_metrics, train
 
     torch.set_num_threads(1)
     cfg = variant_config(name, steps, seed, init_vision, preset)
     run = Path(root) / "runs" / name
     train(cfg, run)
     curve = learning_curve(run.resolve(), trials=trials, every=every)  # one policy path however the run is reached
-    log = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    log = read_metrics(run)
     s_per_step = log[-1]["time"] / log[-1]["step"] if log else None
     return {"variant": run.name, "steps": cfg.steps, "seed": seed, "s_per_step": s_per_step,
             "points": curve["points"], "config": dataclasses.asdict(cfg)}

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -85,6 +84,7 @@ def train_and_rank(name: str, interface: str, seed: int, data: str | None, root:
     from predroute.diagnostics.rank import encoder_rank
     from predroute.studies.rq1 import load_study_data
     from predroute.train import load_run, train
+    from predroute.train.loop import read_metrics
 
     torch.set_num_threads(1)
     cfg = variant_config(name, interface, seed, data, preset)
@@ -96,7 +96,7 @@ def train_and_rank(name: str, interface: str, seed: int, data: str | None, root:
     model = load_run(run_dir).eval()
     starts = clip_starts(episodes, cfg.horizon, val_ids)
     rank = encoder_rank(model, episodes, starts, "visual", n_clips=min(128, len(starts)))
-    log = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    log = read_metrics(run_dir)
     return {"variant": name, "interface": interface, "seed": seed, "rank": rank.rank, "n_tokens": rank.n_tokens,
             "steps": cfg.steps, "batch": cfg.batch_size, "warmup": cfg.warmup, "lr": cfg.lr, **log_summary(log),
             "train_cpu_s_this_call": train_cpu_s}

@@ -306,3 +306,15 @@ def test_tabletop_cache_is_keyed_by_the_scene_version(monkeypatch):
     now = tabletop_cache_path("object", 3, 32, 1)
     monkeypatch.setattr(version, "SCENE_VERSION", version.SCENE_VERSION - 1)
     assert tabletop_cache_path("object", 3, 32, 1) != now
+
+
+def test_read_metrics_skips_blank_and_cut_lines(tmp_path):
+    from predroute.eval.curve import step_minutes
+    from predroute.train.loop import METRICS, read_metrics
+
+    assert read_metrics(tmp_path) == [] and step_minutes(tmp_path) == {}  # no file, no records
+    (tmp_path / METRICS).write_text('{"step": 10, "loss": 1.5, "time": 60.0}\n\n'
+                                    '{"loss": 2.0}\n[1, 2]\n{"step": 20, "loss": 1.25, "time": 150.0}\n'
+                                    '{"step": 30, "lo')
+    assert [(r["step"], r["loss"]) for r in read_metrics(tmp_path)] == [(10, 1.5), (20, 1.25)]
+    assert step_minutes(tmp_path) == {10: 1.0, 20: 2.5}

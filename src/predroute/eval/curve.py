@@ -37,13 +37,13 @@ def checkpoints(run: Path, every: int = 1) -> list[tuple[int, Path]]:
 
 def step_minutes(run: Path) -> dict[int, float]:
     """step -> training minutes so far, from the run's metrics.jsonl."""
+    from predroute.train.loop import read_metrics
+
     out = {}
-    path = run / "metrics.jsonl"
-    for line in path.read_text().splitlines() if path.is_file() else []:
+    for record in read_metrics(run):
         try:
-            record = json.loads(line)
-            out[int(record["step"])] = float(record["time"]) / 60
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            out[record["step"]] = float(record["time"]) / 60
+        except (KeyError, TypeError, ValueError):
             continue
     return out
 

@@ -233,18 +233,27 @@ def _resume(run, env, model, optimizer, scheduler, sampler) -> tuple[int, float]
     return int(state["step"]), float(state["elapsed"])
 
 
+def read_metrics(run: str | Path) -> list[dict]:
+    """The records of RUN/metrics.jsonl in order; blank lines and a line a kill cut short (not JSON, or
+    without a step) are left out. No file gives no records."""
+    path = Path(run) / METRICS
+    records = []
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(record, dict) and isinstance(record.get("step"), int):
+            records.append(record)
+    return records
+
+
 def _truncate_metrics(path: Path, step: int) -> None:
     """Drop log lines past the resume point (written by the killed run after its last checkpoint),
     and a last line the kill may have cut short."""
     if not path.is_file():
         return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)["step"] <= step:
-                keep.append(line)
-        except (json.JSONDecodeError, KeyError, TypeError):
-            continue
+    keep = [strict_json(r) for r in read_metrics(path.parent) if r["step"] <= step]
     ckpt.atomic_write_text(path, "".join(line + "\n" for line in keep))
 
 
