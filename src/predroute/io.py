@@ -243,3 +243,8 @@ def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> str:
     finally:
         plt.close(fig)
     return os.fspath(path)
+
+
+def time_left(seconds: float) -> str:
+    """A progress line's estimate: 'about 4 min left', or '44 s left' under a minute."""
+    return f"about {seconds / 60:.0f} min left" if round(seconds) >= 60 else f"{max(0.0, seconds):.0f} s left"

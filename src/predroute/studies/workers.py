@@ -8,8 +8,8 @@ fails, and the failures are raised together at the end as one UserError naming e
 the calls run here, in order, under the caller's thread setting, and an exception propagates at once.
 
 Progress: a bar over the tasks on a terminal; off one (a log file), one line per finished task:
-`LABEL: NAME (k/N, T s)`. `logs` sends each worker task's own output to `logs/NAME.log` instead of
-this process's.
+`LABEL: NAME (k/N, T s, about M min left)`, the time left at the rate of the tasks so far. `logs`
+sends each worker task's own output to `logs/NAME.log` instead of this process's.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from predroute.errors import UserError
+from predroute.io import time_left
 
 
 def run_tasks(fn: Callable[..., Any], tasks: dict[Hashable, tuple], jobs: int = 1, label: str = "tasks",
@@ -37,8 +38,9 @@ def run_tasks(fn: Callable[..., Any], tasks: dict[Hashable, tuple], jobs: int = 
         bar.set_postfix_str(name(key))
         bar.update(1)
         if bar.disable:  # off a terminal: one plain line per finished task instead of the bar
-            print(f"{label}: {name(key)} ({len(results)}/{len(tasks)}, {time.perf_counter() - start:.0f} s)",
-                  flush=True)
+            n, seconds = len(results), time.perf_counter() - start
+            left = f", {time_left(seconds / n * (len(tasks) - n))}" if n < len(tasks) else ""
+            print(f"{label}: {name(key)} ({n}/{len(tasks)}, {seconds:.0f} s{left})", flush=True)
 
     try:
         if jobs > 1 and len(tasks) > 1:

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from predroute import interrupts
 from predroute.errors import UserError
-from predroute.io import strict_json
+from predroute.io import strict_json, time_left
 from predroute.train import checkpoint as ckpt
 from predroute.train.data import data_path, load_episodes, prepare_frames
 from predroute.train.dist import (
@@ -332,9 +332,7 @@ def _progress_line(name: str, steps: int, done: int, total: int, record: dict, s
     """'train NAME: step 700/1000, loss 0.0552, 0.75 s/step, about 4 min left', the rate from the
     `steps` this process took in `seconds`."""
     rate = seconds / max(1, steps)
-    left = (total - done) * rate
-    eta = f"about {left / 60:.0f} min left" if left >= 60 else f"{left:.0f} s left"
-    return f"train {name}: step {done}/{total}, loss {record['loss']:.4g}, {rate:.2f} s/step, {eta}"
+    return f"train {name}: step {done}/{total}, loss {record['loss']:.4g}, {rate:.2f} s/step, {time_left((total - done) * rate)}"
 
 
 def _record(step: int, loss, loss_dict: dict, lr: float, seconds: float, env: DistEnv) -> dict:
