@@ -55,3 +55,18 @@ def test_log_summary_reads_the_last_record_and_the_residual_every_thousand_steps
     assert summary["residual_norm_by_step"] == {2000: 2000.0}
     assert bench.log_summary(log, every=500)["residual_norm_by_step"] == {500: 500.0, 1500: 1500.0, 2000: 2000.0}
     assert bench.log_summary([]) == {"final_loss": None, "final_residual_norm": None, "residual_norm_by_step": {}}
+
+
+
+def test_a_smoke_variant_run_reports_its_own_last_logged_step(tmp_path, monkeypatch):
+    import json
+
+    from predroute.train.presets import get_preset
+
+    monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path / "cache"))
+    row = _bench().train_and_rank("base", "gamma=1", 0, None, str(tmp_path / "out"), preset="smoke")
+    lines = (tmp_path / "out" / "runs" / "base_gamma-1_seed0" / "metrics.jsonl").read_text().splitlines()
+    last = json.loads(lines[-1])
+    assert row["steps"] == get_preset("smoke").steps == last["step"]
+    assert row["final_loss"] == last["loss"] and row["final_residual_norm"] == last["residual_norm"] > 0
+    assert 0 < row["rank"] <= row["n_tokens"]
