@@ -57,7 +57,6 @@ def test_log_summary_reads_the_last_record_and_the_residual_every_thousand_steps
     assert bench.log_summary([]) == {"final_loss": None, "final_residual_norm": None, "residual_norm_by_step": {}}
 
 
-
 def test_a_smoke_variant_run_reports_its_own_last_logged_step(tmp_path, monkeypatch):
     import json
 
