@@ -90,7 +90,7 @@ def _train(cfg: TrainConfig, run: Path, env: DistEnv) -> Path:
             write_config_once(run, cfg)  # only now: the data are read and the model is built (issue 18)
         start, elapsed = _resume(run, env, model, optimizer, scheduler, sampler)
         if env.is_main:
-            _truncate_metrics(run / METRICS, start)
+            _truncate_metrics(run, start)
         _run_steps(cfg, run, env, model, optimizer, scheduler, sampler, start, elapsed)
         if env.is_main:
             ckpt.save_final(run, model)
@@ -248,13 +248,13 @@ def read_metrics(run: str | Path) -> list[dict]:
     return records
 
 
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop log lines past the resume point (written by the killed run after its last checkpoint),
-    and a last line the kill may have cut short."""
-    if not path.is_file():
+def _truncate_metrics(run: Path, step: int) -> None:
+    """Drop RUN/metrics.jsonl's lines past the resume point (written by the killed run after its last
+    checkpoint), and a last line the kill may have cut short."""
+    if not (run / METRICS).is_file():
         return
-    keep = [strict_json(r) for r in read_metrics(path.parent) if r["step"] <= step]
-    ckpt.atomic_write_text(path, "".join(line + "\n" for line in keep))
+    keep = [strict_json(r) for r in read_metrics(run) if r["step"] <= step]
+    ckpt.atomic_write_text(run / METRICS, "".join(line + "\n" for line in keep))
 
 
 def _wrap(model: torch.nn.Module, env: DistEnv) -> torch.nn.Module:
