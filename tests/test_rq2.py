@@ -166,3 +166,31 @@ def test_a_reused_run_takes_the_record_of_its_twin_in_another_part(tmp_path, mon
     # the vision run was copied from the pool part with its record; only the aligned gamma row is diagnosed
     assert calls == [("pool", "vision-token_steps2_seed0"), ("aligned", "gamma-0-05_steps2_seed0")]
     assert out["rows"]["Vision-token"]["gap_on"]["mean"] == 0.25
+
+
+def test_diagonal_attention_counts_per_block_the_special_tokens_that_peak_at_their_own_patch():
+    import torch
+
+    n, b = 4, 3
+
+    class Planted:  # block 0: every special token i peaks at patch i; block 1: at patch i + 1; block 2: half
+        cfg = type("Cfg", (), {"num_patches": n})()
+
+        def attention_maps(self, images):
+            def block(target):
+                p = torch.full((len(images), 2, 2 * n, 2 * n), 0.01)
+                p[:, :, torch.arange(n, 2 * n), target] = 1.0
+                return p
+
+            i = torch.arange(n)
+            return [block(i), block((i + 1) % n), block(torch.where(i < n // 2, i, (i + 1) % n))]
+
+    by_block = rq2.diagonal_attention_by_block(Planted(), torch.zeros(b * 5, 3, 8, 8), batch=4)
+    assert by_block == pytest.approx([1.0, 0.0, 0.5])
+
+    class NoSpecials(Planted):
+        def attention_maps(self, images):
+            return [torch.ones(len(images), 2, n, n)]
+
+    with pytest.raises(rq2.UserError, match="M = N"):
+        rq2.diagonal_attention_by_block(NoSpecials(), torch.zeros(2, 3, 8, 8))

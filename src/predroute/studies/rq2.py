@@ -387,19 +387,31 @@ def diagnose(run_dir: Path, cfg, cond: Condition, data, scale, device: str, part
 
 def diagonal_attention(model, episodes, starts: np.ndarray) -> float:
     """Fraction of (clip, block, special token i) whose head-averaged attention over the patch keys
-    peaks at patch i (Appendix C.3: "each special token attends most strongly to its patch")."""
-    import torch
-
+    peaks at patch i (Appendix C.3: "each special token attends most strongly to its patch"): the mean
+    over blocks of `diagonal_attention_by_block`."""
     from predroute.diagnostics.probes import gather_frames
 
-    frames = gather_frames(episodes, starts)
+    return float(np.mean(diagonal_attention_by_block(model, gather_frames(episodes, starts))))
+
+
+def diagonal_attention_by_block(model, frames, batch: int = 16) -> list[float]:
+    """Per block, the fraction of (clip, special token i) whose head-averaged attention over the patch
+    keys peaks at patch i. `model.attention_maps(images)` gives one (B, heads, L, L) map per block with
+    the N patches first and the M = N special tokens next (`ForecastModel.attention_maps`)."""
+    import torch
+
     n = model.cfg.num_patches
-    hits = []
-    for s in range(0, len(frames), 16):
-        for probs in model.attention_maps(frames[s:s + 16]):  # (B, heads, L, L), patches first
-            special_rows = probs.mean(dim=1)[:, n:2 * n, :n]  # (B, M, N) special queries over patch keys
-            hits.append((special_rows.argmax(dim=-1) == torch.arange(n)).float().mean(dim=1))
-    return torch.cat(hits).mean().item()
+    hits = None
+    with torch.no_grad():
+        for s in range(0, len(frames), batch):
+            maps = model.attention_maps(frames[s:s + batch])
+            if maps[0].shape[-1] < 2 * n:
+                raise UserError(f"diagonal attention needs M = N = {n} special tokens after the patches; the "
+                                f"attention maps have {maps[0].shape[-1]} positions")
+            rows = [(p.mean(dim=1)[:, n:2 * n, :n].argmax(dim=-1) == torch.arange(n)).float().mean(dim=1).sum()
+                    for p in maps]  # per block: clips whose special queries peak at their own patch
+            hits = rows if hits is None else [a + b for a, b in zip(hits, rows, strict=True)]
+    return [h.item() / len(frames) for h in hits]
 
 
 # ----------------------------------------------------------------------------- aggregation and tables
