@@ -194,3 +194,14 @@ def test_diagonal_attention_counts_per_block_the_special_tokens_that_peak_at_the
 
     with pytest.raises(rq2.UserError, match="M = N"):
         rq2.diagonal_attention_by_block(NoSpecials(), torch.zeros(2, 3, 8, 8))
+
+
+def test_conditions_select_rows_by_slug_or_table_label_in_table_order(tmp_path):
+    chosen = rq2.select_conditions("backward", ("shared-block-weights-credit-blocked",
+                                                "Untied special-token stream: Native credit"))
+    assert [(c.group, c.name) for c in chosen] == [("Untied special-token stream", "Native credit"),
+                                                   ("Shared block weights", "Credit blocked")]
+    assert rq2.select_conditions("pool") == rq2.conditions("pool")
+    with pytest.raises(rq2.UserError, match="'native' not a condition of part 'backward'.*untied-special"):
+        rq2.main(part="backward", preset="smoke", out=str(tmp_path / "s"), conditions=("native",))
+    assert not (tmp_path / "s").exists()

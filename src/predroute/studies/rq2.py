@@ -89,6 +89,21 @@ def conditions(part: str) -> list[Condition]:
     raise UserError(f"--part {part!r}: expected one of {', '.join(PARTS)}")
 
 
+def select_conditions(part: str, names: tuple[str, ...] = ()) -> list[Condition]:
+    """The part's conditions named in `names` (slugs or "Group: Name"), in table order; all if none."""
+    conds = conditions(part)
+    if not names:
+        return conds
+    label = lambda c: f"{c.group}: {c.name}" if c.group else c.name
+    known = {slug(c): c for c in conds} | {label(c).lower(): c for c in conds}
+    unknown = [n for n in names if n.lower() not in known]
+    if unknown:
+        raise UserError(f"--conditions: {', '.join(map(repr, unknown))} not a condition of part {part!r}; "
+                        f"expected some of {', '.join(slug(c) for c in conds)}")
+    chosen = {id(known[n.lower()]) for n in names}
+    return [c for c in conds if id(c) in chosen]
+
+
 def slug(cond: Condition) -> str:
     return re.sub(r"[^a-z0-9]+", "-", f"{cond.group} {cond.name}".lower()).strip("-")
 
@@ -115,7 +130,8 @@ def run_config(preset: str, cond: Condition, seed: int, steps: int | None = None
 
 
 def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,), out: str = "runs/rq2",
-         steps: int | None = None, device: str = "auto", jobs: int = 2, reuse: tuple[str, ...] = ()) -> dict:
+         steps: int | None = None, device: str = "auto", jobs: int = 2, reuse: tuple[str, ...] = (),
+         conditions: tuple[str, ...] = ()) -> dict:
     """RQ2: credit at initialization, aligned-path sweep, backward-only routing, gradient pooling.
 
     Args:
@@ -130,11 +146,14 @@ def main(part: str = "credit", preset: str = "cpu", seeds: tuple[int, ...] = (0,
         reuse: other study folders (e.g. an RQ1 study's --out) whose finished runs are copied in where
             their config equals a planned run's, instead of training that run again. Finished runs of
             this study's other parts are always reused.
+        conditions: only these rows of the part, each named by its run folders' prefix (e.g.
+            untied-special-token-stream-native-credit) or as in the table ("Shared block weights: Credit
+            blocked"); default: all. With --steps, a check of one row at another length.
     """
     from predroute.studies.rq1 import check_study_args, resolve_device
 
     check_study_args(preset, seeds)
-    conds = conditions(part)
+    conds = select_conditions(part, conditions)
     root = Path(out)
     if part == "credit":
         results = credit_part(conds, preset, seeds, root, jobs)
