@@ -94,14 +94,18 @@ def select_conditions(part: str, names: tuple[str, ...] = ()) -> list[Condition]
     conds = conditions(part)
     if not names:
         return conds
-    label = lambda c: f"{c.group}: {c.name}" if c.group else c.name
-    known = {slug(c): c for c in conds} | {label(c).lower(): c for c in conds}
+    known = {slug(c): c for c in conds} | {row_label(c).lower(): c for c in conds}
     unknown = [n for n in names if n.lower() not in known]
     if unknown:
         raise UserError(f"--conditions: {', '.join(map(repr, unknown))} not a condition of part {part!r}; "
                         f"expected some of {', '.join(slug(c) for c in conds)}")
     chosen = {id(known[n.lower()]) for n in names}
     return [c for c in conds if id(c) in chosen]
+
+
+def row_label(cond: Condition) -> str:
+    """The condition's row key in results_<part>.json: "Group: Name" (row names repeat across groups)."""
+    return f"{cond.group}: {cond.name}" if cond.group else cond.name
 
 
 def slug(cond: Condition) -> str:
@@ -262,8 +266,7 @@ def trained_part(part: str, conds: list[Condition], preset: str, seeds, root: Pa
     rows = {}
     for cond in conds:
         per = [records[run_dir] for c, _, run_dir, _ in planned if c is cond]
-        row_key = f"{cond.group}: {cond.name}" if cond.group else cond.name  # row names repeat across groups
-        rows[row_key] = {"name": cond.name, "group": cond.group,
+        rows[row_label(cond)] = {"name": cond.name, "group": cond.group,
                          **{k: seed_stats([p.get(k) for p in per]) for k in METRICS}}
     return {"study": dict(part=part, preset=preset, seeds=list(seeds), steps=steps), "rows": rows,
             "provenance": _provenance({run_dir.name: cfg for *_, run_dir, cfg in planned}, scale)}
