@@ -2,8 +2,8 @@
 environment steps/s with the same policy, one thread; a full 24-cell, ten-trial evaluation of a `cpu`
 policy in <= 15 minutes on two cores).
 
-    python benchmarks/rollout.py [--run RUN_DIR] [--episodes 100] [--steps 120] [--suite object] [--policies run,run-bf16]
-    python benchmarks/rollout.py --full OUT [--run RUN_DIR] [--trials 10] [--jobs 2] [--precision bf16]
+    python benchmarks/rollout.py [--run RUN_DIR] [--episodes 100] [--steps 120] [--suite object] [--policies run,run-bf16,run-int8]
+    python benchmarks/rollout.py --full OUT [--run RUN_DIR] [--trials 10] [--jobs 2] [--precision bf16|int8]
     python benchmarks/rollout.py --lengths 24
 
 Default mode: the same `episodes` episodes (tasks in turn, condition none; 100 is one cell of ten
@@ -13,8 +13,9 @@ episode at a time through the same runner, each capped at `steps` steps; it prin
 and the split of time between policy and environment. Policies: the scripted expert, `tiny-vit` (an
 untrained 4 x 96 ViT from `predroute.models.vit` on the 64 x 64 main camera plus state, producing a
 16-action chunk, replan 8: the cost shape of a `cpu` policy, standing in until one is trained) and,
-with --run, a trained policy (`predroute.policies.load_policy`), `run` in fp32 and `run-bf16` under
-bfloat16 autocast (`eval policy --precision bf16`). --full times a whole evaluation
+with --run, a trained policy (`predroute.policies.load_policy`), `run` in fp32, `run-bf16` under
+bfloat16 autocast (`eval policy --precision bf16`) and `run-int8` with its projections in int8
+(`--precision int8`, `policies.quantize`). --full times a whole evaluation
 (`predroute eval policy`) of tiny-vit or of RUN. --lengths measures the expert's longest episode per
 suite under the six conditions (the basis of `eval.tabletop.EPISODE_LIMITS`).
 """
@@ -66,6 +67,9 @@ def tiny_vit(backend, env) -> TinyViTPolicy:
     return TinyViTPolicy()
 
 
+RUN_PRECISIONS = {"run": "fp32", "run-bf16": "bf16", "run-int8": "int8"}
+
+
 def make(name: str, run: str | None, env):
     if name == "expert":
         return ExpertPolicy(env)
@@ -73,7 +77,7 @@ def make(name: str, run: str | None, env):
         return TinyViTPolicy()
     from predroute.policies import load_policy
 
-    return load_policy(run, precision="bf16" if name == "run-bf16" else "fp32")
+    return load_policy(run, precision=RUN_PRECISIONS[name])
 
 
 def measure(name: str, run: str | None, suite: str, episodes: int, steps: int) -> dict:
@@ -141,13 +145,14 @@ def main() -> None:
     p.add_argument("--run", default=None, help="a trained policy's run directory (also benchmarked)")
     p.add_argument("--suite", default="object")
     p.add_argument("--episodes", type=int, default=100, help="episodes (tasks in turn) per mode; 100 = one cell")
-    p.add_argument("--policies", default="expert,tiny-vit,run,run-bf16",
-                   help="which of expert, tiny-vit, run, run-bf16 to measure")
+    p.add_argument("--policies", default="expert,tiny-vit,run,run-bf16,run-int8",
+                   help="which of expert, tiny-vit, run, run-bf16, run-int8 to measure")
     p.add_argument("--steps", type=int, default=120, help="episode cap for the speed runs")
     p.add_argument("--full", default=None, help="time a whole 24-cell evaluation into this folder instead")
     p.add_argument("--trials", type=int, default=10, help="--full: trials per task")
     p.add_argument("--jobs", type=int, default=2, help="--full: worker processes")
-    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="--full: the policy's precision")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "int8"),
+                   help="--full: the policy's precision")
     p.add_argument("--lengths", type=int, default=0, help="measure expert episode lengths (seeds per task)")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -162,10 +167,10 @@ def main() -> None:
           "machine does not distort); policy / env: CPU seconds inside the policy and the environment")
     print(f"{'policy':<22}{'mode':<9}{'steps/s':>9}{'cpu st/s':>10}{'wall s':>8}{'cpu s':>7}{'policy s':>9}{'env s':>7}"
           f"{'calls':>7}{'speedup':>9}{'cpu spd':>8}")
-    names = [n for n in args.policies.split(",") if n in ("expert", "tiny-vit") or (n in ("run", "run-bf16") and args.run)]
+    names = [n for n in args.policies.split(",") if n in ("expert", "tiny-vit") or (n in RUN_PRECISIONS and args.run)]
     for name in names:
         r = measure(name, args.run, args.suite, args.episodes, args.steps)
-        label = {"run": Path(args.run or "").name, "run-bf16": f"{Path(args.run or '').name} bf16"}.get(name, name)
+        label = f"{Path(args.run).name} {RUN_PRECISIONS[name]}" if name in RUN_PRECISIONS else name
         for mode in ("batched", "loop"):
             m = r[mode]
             speed = f"{r['batched']['steps_s'] / r['loop']['steps_s']:.1f}x" if mode == "batched" else ""

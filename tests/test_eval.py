@@ -308,6 +308,13 @@ def test_bad_input_is_one_line_user_error(kw, match):
         config(**kw)
 
 
+def test_int8_is_refused_off_the_cpu(tmp_path):
+    with pytest.raises(UserError, match="--precision int8: runs on the CPU"):
+        config(None, run=str(tmp_path), precision="int8", device="cuda")
+    with pytest.raises(UserError, match="scripted"):
+        config("expert", precision="int8")
+
+
 def test_truncated_last_line_tolerated_but_not_a_middle_one(tmp_path):
     path = tmp_path / "records" / "object__none.jsonl"
     path.parent.mkdir()

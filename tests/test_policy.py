@@ -332,6 +332,11 @@ def test_bf16_and_noise_scale_inference_options(tmp_path, cache):
     np.testing.assert_allclose(b, a, atol=0.05)  # ... but it is the same policy
     assert all(p.dtype == torch.float32 for p in bf16.model.parameters())
     np.testing.assert_array_equal(fp32.act(obs), a)  # and the fp32 runner is untouched by it
+    int8 = load_policy(run, precision="int8")  # an int8 copy (policies.quantize); the run's weights unchanged
+    c = int8.act(obs)
+    assert not np.array_equal(a, c) and c.dtype == np.float32
+    np.testing.assert_allclose(c, a, atol=0.05)
+    np.testing.assert_array_equal(int8.act({k: v[1:2] for k, v in obs.items()})[0], c[1])  # batch-invariant
     with pytest.raises(UserError, match="precision"):
         load_policy(run, precision="fp16")
     # noise_scale 0: the deterministic flow, the same chunk whatever the episode's noise seed

@@ -63,7 +63,7 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         jobs: cells run at a time, in one-thread worker processes.
         replan: actions of each chunk executed before the policy is asked again (default: the policy's).
         every: evaluate only the checkpoints whose step is a multiple of this (and the final weights).
-        precision: the policy's inference precision (fp32, or bf16 autocast: faster, not bit for bit).
+        precision: the policy's inference precision (fp32; bf16 autocast or int8: faster, not bit for bit).
     """
     from predroute.eval.evaluate import evaluate, make_config, trained_grasp
     from predroute.eval.tabletop import backend_name
@@ -98,7 +98,7 @@ def _table(points: list[dict], suites, trials: int, precision: str = "fp32") -> 
             + " | ".join(f"{p['per_suite'][s]:.0f}" for s in suites) + f" | {p['mean']:.1f} |"
             for p in points]
     return (f"Unperturbed closed-loop success (%), {trials} trials per task, the same episodes at every "
-            "checkpoint" + ("" if precision == "fp32" else f"; policy inference in {precision} autocast")
+            "checkpoint" + ("" if precision == "fp32" else f"; policy inference in {precision}" + (" autocast" if precision == "bf16" else ""))
             + ".\n\n" + head + "\n" + "\n".join(rows) + "\n")
 
 

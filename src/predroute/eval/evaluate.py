@@ -56,7 +56,7 @@ class EvalConfig:
     videos: int  # rollout GIFs per cell
     limits: dict  # suite -> episode limit (steps)
     device: str = "cpu"  # where a trained policy runs (cpu | cuda)
-    precision: str = "fp32"  # a trained policy's inference precision (fp32 | bf16 autocast)
+    precision: str = "fp32"  # a trained policy's inference precision (fp32 | bf16 autocast | int8)
 
 
 def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, policy: str | None = None,
@@ -89,7 +89,9 @@ def evaluate_policy(run: Annotated[str | None, tyro.conf.Positional] = None, pol
         device: where a trained policy runs (cpu, cuda); the environment always runs on the CPU.
         precision: a trained policy's inference precision: fp32, or bf16 (bfloat16 autocast, about a third
             faster on CPUs with bf16 matrix units, far slower without them (a warning says so); close to
-            fp32 but not bit for bit, so it is recorded and an evaluation folder holds one precision).
+            fp32 but not bit for bit, so it is recorded and an evaluation folder holds one precision), or
+            int8 (the transformers' projections in 8-bit integers, CPU only: the lever on CPUs with int8
+            dot-product units (VNNI) but no bf16 ones; also recorded, also not bit for bit).
         launcher: local (--jobs worker processes here) or slurm (one submitit job per cell; --out must be
             on a disk the nodes share; this command waits for the jobs and writes the tables).
         slurm_partition: Slurm partition.
@@ -172,6 +174,8 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
     if policy is not None and precision != "fp32":
         raise UserError(f"--precision {precision}: only a trained policy (RUN) has an inference precision; "
                         f"--policy {policy} is scripted")
+    if precision == "int8" and not str(device).startswith("cpu"):
+        raise UserError(f"--precision int8: runs on the CPU (--device cpu), not on {device}; use fp32 or bf16 there")
     if precision == "bf16" and (why := bf16_unsupported(device)):
         warnings.warn(f"--precision bf16: {why}", stacklevel=2)
     env_backend = load_backend(backend)

@@ -54,6 +54,10 @@ class Linear(nn.Linear):
     def forward(self, x: Tensor) -> Tensor:
         return linear(x, self.weight, self.bias)
 
+    def rows(self, x: Tensor, start: int) -> Tensor:
+        """Output channels start: only, without computing the others (a fused qkv's keys and values)."""
+        return F.linear(x, self.weight[start:], self.bias[start:])
+
 
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     """F.linear, as `Linear` computes it: on the CPU a plain matmul plus an in-place bias add."""
@@ -101,7 +105,7 @@ class Attention(nn.Module):
 
     def kv_heads(self, h: Tensor, rope: Rope) -> tuple[Tensor, Tensor]:  # keys/values only, (B, L, D)
         width = h.shape[-1]
-        k, v = self._heads(F.linear(h, self.qkv.weight[width:], self.qkv.bias[width:]), 2)
+        k, v = self._heads(self.qkv.rows(h, width), 2)
         return (apply_rope(k, *rope) if rope is not None else k), v
 
     def merge(self, o: Tensor) -> Tensor:  # (B, h, L, dh) -> (B, L, D)

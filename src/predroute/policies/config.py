@@ -9,7 +9,7 @@ from predroute.errors import UserError
 
 INTERFACES = ("none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled")
 TIME_CONDITIONING = ("adanorm", "concat")
-PRECISIONS = ("fp32", "bf16")  # inference precisions of a trained policy (`runner.PolicyRunner`)
+PRECISIONS = ("fp32", "bf16", "int8")  # inference precisions of a trained policy (`runner.PolicyRunner`)
 
 
 def bf16_unsupported(device: str) -> str | None:

@@ -7,7 +7,9 @@ state, samples one action chunk per live episode in one batched forward (the pre
 [-1, 1]. `precision="bf16"` runs that forward under bfloat16 autocast (matrix products and attention in
 bf16, norms and the Euler sum in fp32), as openpi serves pi0; it is faster on CPUs with bf16 matrix
 units but not the fp32 policy bit for bit (`docs/results/eval_speed/`), so it is an opt-in of the
-evaluation. The flow's initial noise of each episode is drawn from a generator seeded by (episode
+evaluation. `precision="int8"` runs an int8 copy of the model instead (`quantize.quantized`: the
+transformers' projections in 8-bit integers, one scale per token, so batch composition still changes
+nothing), the lever on CPUs without bf16 matrix units; also an opt-in, also not bit for bit. The flow's initial noise of each episode is drawn from a generator seeded by (episode
 seed, step), so a batched rollout and one episode at a time see the same noise (paired evaluation);
 `noise_scale` multiplies it (0: the deterministic flow from zero, a "temperature" benchmarks measure).
 
@@ -53,6 +55,10 @@ class PolicyRunner:
         replan = cfg.action_horizon // 2 if replan is None else replan  # 8 of 16 by default
         if not 1 <= replan <= cfg.action_horizon:
             raise UserError(f"replan: expected 1..{cfg.action_horizon} (the action horizon), got {replan}")
+        if precision == "int8":
+            from predroute.policies.quantize import quantized
+
+            model = quantized(model)
         self.model, self.tokenizer = model.eval(), tokenizer
         self.actions, self.states = normalizers(norm_stats)
         self.name, self.replan, self.num_steps = name, int(replan), num_steps

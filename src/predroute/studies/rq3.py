@@ -96,7 +96,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
          suites: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None,
          grasp: Literal["strict", "centring"] = "strict", backend: str | None = None, eval_seed: int = 0,
          videos: int = 0, device: str = "cpu",
-         precision: Literal["fp32", "bf16"] = "fp32", diagnostics: bool = True, status: bool = False,
+         precision: Literal["fp32", "bf16", "int8"] = "fp32", diagnostics: bool = True, status: bool = False,
          export: str | None = None, finished_only: bool = False) -> dict:
     """RQ3: train the six policy variants per seed, evaluate them closed loop, write Table 1, Table D.1
     and Figure D.2; with --diagnostics also Table D.3 (credit), Table D.4 (layer probes) and the association.
@@ -120,9 +120,9 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         eval_seed: evaluation seed: the same paired episodes for every variant and training seed.
         videos: rollout GIFs per evaluation cell.
         device: where the evaluated policies run (cpu, cuda).
-        precision: policy inference of the evaluations: fp32, or bf16 autocast (faster on CPUs with
-            bf16 matrix units, far slower without them; part of each evaluation's identity, so switching
-            re-evaluates).
+        precision: policy inference of the evaluations: fp32, bf16 autocast (faster on CPUs with
+            bf16 matrix units, far slower without them) or int8 (CPU; faster with VNNI); part of each
+            evaluation's identity, so switching re-evaluates.
         diagnostics: credit through the VLA, layer probes and the association for every run
             (`studies.rq3_audit`; cached per run); --no-diagnostics leaves them out.
         status: only print where every planned run stands (training step, evaluation episodes, cached
