@@ -308,6 +308,19 @@ def test_bad_input_is_one_line_user_error(kw, match):
         config(**kw)
 
 
+def test_cells_run_longest_first_so_a_pool_does_not_end_on_one_long_cell():
+    from predroute.eval.evaluate import longest_first
+
+    todo = {("object", "none"): [0] * 40, ("long", "none"): [0] * 40, ("long", "task"): [0] * 3,
+            ("spatial", "none"): [0] * 40, ("goal", "none"): [0] * 40}
+    limits = {"object": 470, "spatial": 430, "goal": 440, "long": 650}
+    order = longest_first(todo, limits)
+    assert list(order) == [("long", "none"), ("object", "none"), ("goal", "none"), ("spatial", "none"),
+                           ("long", "task")]  # 3 episodes left of a long cell: last, since a resume left little
+    assert order == todo  # the same cells and episodes
+    assert list(longest_first({("a", "x"): [0], ("a", "y"): [0]}, {"a": 1})) == [("a", "x"), ("a", "y")]  # ties
+
+
 def test_int8_is_refused_off_the_cpu(tmp_path):
     with pytest.raises(UserError, match="--precision int8: runs on the CPU"):
         config(None, run=str(tmp_path), precision="int8", device="cuda")

@@ -236,6 +236,14 @@ def plan(cfg: EvalConfig, root: Path) -> dict[tuple[str, str], list[tuple[int, i
     return todo
 
 
+def longest_first(todo: dict[tuple[str, str], list], limits: dict[str, int]) -> dict[tuple[str, str], list]:
+    """The cells to run, the most environment steps first (episodes left x the suite's episode limit, which
+    most episodes of a weak policy reach): with --jobs N the pool then ends on short cells, instead of one
+    long-suite cell running alone while the other workers idle (longest-processing-time-first scheduling;
+    measured in `docs/results/eval_speed/`). Ties keep the configured order; outcomes do not depend on it."""
+    return dict(sorted(todo.items(), key=lambda item: -len(item[1]) * limits[item[0][0]]))
+
+
 def check_resume(cfg: EvalConfig, root: Path) -> None:
     """An --out folder holds one policy's evaluation under one seed and protocol: refuse to mix."""
     path = root / "config.json"
@@ -360,7 +368,8 @@ def evaluate(cfg: EvalConfig, root: Path, jobs: int = 1, make_policy: Callable |
     start = time.perf_counter()
     progress = Progress(root, cells, total)
     try:
-        tasks = {cell: (cfg, *cell, left, str(root), make_policy) for cell, left in todo.items()}
+        order = longest_first(todo, cfg.limits)
+        tasks = {cell: (cfg, *cell, left, str(root), make_policy) for cell, left in order.items()}
         timing = run_tasks(run_cell, tasks, jobs, label="eval cells", name=lambda cell: f"{cell[0]}/{cell[1]}") \
             if slurm is None else run_slurm(tasks, root, slurm)
     finally:
