@@ -9,7 +9,8 @@ bf16, norms and the Euler sum in fp32), as openpi serves pi0; it is faster on CP
 units but not the fp32 policy bit for bit (`docs/results/eval_speed/`), so it is an opt-in of the
 evaluation. `precision="int8"` runs an int8 copy of the model instead (`quantize.quantized`: the
 transformers' projections in 8-bit integers, one scale per token, so batch composition still changes
-nothing), the lever on CPUs without bf16 matrix units; also an opt-in, also not bit for bit. The flow's initial noise of each episode is drawn from a generator seeded by (episode
+nothing), the lever on CPUs with int8 dot-product units (VNNI) but no bf16 ones; also an opt-in, also
+not bit for bit. The flow's initial noise of each episode is drawn from a generator seeded by (episode
 seed, step), so a batched rollout and one episode at a time see the same noise (paired evaluation);
 `noise_scale` multiplies it (0: the deterministic flow from zero, a "temperature" benchmarks measure).
 
