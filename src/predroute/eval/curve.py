@@ -97,9 +97,9 @@ def _table(points: list[dict], suites, trials: int, precision: str = "fp32") -> 
     rows = [f"| {p['step']} | {_minutes(p)} | "
             + " | ".join(f"{p['per_suite'][s]:.0f}" for s in suites) + f" | {p['mean']:.1f} |"
             for p in points]
+    inference = {"fp32": "", "bf16": "; policy inference in bf16 autocast"}.get(precision, f"; policy inference in {precision}")
     return (f"Unperturbed closed-loop success (%), {trials} trials per task, the same episodes at every "
-            "checkpoint" + ("" if precision == "fp32" else f"; policy inference in {precision}" + (" autocast" if precision == "bf16" else ""))
-            + ".\n\n" + head + "\n" + "\n".join(rows) + "\n")
+            "checkpoint" + inference + ".\n\n" + head + "\n" + "\n".join(rows) + "\n")
 
 
 def _minutes(point: dict) -> str:

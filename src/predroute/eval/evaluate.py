@@ -157,7 +157,7 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
     `needs`: the policy's (image_size, wrist) when the caller knows them from the run's config (a study
     reading an evaluation whose run kept no weights); else they are read from the loaded policy."""
     from predroute.eval.baselines import policy_needs
-    from predroute.policies.config import PRECISIONS, bf16_unsupported
+    from predroute.policies.config import PRECISIONS, bf16_unsupported, int8_unsupported
 
     if (run is None) == (policy is None):
         raise UserError("RUN / --policy: give either a trained policy's run directory or --policy expert|random")
@@ -174,8 +174,8 @@ def make_config(run, policy, suites, conditions, trials, seed, replan, backend, 
     if policy is not None and precision != "fp32":
         raise UserError(f"--precision {precision}: only a trained policy (RUN) has an inference precision; "
                         f"--policy {policy} is scripted")
-    if precision == "int8" and not str(device).startswith("cpu"):
-        raise UserError(f"--precision int8: runs on the CPU (--device cpu), not on {device}; use fp32 or bf16 there")
+    if precision == "int8" and (why := int8_unsupported(device)):
+        raise UserError(why)
     if precision == "bf16" and (why := bf16_unsupported(device)):
         warnings.warn(f"--precision bf16: {why}", stacklevel=2)
     env_backend = load_backend(backend)

@@ -29,6 +29,14 @@ def bf16_unsupported(device: str) -> str | None:
             "runs many times slower than fp32; use --precision fp32 here")
 
 
+def int8_unsupported(device: str) -> str | None:
+    """Why `--precision int8` cannot run on `device`, or None: its integer products (`torch._int_mm` in
+    `policies.quantize`) are the CPU's."""
+    if str(device).startswith("cpu"):
+        return None
+    return f"--precision int8: runs on the CPU (--device cpu), not on {device}; use fp32 or bf16 there"
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     """Shape, interface and losses of one policy (Appendix D.1; `paper` / `cpu` / `smoke` presets)."""

@@ -19,7 +19,7 @@ Everything else stays fp32: attention (softmax over fp32 scores), norms, the pat
 small state / action / time projections, the adaptive-norm modulation (one row per Euler step) and
 the Euler sum. The copy is inference-only (no gradients reach int8 weights) and runs on the CPU.
 How close its actions and closed-loop outcomes are to fp32, and how much faster it is, are measured
-in `benchmarks/rollout.py` and `docs/results/eval_speed/`: not bit for bit, so it is an opt-in of the
+in `benchmarks/policy_precision.py` and `docs/results/eval_speed/`: not bit for bit, so it is an opt-in of the
 evaluation (`--precision int8`), recorded in the evaluation's identity like bf16.
 """
 
@@ -33,6 +33,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from predroute.errors import UserError
+from predroute.policies.config import int8_unsupported
 
 # Symmetric ranges, so -x quantizes to -q(x). Weights keep 7 bits: CPUs without VNNI (AVX2, AVX-512F)
 # multiply int8 pairs with vpmaddubsw, whose int16 pair sums saturate unless one operand stays within
@@ -63,8 +64,9 @@ def int8_linear(x: Tensor, qweight: Tensor, scale: Tensor, bias: Tensor) -> Tens
     Eager, the quantization's elementwise passes cost more than the integer product saves (slower than
     fp32 at the cpu preset); fused, the projections run several times faster than fp32 where the CPU
     has int8 dot-product units (VNNI), which makes the policy about 1.4x faster at the evaluator's
-    batch (`benchmarks/policy_precision.py`, `docs/results/eval_speed/`). The fused kernels compute the same operations in the same order, and
-    `tests/test_quantize.py` checks they give the eager result bit for bit. Where the compiler cannot
+    batch (`benchmarks/policy_precision.py`, `docs/results/eval_speed/`). The fused kernels compute the
+    same operations in the same order, and `tests/test_quantize.py` checks they give the eager result
+    bit for bit. Where the compiler cannot
     run (no C++ toolchain), a warning says so once and the eager path is used."""
     global _compiled
     if _compiled is not int8_linear_eager:
@@ -90,8 +92,9 @@ class Int8Linear(nn.Module):
         self.in_features, self.out_features = linear.in_features, linear.out_features
         self.register_buffer("qweight", q.t().contiguous())  # (K, N), the layout _int_mm reads
         self.register_buffer("scale", scale.reshape(-1))  # (N,)
-        self.register_buffer("bias", None if linear.bias is None else linear.bias.detach().float().clone())
-        self._rows: dict[int, tuple[Tensor, Tensor, Tensor | None]] = {}  # start -> that slice, contiguous
+        bias = torch.zeros(self.out_features) if linear.bias is None else linear.bias.detach().float().clone()
+        self.register_buffer("bias", bias)
+        self._rows: dict[int, tuple[Tensor, Tensor, Tensor]] = {}  # start -> that slice, contiguous
 
     def forward(self, x: Tensor) -> Tensor:  # (..., K) -> (..., N)
         return self._project(x, self.qweight, self.scale, self.bias)
@@ -99,14 +102,12 @@ class Int8Linear(nn.Module):
     def rows(self, x: Tensor, start: int) -> Tensor:
         """Output channels start: only (the keys and values of a fused qkv projection)."""
         if start not in self._rows:
-            bias = None if self.bias is None else self.bias[start:]
-            self._rows[start] = (self.qweight[:, start:].contiguous(), self.scale[start:], bias)
+            self._rows[start] = (self.qweight[:, start:].contiguous(), self.scale[start:], self.bias[start:])
         return self._project(x, *self._rows[start])
 
     @staticmethod
-    def _project(x: Tensor, qweight: Tensor, scale: Tensor, bias: Tensor | None) -> Tensor:
+    def _project(x: Tensor, qweight: Tensor, scale: Tensor, bias: Tensor) -> Tensor:
         lead, k = x.shape[:-1], x.shape[-1]
-        bias = torch.zeros_like(scale) if bias is None else bias
         return int8_linear(x.reshape(-1, k).float(), qweight, scale, bias).reshape(*lead, qweight.shape[1])
 
     def extra_repr(self) -> str:
@@ -122,10 +123,8 @@ def _block_linears(block: nn.Module) -> list[tuple[nn.Module, str]]:
 def quantized(model: nn.Module) -> nn.Module:
     """An inference copy of a VLAPolicy with its blocks' projections in int8 (module docstring); the
     model itself is left as it is."""
-    device = next(model.parameters()).device
-    if device.type != "cpu":
-        raise UserError(f"precision int8: runs on the CPU (integer products of torch._int_mm); the policy is "
-                        f"on {device}: use --device cpu, or fp32 / bf16 on {device.type}")
+    if why := int8_unsupported(next(model.parameters()).device.type):
+        raise UserError(why)
     out = copy.deepcopy(model).eval()
     blocks = [*out.vision.blocks, *out.blocks, *out.expert]
     for block in blocks:
