@@ -102,3 +102,23 @@ def test_expert_against_random_on_the_same_episodes(tmp_path):
     res = compare([run("random"), run("expert")], n_boot=200)
     r = row(res, "expert", "none", "all")
     assert r["n"] == 10 and r["lost"] == 0 and r["won"] >= 9 and r["p"] < 0.01 and r["low"] > 50.0
+
+
+def test_the_figure_draws_the_pooled_rows_in_table_1_order(tmp_path):
+    """compare.png is written beside compare.md; it draws, per condition, each policy's row over all suites
+    (never a per-suite row), conditions in Table 1's order whatever order the records come in."""
+    from predroute.eval.compare import pooled_rows
+
+    ks = keys(conditions=("task", "none", "position"))
+    ref = {k: k[1] % 2 == 0 for k in ks}
+    better = {k: True for k in ks}
+    res = compare([write_eval(tmp_path / "a", ref), write_eval(tmp_path / "b", better),
+                   write_eval(tmp_path / "c", ref)], n_boot=200, out=tmp_path / "out")
+    panels = pooled_rows(res["comparisons"])
+    assert list(panels) == ["none", "position", "task"]
+    for rows in panels.values():
+        assert [name for name, _ in rows] == ["b", "c"]
+        assert all(r["suite"] == "all" and r["n"] == 20 for _, r in rows)
+        assert rows[0][1]["difference"] == pytest.approx(40.0) and rows[1][1]["difference"] == 0.0
+    png = (tmp_path / "out" / "compare.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"

@@ -6,7 +6,9 @@ each row gives both successes, their difference with a 95% paired episode-bootst
 resample of episodes, shared by both policies), the discordant episodes (won: only the other policy
 succeeds; lost: only the reference does) and the exact two-sided sign test over them (McNemar's exact
 test). Rows: every condition over all suites (episodes pooled, which equals the mean over suites when
-every suite has the same number of episodes, as in the paper's design), then each suite.
+every suite has the same number of episodes, as in the paper's design), then each suite. With --out,
+compare.png draws the pooled rows: one panel per condition, each policy's difference from the reference
+with its interval.
 
     predroute eval compare runs/eval/none runs/eval/vision [--out DIR]
 """
@@ -22,7 +24,7 @@ import tyro
 
 from predroute.errors import UserError
 from predroute.eval.records import episode_key, read_all
-from predroute.eval.tables import N_BOOT, suite_order
+from predroute.eval.tables import N_BOOT, condition_order, suite_order
 from predroute.stats import bootstrap_ci, sign_test
 
 PAIRED_CONFIG = ("backend", "seed")  # what must agree for the same trial to be the same episode
@@ -91,6 +93,58 @@ def render(names: list[str], comparisons: dict[str, list[dict]], dropped: dict[s
     return "\n".join(out) + "\n"
 
 
+def pooled_rows(comparisons: dict[str, list[dict]]) -> dict[str, list[tuple[str, dict]]]:
+    """{condition: [(policy name, its row over all suites), ...]}: what compare.png draws, conditions in
+    Table 1's order (others after, by name), policies in the order compared."""
+    out: dict[str, list[tuple[str, dict]]] = {}
+    for name, rows in comparisons.items():
+        for r in rows:
+            if r["suite"] == "all":
+                out.setdefault(r["condition"], []).append((name, r))
+    return {c: out[c] for c in condition_order(out)}
+
+
+def plot_compare(reference: str, comparisons: dict[str, list[dict]], path) -> str:
+    """compare.png: per condition (one panel each, suites pooled) each policy's success minus the
+    reference's in points, with its 95% paired interval and the won / lost episodes written beside it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from predroute.eval.tables import D1_LABELS
+    from predroute.io import save_figure
+
+    panels = pooled_rows(comparisons)
+    names = list(comparisons)
+    fig, axes = plt.subplots(1, len(panels), figsize=(1.0 + 2.3 * len(panels), 0.9 + 0.42 * len(names)),
+                             sharey=True, squeeze=False)
+    spans = [abs(v) for rows in panels.values() for _, r in rows for v in (r["low"], r["high"])]
+    reach = max(1.0, *spans) * 1.15
+    for ax, (condition, rows) in zip(axes[0], panels.items(), strict=True):
+        y = [names.index(name) for name, _ in rows]
+        est = np.array([r["difference"] for _, r in rows])
+        err = np.array([[r["difference"] - r["low"] for _, r in rows], [r["high"] - r["difference"] for _, r in rows]])
+        holds_zero = np.array([r["low"] <= 0 <= r["high"] for _, r in rows])
+        ax.axvline(0, color="0.6", lw=0.8)
+        for keep, colour in ((holds_zero, "0.35"), (~holds_zero, "tab:red")):
+            if keep.any():
+                ax.errorbar(est[keep], np.array(y)[keep], xerr=err[:, keep], fmt="o", ms=4, capsize=2, color=colour)
+        for yi, (_, r) in zip(y, rows, strict=True):
+            ax.annotate(f"{r['won']}/{r['lost']}", (reach, yi), xytext=(-2, 3), textcoords="offset points",
+                        ha="right", fontsize=6, color="0.3")
+        ax.set_xlim(-reach, reach)
+        ax.set_title(f"{D1_LABELS.get(condition, condition)} ({rows[0][1]['reference']:.1f}%)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.set_xlabel("points", fontsize=7)
+    axes[0][0].set_yticks(range(len(names)), names)
+    axes[0][0].invert_yaxis()
+    fig.suptitle(f"success minus {reference}'s on the same episodes (95% paired bootstrap; red: excludes 0; "
+                 f"won/lost episodes)", fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def compare(evaluations: Annotated[list[Path], tyro.conf.Positional], names: list[str] | None = None,
             out: Path | None = None, n_boot: int = N_BOOT, seed: int = 0) -> dict:
     """Compare closed-loop evaluations of several policies on the same episodes, each against the first.
@@ -99,7 +153,7 @@ def compare(evaluations: Annotated[list[Path], tyro.conf.Positional], names: lis
         evaluations: output folders of `predroute eval policy` made with the same --seed and backend; the
             first is the reference.
         names: a name per evaluation (default: the folder names).
-        out: folder for compare.md and compare.json (default: print only).
+        out: folder for compare.md, compare.json and compare.png (default: print only).
         n_boot: bootstrap resamples per interval.
         seed: seed of the bootstrap resamples.
     """
@@ -131,5 +185,6 @@ def compare(evaluations: Annotated[list[Path], tyro.conf.Positional], names: lis
         out.mkdir(parents=True, exist_ok=True)
         atomic_text(out / "compare.md", text)
         atomic_json(out / "compare.json", result)
-        print(f"wrote {out / 'compare.md'} and {out / 'compare.json'}")
+        plot_compare(names[0], comparisons, out / "compare.png")
+        print(f"wrote {out / 'compare.md'}, {out / 'compare.json'} and {out / 'compare.png'}")
     return result

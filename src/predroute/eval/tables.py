@@ -30,6 +30,12 @@ D1_LABELS = {"none": "none", "language": "lang.", "position": "pos.", "object": 
              "environment": "env.", "blur": "blur"}
 
 
+def condition_order(conditions: Sequence[str]) -> list[str]:
+    """Table 1's column order (none, then the PRO families, then the optional ones), other conditions after."""
+    order = (UNPERTURBED, *PERTURBATIONS, *OPTIONAL_PERTURBATIONS)
+    return sorted(conditions, key=lambda c: (order.index(c) if c in order else len(order), c))
+
+
 def suite_order(suites: Sequence[str]) -> list[str]:
     """The paper's row order (Spatial, Object, Goal, LIBERO-10), other suites after."""
     return sorted(suites, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER else len(SUITE_ORDER), s))
