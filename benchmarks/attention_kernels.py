@@ -44,8 +44,9 @@ def cpu_ms(f, repeats: int) -> float:
     return (time.process_time() - t) / repeats * 1e3
 
 
-def recorded_calls(model, b: dict, noise, precision: str) -> dict:
-    """{(q shape, k shape, masked): [calls, CPU s, a mask]} of one chunk (after a warm-up chunk)."""
+def recorded_calls(model, b: dict, noise) -> tuple[dict, float]:
+    """({(q shape, k shape, masked): [calls, CPU s, a mask]}, the chunk's CPU s) of one chunk, after a
+    warm-up chunk. An int8 model comes quantized, so the chunk itself runs without autocast."""
     fused, calls = F.scaled_dot_product_attention, collections.defaultdict(lambda: [0, 0.0, None])
 
     def timed(q, k, v, attn_mask=None, **kw):
@@ -56,11 +57,11 @@ def recorded_calls(model, b: dict, noise, precision: str) -> dict:
         return out
 
     with torch.no_grad():
-        chunk(model, b, noise, precision)
+        chunk(model, b, noise, "fp32")
         F.scaled_dot_product_attention = timed
         try:
             t = time.process_time()
-            chunk(model, b, noise, precision)
+            chunk(model, b, noise, "fp32")
             total = time.process_time() - t
         finally:
             F.scaled_dot_product_attention = fused
@@ -96,8 +97,8 @@ def alternatives(q_shape, k_shape, mask, repeats: int) -> dict[str, tuple[float,
             "baddbmm+softmax+bmm": lambda: explicit(q, k, v, m),
             "compiled explicit": lambda: compiled(q, k, v, m),
             "fused bf16": lambda: F.scaled_dot_product_attention(qb, kb, vb, attn_mask=mb)}
-    ref = runs["fused (policy)"]()
     with torch.no_grad():
+        ref = runs["fused (policy)"]()
         return {name: (cpu_ms(f, repeats), float((f().float() - ref).abs().max())) for name, f in runs.items()}
 
 
@@ -118,7 +119,7 @@ def main() -> None:
     noise = torch.randn(args.batch, cfg.action_horizon, cfg.action_dim, generator=torch.Generator().manual_seed(1))
     a = torch.randn(1024, 1024)
     peak = 2 * 1024 ** 3 / cpu_ms(lambda: a @ a, 5) * 1e-6
-    calls, total = recorded_calls(model, b, noise, "fp32")
+    calls, total = recorded_calls(model, b, noise)
     attention = sum(c[1] for c in calls.values())
     print(f"one chunk at batch {args.batch}, {args.precision}: {total * 1e3:.0f} CPU ms, of it attention "
           f"{attention * 1e3:.0f} ms ({100 * attention / total:.0f}%), {torch.get_num_threads()} thread; "
