@@ -114,6 +114,56 @@ def test_shuffled_target_credit_is_seeded(bank):
     assert a == b
 
 
+# ----------------------------------------------------------------------------- forecast skill
+
+
+def test_skill_is_one_for_the_true_residual_zero_for_the_blind_and_copy_forecasts():
+    g = torch.Generator().manual_seed(5)
+    r = torch.randn(40, 16, 6, generator=g) * torch.linspace(0.2, 2.0, 16)[:, None] + torch.randn(16, 6, generator=g)
+    blind = r.mean(0, keepdim=True).expand_as(r)
+    perfect = pa.skill_summary(pa.skill_losses(r, r))
+    assert perfect["route_loss"] == 0 and perfect["skill_vs_mean"] == 1 and perfect["skill_vs_copy"] == 1
+    assert perfect["skill_vs_mean_ci"] == [1.0, 1.0]
+    same = pa.skill_summary(pa.skill_losses(blind, r))
+    assert same["skill_vs_mean"] == pytest.approx(0.0, abs=1e-12)
+    assert same["skill_vs_copy"] > 0.3  # the targets have a mean of their own: the blind forecast beats copying
+    copy = pa.skill_summary(pa.skill_losses(torch.zeros_like(r), r))
+    assert copy["skill_vs_copy"] == pytest.approx(0.0, abs=1e-12) and copy["skill_vs_mean"] < 0
+    # the training loss's motion weights: a frame's error on its still targets counts less than on moving ones
+    moving = torch.randn(40, 16, 6, generator=g) * torch.linspace(0.2, 2.0, 16)[:, None]
+    worse, worst = moving.clone(), moving.clone()
+    worse[:, 0] += 1.0  # the stillest target wrong by 1 everywhere ...
+    worst[:, 15] += 1.0  # ... costs less than the most-moving one
+    assert pa.skill_losses(worse, moving)["route"].mean() < 0.5 * pa.skill_losses(worst, moving)["route"].mean()
+    half = pa.skill_summary(pa.skill_losses(blind + 0.5 * (r - blind), r))
+    assert half["skill_vs_mean"] == pytest.approx(0.75, abs=1e-6)  # half the deviation: a quarter of the error
+    lo, hi = half["skill_vs_mean_ci"]
+    assert lo <= half["skill_vs_mean"] <= hi
+
+
+def test_forecasts_score_vision_shuffled_against_its_true_targets(bank):
+    obs, future = obs_batch(bank)
+    shuffled = policy("vision_shuffled", seed=1)
+    vision = policy("vision", seed=2)
+    vision.load_state_dict(shuffled.state_dict())
+    r_hat, r = shuffled.forecasts(**obs, future=future)
+    torch.manual_seed(0)
+    main, _, out, kv, valid, pos = shuffled._encode(obs["images"], obs["tokens"], obs["state"], obs["wrist"])
+    _, permuted = shuffled.forecast_terms(main, future, out, kv, valid, pos[1])
+    v_hat, v = vision.forecasts(**obs, future=future)
+    assert torch.equal(r, v) and torch.equal(r_hat, v_hat)  # the unpermuted residual and the same forecast
+    assert not torch.equal(permuted, r)  # training scores the permuted targets ...
+    torch.testing.assert_close(permuted.sum(0), r.sum(0))  # ... the same residuals in another order
+    assert sorted(permuted.norm(dim=(1, 2)).tolist()) == pytest.approx(sorted(r.norm(dim=(1, 2)).tolist()))
+    special = policy("special16").forecasts(**obs, future=future)
+    assert special[0].shape == special[1].shape == (6, 16, SMOKE.vision_width)
+    with pytest.raises(UserError, match="'none' policy"):
+        policy("none").forecasts(**obs, future=future)
+    skill = pa.forecast_skill(shuffled, [(obs, future)])
+    assert skill["interface"] == "vision_shuffled" and skill["n_samples"] == 6
+    assert skill["route_loss"] == pytest.approx(pa.skill_losses(r_hat, r)["route"].mean())
+
+
 @pytest.fixture
 def cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path_factory.getbasetemp() / "policy_cache"))
@@ -143,6 +193,13 @@ def test_audit_credit_and_probes_cli_on_policy_runs(tmp_path, cache, capsys, ban
     assert set(result["scores"][str(runs["none"])]) == {"0", "2"}
     assert "object_displacement" in (tmp_path / "probes" / "probes.md").read_text()
     assert main(["audit", "probes", str(runs["vision"]), "--condition", "sideways"]) == 2
+    assert main(["audit", "forecast", str(runs["vision"]), "--frames-per-suite", "3", "--episodes-per-suite", "2",
+                 "--out", str(tmp_path / "forecast")]) == 0
+    result = json.loads((tmp_path / "forecast" / "forecast.json").read_text())
+    assert result["results"][str(runs["vision"])]["interface"] == "vision" and "commit" in json.dumps(result)
+    assert "Skill vs blind" in (tmp_path / "forecast" / "forecast.md").read_text()
+    assert main(["audit", "forecast", str(runs["none"])]) == 2
+    assert "'none' policy" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------- bank and probes

@@ -39,6 +39,7 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("eval", "curve"): "predroute.eval.curve:learning_curve",
     ("eval", "compare"): "predroute.eval.compare:compare",
     ("audit", "probes"): "predroute.diagnostics.policy_audit:audit_probes",
+    ("audit", "forecast"): "predroute.diagnostics.policy_audit:audit_forecast",
     ("report",): "predroute.report.cli:report",
 }
 

@@ -13,6 +13,12 @@ Public API (what `predroute study rq3` calls):
   come from the run's own training data (`credit_batches`). -> {"interface", "grid", "chance",
   "n_samples", "layers": {l: {"same_region_share", "shuffled_reference_share", "centered_grad_rank",
   "undefined_samples"}}}.
+- `forecast_skill(run_or_model, batches=None, seed=0, ...) -> dict`
+  The other instrument check behind D.3: how much of the future residual the forecast route predicts,
+  scored with the training loss on the credit audit's frames against the copy forecast (no change) and
+  the input-blind forecast (each target's mean residual), as skill = 1 - L_route / L_reference with a
+  bootstrap interval over frames (`VLAPolicy.forecasts`: `vision_shuffled` against its true targets).
+  `predroute audit forecast RUN [RUN ...] [--out DIR]` (`audit_forecast`) prints it as a table.
 - `special_attention(policy, bank, rows=None, grid=4) -> {"same_region", "own_patch", "on_main"}`
   The instrument check behind D.3's special-token rows: per prefix block, where an M = N policy's
   special tokens attend over the main patches (`attention_shares` of the attention probabilities that
@@ -210,6 +216,131 @@ def credit_table(results: dict[str, dict]) -> str:
     return "\n".join([f"| Same-region share | {cols} |", rule, *rows("same_region_share"), "",
                       f"| Centered gradient rank | {cols} |", rule, *rows("centered_grad_rank")]) + \
         f"\n\nChance {first['chance']:.4f}; samples: {', '.join(str(r['n_samples']) for r in results.values())}.\n"
+
+
+# ----------------------------------------------------------------------------- forecast skill
+
+
+def skill_losses(r_hat: Tensor, r: Tensor, eps: float = 1e-6) -> dict[str, np.ndarray]:
+    """Per-frame motion-weighted losses (the training objective's, `objective.forecast_loss`) of three
+    forecasts of targets r (n, T, D): the route's r_hat, the copy forecast (no change, 0) and the
+    input-blind one (each target's mean residual over the n frames, the best forecast that does not
+    read the scene) -> {"route", "copy", "mean"}: (n,) float64 each."""
+    from predroute.objective import forecast_loss
+
+    blind = r.mean(dim=0, keepdim=True).expand_as(r)
+    return {name: forecast_loss(p.double(), r.double(), eps)[1].mean(dim=1).numpy()
+            for name, p in (("route", r_hat), ("copy", torch.zeros_like(r)), ("mean", blind))}
+
+
+def skill_summary(losses: dict[str, np.ndarray], seed: int = 0, n_boot: int = 2000) -> dict:
+    """Skill = 1 - L_route / L_reference over the frames, with a 95% bootstrap interval over frames
+    (`stats.bootstrap_ci`; the blind forecast held fixed). 1: the route predicts every residual; 0: it
+    is no better than the reference; below 0: worse."""
+    from predroute.stats.bootstrap import bootstrap_ci
+
+    rows = np.stack([losses["route"], losses["copy"], losses["mean"]], axis=1)
+    out = {f"{k}_loss": float(v.mean()) for k, v in losses.items()}
+    for ref, col in (("mean", 2), ("copy", 1)):
+        with np.errstate(invalid="ignore", divide="ignore"):  # a resample of still frames only: no skill (nan)
+            est, lo, hi = bootstrap_ci(rows, statistic=lambda m, c=col: 1.0 - m[:, 0].mean() / m[:, c].mean(),
+                                       n_boot=n_boot, seed=seed)
+        out[f"skill_vs_{ref}"], out[f"skill_vs_{ref}_ci"] = float(est), [float(lo), float(hi)]
+    return out
+
+
+def forecast_skill(run_or_model, batches: Sequence[tuple[dict, np.ndarray]] | None = None, seed: int = 0,
+                   frames_per_suite: int = 60, episodes_per_suite: int = 20, batch: int = 8) -> dict:
+    """How much of the future residual a policy's forecast route predicts, in feature space: the
+    instrument check behind Table D.3 (a route whose forecast reads nothing of its frame cannot have
+    local credit). On the credit audit's frames (`credit_batches`: the run's own unperturbed training
+    frames, balanced over suites), the route's forecasts are scored against their true targets
+    (`VLAPolicy.forecasts`; `vision_shuffled` against the unpermuted ones) with the training loss, beside
+    the copy forecast (no change) and the input-blind forecast (each target's mean residual over the
+    frames). -> {"interface", "n_samples", "route_loss", "copy_loss", "mean_loss", "skill_vs_mean",
+    "skill_vs_mean_ci", "skill_vs_copy", "skill_vs_copy_ci"}. `vision_shuffled` trained on permuted
+    targets learns only the input-blind forecast, so its skill against the mean is about 0: the floor a
+    route that reads its frame must clear."""
+    model = run_or_model
+    if isinstance(run_or_model, (str, Path)):
+        from predroute.policies.runner import load_model
+
+        model, _ = load_model(run_or_model)
+        if not model.cfg.forecasts:
+            raise UserError(f"{run_or_model}: the 'none' policy has no forecast route to score")
+        if batches is None:
+            batches = credit_batches(run_or_model, frames_per_suite, episodes_per_suite, batch, seed)
+    if not model.cfg.forecasts:
+        raise UserError("forecast skill: the 'none' policy has no forecast route to score")
+    if not batches:
+        raise UserError("forecast skill: expected at least one (obs, future) batch")
+    model.eval()
+    pairs = [model.forecasts(**obs, future=future) for obs, future in batches]
+    r_hat = torch.cat([p[0] for p in pairs]).to("cpu", torch.float32)
+    r = torch.cat([p[1] for p in pairs]).to("cpu", torch.float32)
+    return {"interface": model.cfg.interface, "n_samples": len(r),
+            **skill_summary(skill_losses(r_hat, r, model.cfg.loss_eps), seed)}
+
+
+def skill_table(results: dict[str, dict]) -> str:
+    """Markdown: one row per named `forecast_skill` result."""
+    def cell(r, key):
+        lo, hi = r[f"{key}_ci"]
+        return f"{r[key]:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+
+    lines = ["| Run | Interface | Frames | Route loss | Copy loss | Blind loss | Skill vs blind [95% CI] | "
+             "Skill vs copy [95% CI] |", "|---|---|---:|---:|---:|---:|---|---|"]
+    lines += [f"| {name} | {r['interface']} | {r['n_samples']} | {r['route_loss']:.5f} | {r['copy_loss']:.5f} | "
+              f"{r['mean_loss']:.5f} | {cell(r, 'skill_vs_mean')} | {cell(r, 'skill_vs_copy')} |"
+              for name, r in results.items()]
+    return "\n".join(lines) + ("\n\nLosses: the training objective (motion-weighted l2) on the run's own unperturbed "
+                               "training frames. Blind: each target's mean residual over those frames (what a route "
+                               "that reads nothing of its frame can learn). Skill = 1 - route loss / reference loss.\n")
+
+
+def audit_forecast(
+    runs: Annotated[tuple[Path, ...], tyro.conf.Positional],
+    frames_per_suite: int = 60,
+    episodes_per_suite: int = 20,
+    seed: int = 0,
+    out: Path | None = None,
+    json: bool = False,
+) -> dict:
+    """Forecast skill of policy runs: how much of the future residual each forecast route predicts.
+
+    Args:
+        runs: policy run directories (or RUN/checkpoints/step_N) of forecasting interfaces.
+        frames_per_suite: unperturbed training frames per data file (as the credit audit's).
+        episodes_per_suite: demonstrations per data file the frames are drawn from.
+        seed: seed of the frame draw and of the bootstrap.
+        out: folder for forecast.json and forecast.md.
+        json: print the result as one JSON object.
+    """
+    import os
+
+    from predroute.errors import check_number
+    from predroute.io import atomic_json, atomic_text, check_writable, strict_json
+
+    if not runs:
+        raise UserError("audit forecast: expected at least one policy RUN directory")
+    for flag, value in (("--frames-per-suite", frames_per_suite), ("--episodes-per-suite", episodes_per_suite)):
+        check_number(flag, value, low=1, integer=True)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
+    if out is not None:
+        check_writable(Path(out) / "forecast.json")
+    results = {}
+    for run in runs:
+        results[str(run)] = forecast_skill(run, None, seed, frames_per_suite, episodes_per_suite)
+        if not json:
+            print(f"forecast skill: {run}: {results[str(run)]['skill_vs_mean']:+.3f} against the blind forecast",
+                  flush=True)
+    if out is not None:
+        from predroute.provenance import provenance
+
+        atomic_json(Path(out) / "forecast.json", {"provenance": provenance(), "results": results})
+        atomic_text(Path(out) / "forecast.md", skill_table(results))
+    print(strict_json(results) if json else skill_table(results), end="\n" if json else "")
+    return results
 
 
 # ----------------------------------------------------------------------------- special-token attention

@@ -338,14 +338,16 @@ class VLAPolicy(nn.Module):
         v = self.run_suffix(t * noise + (1 - t) * actions, time, joint, self._rope(positions))
         return F.mse_loss(v, noise - actions)
 
-    def forecast_terms(self, main: Tensor, future, prefix_out: Tensor, kv: list, valid: Tensor,
-                       special_pos: Tensor | None) -> tuple[Tensor, Tensor]:
-        """-> (per-target motion-weighted losses (B, n_targets), targets r) for the chosen interface."""
+    def forecast_pair(self, main: Tensor, future, prefix_out: Tensor, kv: list, valid: Tensor,
+                      special_pos: Tensor | None, shuffle: bool = True) -> tuple[Tensor, Tensor]:
+        """-> (forecasts r_hat, targets r), each (B, n_targets, Dv), for the chosen interface.
+        shuffle=False gives `vision_shuffled` its true targets (what `forecast_skill` scores against);
+        training permutes them (sample j learns sample pi(j)'s residual)."""
         cfg = self.cfg
         future = to_model_input(future, cfg.image_size, main.device)
         with torch.no_grad():
             r = residual_target(self.target(main), self.target(future))  # (B, N, Dv), eq. (1)
-        if cfg.interface == "vision_shuffled":  # sample j learns sample pi(j)'s residual
+        if shuffle and cfg.interface == "vision_shuffled":
             r = r[torch.randperm(r.shape[0], device=r.device)]
         if cfg.interface == "special16":
             r = region_pool(r, cfg.regions)
@@ -354,8 +356,23 @@ class VLAPolicy(nn.Module):
             r_hat = self.interface(None, special)
         else:
             r_hat = self.interface(prefix_out[:, :cfg.num_patches], None)
-        _, per_target = forecast_loss(r_hat, r, cfg.loss_eps)
+        return r_hat, r
+
+    def forecast_terms(self, main: Tensor, future, prefix_out: Tensor, kv: list, valid: Tensor,
+                       special_pos: Tensor | None) -> tuple[Tensor, Tensor]:
+        """-> (per-target motion-weighted losses (B, n_targets), targets r) for the chosen interface."""
+        r_hat, r = self.forecast_pair(main, future, prefix_out, kv, valid, special_pos)
+        _, per_target = forecast_loss(r_hat, r, self.cfg.loss_eps)
         return per_target, r
+
+    @torch.no_grad()
+    def forecasts(self, images, tokens: Tensor, state: Tensor, future, wrist=None) -> tuple[Tensor, Tensor]:
+        """-> (forecasts r_hat, true targets r), each (B, n_targets, Dv), of one batch (inputs as in
+        `forward`): the route's prediction and the residual it should predict, never permuted."""
+        if not self.cfg.forecasts:
+            raise UserError("forecasts: the 'none' policy has no forecast route")
+        main, _, out, kv, valid, pos = self._encode(images, tokens, state, wrist)
+        return self.forecast_pair(main, future, out, kv, valid, pos[1], shuffle=False)
 
     def forward(self, images, tokens: Tensor, state: Tensor, actions: Tensor, wrist=None,
                 future=None) -> tuple[Tensor, dict]:
