@@ -122,13 +122,13 @@ def test_skill_is_one_for_the_true_residual_zero_for_the_blind_and_copy_forecast
     r = torch.randn(40, 16, 6, generator=g) * torch.linspace(0.2, 2.0, 16)[:, None] + torch.randn(16, 6, generator=g)
     blind = r.mean(0, keepdim=True).expand_as(r)
     perfect = pa.skill_summary(pa.skill_losses(r, r))
-    assert perfect["route_loss"] == 0 and perfect["skill_vs_mean"] == 1 and perfect["skill_vs_copy"] == 1
-    assert perfect["skill_vs_mean_ci"] == [1.0, 1.0]
+    assert perfect["route_loss"] == 0 and perfect["skill_vs_blind"] == 1 and perfect["skill_vs_copy"] == 1
+    assert perfect["skill_vs_blind_ci"] == [1.0, 1.0]
     same = pa.skill_summary(pa.skill_losses(blind, r))
-    assert same["skill_vs_mean"] == pytest.approx(0.0, abs=1e-12)
+    assert same["skill_vs_blind"] == pytest.approx(0.0, abs=1e-12)
     assert same["skill_vs_copy"] > 0.3  # the targets have a mean of their own: the blind forecast beats copying
     copy = pa.skill_summary(pa.skill_losses(torch.zeros_like(r), r))
-    assert copy["skill_vs_copy"] == pytest.approx(0.0, abs=1e-12) and copy["skill_vs_mean"] < 0
+    assert copy["skill_vs_copy"] == pytest.approx(0.0, abs=1e-12) and copy["skill_vs_blind"] < 0
     # the training loss's motion weights: a frame's error on its still targets counts less than on moving ones
     moving = torch.randn(40, 16, 6, generator=g) * torch.linspace(0.2, 2.0, 16)[:, None]
     worse, worst = moving.clone(), moving.clone()
@@ -136,9 +136,9 @@ def test_skill_is_one_for_the_true_residual_zero_for_the_blind_and_copy_forecast
     worst[:, 15] += 1.0  # ... costs less than the most-moving one
     assert pa.skill_losses(worse, moving)["route"].mean() < 0.5 * pa.skill_losses(worst, moving)["route"].mean()
     half = pa.skill_summary(pa.skill_losses(blind + 0.5 * (r - blind), r))
-    assert half["skill_vs_mean"] == pytest.approx(0.75, abs=1e-6)  # half the deviation: a quarter of the error
-    lo, hi = half["skill_vs_mean_ci"]
-    assert lo <= half["skill_vs_mean"] <= hi
+    assert half["skill_vs_blind"] == pytest.approx(0.75, abs=1e-6)  # half the deviation: a quarter of the error
+    lo, hi = half["skill_vs_blind_ci"]
+    assert lo <= half["skill_vs_blind"] <= hi
 
 
 def test_forecasts_score_vision_shuffled_against_its_true_targets(bank):

@@ -225,12 +225,12 @@ def skill_losses(r_hat: Tensor, r: Tensor, eps: float = 1e-6) -> dict[str, np.nd
     """Per-frame motion-weighted losses (the training objective's, `objective.forecast_loss`) of three
     forecasts of targets r (n, T, D): the route's r_hat, the copy forecast (no change, 0) and the
     input-blind one (each target's mean residual over the n frames, the best forecast that does not
-    read the scene) -> {"route", "copy", "mean"}: (n,) float64 each."""
+    read the scene) -> {"route", "copy", "blind"}: (n,) float64 each."""
     from predroute.objective import forecast_loss
 
     blind = r.mean(dim=0, keepdim=True).expand_as(r)
     return {name: forecast_loss(p.double(), r.double(), eps)[1].mean(dim=1).numpy()
-            for name, p in (("route", r_hat), ("copy", torch.zeros_like(r)), ("mean", blind))}
+            for name, p in (("route", r_hat), ("copy", torch.zeros_like(r)), ("blind", blind))}
 
 
 def skill_summary(losses: dict[str, np.ndarray], seed: int = 0, n_boot: int = 2000) -> dict:
@@ -239,9 +239,9 @@ def skill_summary(losses: dict[str, np.ndarray], seed: int = 0, n_boot: int = 20
     is no better than the reference; below 0: worse."""
     from predroute.stats.bootstrap import bootstrap_ci
 
-    rows = np.stack([losses["route"], losses["copy"], losses["mean"]], axis=1)
+    rows = np.stack([losses["route"], losses["copy"], losses["blind"]], axis=1)
     out = {f"{k}_loss": float(v.mean()) for k, v in losses.items()}
-    for ref, col in (("mean", 2), ("copy", 1)):
+    for ref, col in (("blind", 2), ("copy", 1)):
         with np.errstate(invalid="ignore", divide="ignore"):  # a resample of still frames only: no skill (nan)
             est, lo, hi = bootstrap_ci(rows, statistic=lambda m, c=col: 1.0 - m[:, 0].mean() / m[:, c].mean(),
                                        n_boot=n_boot, seed=seed)
@@ -257,9 +257,9 @@ def forecast_skill(run_or_model, batches: Sequence[tuple[dict, np.ndarray]] | No
     frames, balanced over suites), the route's forecasts are scored against their true targets
     (`VLAPolicy.forecasts`; `vision_shuffled` against the unpermuted ones) with the training loss, beside
     the copy forecast (no change) and the input-blind forecast (each target's mean residual over the
-    frames). -> {"interface", "n_samples", "route_loss", "copy_loss", "mean_loss", "skill_vs_mean",
-    "skill_vs_mean_ci", "skill_vs_copy", "skill_vs_copy_ci"}. `vision_shuffled` trained on permuted
-    targets learns only the input-blind forecast, so its skill against the mean is about 0: the floor a
+    frames). -> {"interface", "n_samples", "route_loss", "copy_loss", "blind_loss", "skill_vs_blind",
+    "skill_vs_blind_ci", "skill_vs_copy", "skill_vs_copy_ci"}. `vision_shuffled` trained on permuted
+    targets learns only the input-blind forecast, so its skill against the blind forecast is about 0: the floor a
     route that reads its frame must clear."""
     model = run_or_model
     if isinstance(run_or_model, (str, Path)):
@@ -291,7 +291,7 @@ def skill_table(results: dict[str, dict]) -> str:
     lines = ["| Run | Interface | Frames | Route loss | Copy loss | Blind loss | Skill vs blind [95% CI] | "
              "Skill vs copy [95% CI] |", "|---|---|---:|---:|---:|---:|---|---|"]
     lines += [f"| {name} | {r['interface']} | {r['n_samples']} | {r['route_loss']:.5f} | {r['copy_loss']:.5f} | "
-              f"{r['mean_loss']:.5f} | {cell(r, 'skill_vs_mean')} | {cell(r, 'skill_vs_copy')} |"
+              f"{r['blind_loss']:.5f} | {cell(r, 'skill_vs_blind')} | {cell(r, 'skill_vs_copy')} |"
               for name, r in results.items()]
     return "\n".join(lines) + ("\n\nLosses: the training objective (motion-weighted l2) on the run's own unperturbed "
                                "training frames. Blind: each target's mean residual over those frames (what a route "
@@ -332,7 +332,7 @@ def audit_forecast(
     for run in runs:
         results[str(run)] = forecast_skill(run, None, seed, frames_per_suite, episodes_per_suite)
         if not json:
-            print(f"forecast skill: {run}: {results[str(run)]['skill_vs_mean']:+.3f} against the blind forecast",
+            print(f"forecast skill: {run}: {results[str(run)]['skill_vs_blind']:+.3f} against the blind forecast",
                   flush=True)
     if out is not None:
         from predroute.provenance import provenance
