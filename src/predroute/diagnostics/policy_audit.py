@@ -141,6 +141,27 @@ def model_inputs(b: dict) -> dict:
     return obs
 
 
+def forecasting_inputs(run_or_model, batches, what: str, lacks: str, frames_per_suite: int,
+                       episodes_per_suite: int, batch: int, seed: int):
+    """(VLAPolicy, [(obs, future)]) of a forecasting policy: a run directory is loaded and, without
+    batches, gives its own `credit_batches`; the 'none' policy (it has no forecast `lacks`) or no batch is a
+    UserError naming `what`."""
+    model = run_or_model
+    if isinstance(run_or_model, (str, Path)):
+        from predroute.policies.runner import load_model
+
+        model, _ = load_model(run_or_model)
+        if not model.cfg.forecasts:
+            raise UserError(f"{run_or_model}: the 'none' policy has no forecast {lacks}")
+        if batches is None:
+            batches = credit_batches(run_or_model, frames_per_suite, episodes_per_suite, batch, seed)
+    if not model.cfg.forecasts:
+        raise UserError(f"{what}: the 'none' policy has no forecast {lacks}")
+    if not batches:
+        raise UserError(f"{what}: expected at least one (obs, future) batch")
+    return model, batches
+
+
 def policy_credit(run_or_model, batches: Sequence[tuple[dict, np.ndarray]] | None = None,
                   layers: Sequence[int] | None = None, grid: int = 4, seed: int = 0,
                   frames_per_suite: int = 60, episodes_per_suite: int = 20, batch: int = 8) -> dict:
@@ -152,19 +173,8 @@ def policy_credit(run_or_model, batches: Sequence[tuple[dict, np.ndarray]] | Non
     """
     from predroute.diagnostics.credit_cli import audit_terms
 
-    model = run_or_model
-    if isinstance(run_or_model, (str, Path)):
-        from predroute.policies.runner import load_model
-
-        model, _ = load_model(run_or_model)
-        if not model.cfg.forecasts:
-            raise UserError(f"{run_or_model}: the 'none' policy has no forecast loss to attribute")
-        if batches is None:
-            batches = credit_batches(run_or_model, frames_per_suite, episodes_per_suite, batch, seed)
-    if not model.cfg.forecasts:
-        raise UserError("credit: the 'none' policy has no forecast loss to attribute")
-    if not batches:
-        raise UserError("credit: expected at least one (obs, future) batch")
+    model, batches = forecasting_inputs(run_or_model, batches, "credit", "loss to attribute", frames_per_suite,
+                                        episodes_per_suite, batch, seed)
     layers = _check_layers(layers, model.cfg.depth, credit_layers)
     per_layer = {}
     for layer in layers:
@@ -261,19 +271,8 @@ def forecast_skill(run_or_model, batches: Sequence[tuple[dict, np.ndarray]] | No
     "skill_vs_blind_ci", "skill_vs_copy", "skill_vs_copy_ci"}. `vision_shuffled` trained on permuted
     targets learns only the input-blind forecast, so its skill against the blind forecast is about 0: the floor a
     route that reads its frame must clear."""
-    model = run_or_model
-    if isinstance(run_or_model, (str, Path)):
-        from predroute.policies.runner import load_model
-
-        model, _ = load_model(run_or_model)
-        if not model.cfg.forecasts:
-            raise UserError(f"{run_or_model}: the 'none' policy has no forecast route to score")
-        if batches is None:
-            batches = credit_batches(run_or_model, frames_per_suite, episodes_per_suite, batch, seed)
-    if not model.cfg.forecasts:
-        raise UserError("forecast skill: the 'none' policy has no forecast route to score")
-    if not batches:
-        raise UserError("forecast skill: expected at least one (obs, future) batch")
+    model, batches = forecasting_inputs(run_or_model, batches, "forecast skill", "route to score", frames_per_suite,
+                                        episodes_per_suite, batch, seed)
     model.eval()
     pairs = [model.forecasts(**obs, future=future) for obs, future in batches]
     r_hat = torch.cat([p[0] for p in pairs]).to("cpu", torch.float32)
