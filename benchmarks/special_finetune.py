@@ -43,37 +43,22 @@ def load(run: str):
     return model
 
 
-def sampler_for(run: str, model, demos: int, seed: int):
-    from predroute.data.hdf5 import describe, read_episodes
+def sampler_for(run: str, demos: int, seed: int):
+    """A `PolicySampler` over `demos` demonstrations per data file of the run, all their frames."""
+    from predroute.diagnostics.policy_audit import draw_demos, policy_run_data
     from predroute.policies.data import PolicySampler, policy_data_paths
-    from predroute.policies.normalize import load_norm_stats
-    from predroute.policies.runner import run_and_weights
-    from predroute.policies.tokenizer import WordTokenizer
-    from predroute.train.presets import load_config
 
-    root = run_and_weights(run)[0]
-    cfg = load_config(root / "config.json")
+    cfg, tokenizer, stats = policy_run_data(run)
     rng = np.random.default_rng([seed, 7])
-    episodes = []
-    for path in policy_data_paths(cfg):
-        infos = describe(path)
-        pick = np.sort(rng.choice(len(infos), size=min(demos, len(infos)), replace=False))
-        episodes += read_episodes(path, image_size=cfg.model.image_size, wrist=cfg.model.wrist,
-                                  demos=[infos[i] for i in pick])
-    return PolicySampler(episodes, cfg.model, WordTokenizer.load(root), load_norm_stats(root), seed=seed)
+    episodes = [ep for path in policy_data_paths(cfg) for ep in draw_demos(path, cfg, demos, rng)]
+    return PolicySampler(episodes, cfg.model, tokenizer, stats, seed=seed)
 
 
 def measure(model, batches) -> dict:
     from predroute.diagnostics.policy_audit import credit_layers, forecast_skill, policy_credit
 
     last = credit_layers(model.cfg.depth)[-1]
-    frozen = [p for p in model.parameters() if not p.requires_grad]
-    for p in frozen:  # the credit audit differentiates through the prefix
-        p.requires_grad_(True)
     credit = policy_credit(model, batches, layers=[0, last])["layers"]
-    for p in frozen:
-        p.requires_grad_(False)
-        p.grad = None
     skill = forecast_skill(model, batches)
     return {"skill_vs_blind": skill["skill_vs_blind"], "skill_ci": skill["skill_vs_blind_ci"],
             "credit_prefix": credit[0]["same_region_share"], f"credit_L{last}": credit[last]["same_region_share"]}
@@ -91,7 +76,7 @@ def finetune(run: str, steps: int, lr: float, batch: int, every: int, demos: int
     for p in trainable:
         p.requires_grad_(True)
     n_train = sum(p.numel() for p in trainable)
-    sampler = sampler_for(run, model, demos, seed)
+    sampler = sampler_for(run, demos, seed)
     batches = credit_batches(run, 60, 20, 8, 0)
     opt = torch.optim.AdamW(trainable, lr=lr, weight_decay=0.0)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / 50))

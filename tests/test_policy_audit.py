@@ -107,6 +107,15 @@ def test_credit_at_a_middle_layer_is_the_derivative_through_that_layer(bank):
     assert abs(exact) > 1e-4 and fd == pytest.approx(exact, rel=3e-2)  # float32: a layer-0 gradient is 9% off
 
 
+def test_credit_of_a_frozen_policy_equals_that_of_a_trainable_one(bank):
+    obs, future = obs_batch(bank)
+    m = policy("anchored_full")
+    trainable = pa.policy_credit(m, [(obs, future)], layers=[0, 1])
+    for p in m.parameters():
+        p.requires_grad_(False)
+    assert pa.policy_credit(m, [(obs, future)], layers=[0, 1]) == trainable
+
+
 def test_shuffled_target_credit_is_seeded(bank):
     obs, future = obs_batch(bank)
     m = policy("vision_shuffled")

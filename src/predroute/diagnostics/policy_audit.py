@@ -99,32 +99,44 @@ def policy_terms(model, layer: int = 0, seed: int = 0):
     return terms
 
 
+def policy_run_data(run: str | Path) -> tuple:
+    """(train config, tokenizer, norm stats) of a policy run directory or RUN/checkpoints/step_N (a
+    checkpoint reads its run's); a UserError for a forecasting run."""
+    from predroute.policies.normalize import load_norm_stats
+    from predroute.policies.runner import run_and_weights
+    from predroute.policies.tokenizer import WordTokenizer
+    from predroute.train.presets import PolicyTrainConfig, load_config
+
+    run = run_and_weights(run)[0]
+    cfg = load_config(run / "config.json")
+    if not isinstance(cfg, PolicyTrainConfig):
+        raise UserError(f"{run / 'config.json'}: a forecasting run, not a policy run")
+    return cfg, WordTokenizer.load(run), load_norm_stats(run)
+
+
+def draw_demos(path, cfg, n: int, rng) -> list:
+    """n demonstrations of one data file (all if it has fewer), drawn with `rng`, read at the run's
+    camera size and cameras."""
+    from predroute.data.hdf5 import describe, read_episodes
+
+    infos = describe(path)
+    pick = np.sort(rng.choice(len(infos), size=min(n, len(infos)), replace=False))
+    return read_episodes(path, image_size=cfg.model.image_size, wrist=cfg.model.wrist, demos=[infos[i] for i in pick])
+
+
 def credit_batches(run: str | Path, frames_per_suite: int = 60, episodes_per_suite: int = 20,
                    batch: int = 8, seed: int = 0) -> list[tuple[dict, np.ndarray]]:
     """[(obs, future)] batches from a policy run's own training data (Appendix D.3: unperturbed
     demonstration frames balanced over the suites): from each data file (one per tabletop suite, or
     the run's --data), `episodes_per_suite` demonstrations and `frames_per_suite` of their frames, drawn
     seeded, through the run's `PolicySampler` (its tokenizer and norm stats; future = frame t + h)."""
-    from predroute.data.hdf5 import describe, read_episodes
     from predroute.policies.data import PolicySampler, policy_data_paths
-    from predroute.policies.normalize import load_norm_stats
-    from predroute.policies.runner import run_and_weights
-    from predroute.policies.tokenizer import WordTokenizer
-    from predroute.train.presets import PolicyTrainConfig, load_config
 
-    run = run_and_weights(run)[0]  # a checkpoint RUN/checkpoints/step_N reads its run's data
-    cfg = load_config(run / "config.json")
-    if not isinstance(cfg, PolicyTrainConfig):
-        raise UserError(f"{run / 'config.json'}: a forecasting run, not a policy run")
-    tokenizer, stats = WordTokenizer.load(run), load_norm_stats(run)
+    cfg, tokenizer, stats = policy_run_data(run)
     rng = np.random.default_rng(seed)
     out: list[tuple[dict, np.ndarray]] = []
     for path in policy_data_paths(cfg):
-        infos = describe(path)
-        pick = np.sort(rng.choice(len(infos), size=min(episodes_per_suite, len(infos)), replace=False))
-        eps = read_episodes(path, image_size=cfg.model.image_size, wrist=cfg.model.wrist,
-                            demos=[infos[i] for i in pick])
-        sampler = PolicySampler(eps, cfg.model, tokenizer, stats, seed=seed)
+        sampler = PolicySampler(draw_demos(path, cfg, episodes_per_suite, rng), cfg.model, tokenizer, stats, seed=seed)
         rows = sampler.clips[np.sort(rng.choice(len(sampler.clips), size=min(frames_per_suite, len(sampler.clips)),
                                                 replace=False))]
         for start in range(0, len(rows), batch):

@@ -398,11 +398,11 @@ class VLAPolicy(nn.Module):
 
     def credit_terms(self, images, tokens: Tensor, state: Tensor, future, wrist=None,
                      layer: int = 0) -> tuple[Tensor, Tensor]:
-        """-> (main image tokens (B, N, D) at prefix layer `layer`, in the graph; per-target forecast
-        losses (B, n_targets)). layer 0: the prefix input (after the vision projection, before the
-        prefix transformer); layer l: the main-camera outputs of block l (Table D.3). At l > 0 the
-        tokens are re-rooted (the rest of the prefix is concatenated back onto them), so the gradient
-        is the one through the blocks after l."""
+        """-> (main image tokens (B, N, D) at prefix layer `layer`, a leaf of the loss's graph; per-target
+        forecast losses (B, n_targets)). layer 0: the prefix input (after the vision projection, before
+        the prefix transformer); layer l: the main-camera outputs of block l (Table D.3). The tokens are
+        re-rooted (detached, then the rest of the prefix is concatenated back onto them), so the gradient
+        is the one through the blocks after l, whether or not the weights require gradients."""
         if not self.cfg.forecasts:
             raise UserError("credit: the 'none' policy has no forecast loss to attribute")
         if not 0 <= layer <= self.cfg.depth:
@@ -415,7 +415,7 @@ class VLAPolicy(nn.Module):
         def tap(at: int, x: Tensor) -> Tensor:
             if at != layer:
                 return x
-            found.append(x[:, :n])
+            found.append(x[:, :n].detach().requires_grad_(True))  # the root, so frozen weights audit too
             return torch.cat((found[0], x[:, n:]), dim=1)
 
         main, _, out, kv, valid, pos = self._encode(images, tokens, state, wrist, tap)
