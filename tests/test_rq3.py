@@ -180,6 +180,10 @@ def test_finished_only_writes_tables_over_each_variants_finished_seeds(study, tm
     out, kw, first = study
     moved = tmp_path / "rq3"
     shutil.copytree(out, moved)
+    whole = rq3.main(**{**kw, "out": str(moved)}, finished_only=True)  # every run finished: the whole study
+    assert whole["study"]["seeds"] == first["study"]["seeds"] and whole["table_1"] == first["table_1"]
+    for table in sorted(path.name for path in out.glob("table_*.md")):
+        assert (moved / table).read_text() == (out / table).read_text(), table
     name = rq3.run_name("vision", 1)
     shutil.rmtree(moved / "runs" / name)
     shutil.rmtree(moved / "eval" / name)

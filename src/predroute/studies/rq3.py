@@ -22,7 +22,8 @@ evaluation (results.json of the same config, no episode left) is read, not rerun
     association.png             displacement R^2 vs position-shift success
     diagnostics/                the probe frame bank and each run's cached diagnostics
 
-`--finished-only` writes the tables over the finished runs only, each variant over its finished seeds.
+`--finished-only` writes the tables over the finished runs only, each variant over its finished seeds (once every
+planned run is finished, the same tables as the plain command).
 `--export DIR` copies the weightless part (every finished run's config, metrics, log, evaluation and
 diagnostics; the tables and figures) into DIR. Copied back into an --out, those runs are read, not
 retrained: a study of many runs can then outlive the machine it ran on, one committed export at a time.
@@ -134,6 +135,7 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
         finished_only: train and evaluate nothing; write the tables and figures over the planned runs that
             are finished (trained or kept, evaluated, and diagnosed unless --no-diagnostics), each variant
             over the seeds it has finished (the notes say which): a study's tables midway through its runs.
+            With every planned run finished, the tables are the plain command's, byte for byte.
     """
     from predroute.provenance import git_commit
     from predroute.studies import rq3_audit
@@ -163,9 +165,12 @@ def main(preset: Literal["paper", "cpu", "smoke"] = "cpu", seeds: tuple[int, ...
               f"study's tables to {export}, without weights or checkpoints")
         return {"exported": names}
     if finished_only:
-        planned = finished_runs(planned, root, ecfgs, audit_key)
-        variants = [v for v in variants if any(key[0] == v for key in planned)]
-        seeds = {v: [s for s in seeds if (v, s) in planned] for v in variants}
+        finished = finished_runs(planned, root, ecfgs, audit_key)
+        if len(finished) < len(planned):  # midway: each variant over the seeds it has finished
+            planned = finished
+            variants = [v for v in variants if any(key[0] == v for key in planned)]
+            seeds = {v: [s for s in seeds if (v, s) in planned] for v in variants}
+        # else every planned run is finished: the tables are the whole study's, as the plain command writes them
         trained, evaluated, audited = [], [], []
     else:
         trained, evaluated, audited = run_pipelines(planned, root, ecfgs, rq3_audit.SCALES[preset], audit_key, jobs)
