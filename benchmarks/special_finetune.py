@@ -120,13 +120,13 @@ def main() -> None:
     p.add_argument("--out", default=None, help="folder for finetune.json")
     a = p.parse_args()
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]) or 1)
+    from predroute.io import atomic_json
+    from predroute.provenance import provenance
+
     results = {}
     for run in a.runs:  # written after each run, so a killed comparison keeps the runs it finished
         results[run] = finetune(run, a.steps, a.lr, a.batch, a.eval_every, a.demos, a.seed)
         if a.out:
-            from predroute.io import atomic_json
-            from predroute.provenance import provenance
-
             atomic_json(Path(a.out) / "finetune.json", {"provenance": provenance(), "args": vars(a), "results": results})
     print(json.dumps({r: rows[-1] for r, rows in results.items()}, indent=1))
 

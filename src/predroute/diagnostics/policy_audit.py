@@ -158,17 +158,15 @@ def forecasting_inputs(run_or_model, batches, what: str, lacks: str, frames_per_
     """(VLAPolicy, [(obs, future)]) of a forecasting policy: a run directory is loaded and, without
     batches, gives its own `credit_batches`; the 'none' policy (it has no forecast `lacks`) or no batch is a
     UserError naming `what`."""
-    model = run_or_model
+    model, name = run_or_model, what
     if isinstance(run_or_model, (str, Path)):
         from predroute.policies.runner import load_model
 
-        model, _ = load_model(run_or_model)
-        if not model.cfg.forecasts:
-            raise UserError(f"{run_or_model}: the 'none' policy has no forecast {lacks}")
-        if batches is None:
-            batches = credit_batches(run_or_model, frames_per_suite, episodes_per_suite, batch, seed)
+        model, name = load_model(run_or_model)[0], str(run_or_model)
     if not model.cfg.forecasts:
-        raise UserError(f"{what}: the 'none' policy has no forecast {lacks}")
+        raise UserError(f"{name}: the 'none' policy has no forecast {lacks}")
+    if batches is None and model is not run_or_model:  # a run directory: its own frames
+        batches = credit_batches(run_or_model, frames_per_suite, episodes_per_suite, batch, seed)
     if not batches:
         raise UserError(f"{what}: expected at least one (obs, future) batch")
     return model, batches
