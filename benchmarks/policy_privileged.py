@@ -17,6 +17,7 @@ the learned counterpart of `--policy expert:blind` (benchmarks/expert_precision.
         [--eval-errors 0 5 10 20] [--trials 10] [--suites object spatial goal long]
     python benchmarks/policy_privileged.py --summarize runs/privileged
     python benchmarks/policy_privileged.py --out runs/privileged_centring --grasp centring
+    python benchmarks/policy_privileged.py --out runs/privileged_b32 --grasp centring --steps 4000 --batch 32
 
 `--grasp centring` trains on demonstrations generated with the world's centring grasp rule and
 evaluates on `--backend tabletop-centring` (fingers that push an off-centre body to their centre
@@ -75,9 +76,39 @@ def in_dim(mode: str) -> int:
     return 7 + 40 + (MAX_BODIES * 4 if mode == "privileged" else 0)
 
 
-def build(mode: str, width: int = 512) -> nn.Module:
-    return nn.Sequential(nn.Linear(in_dim(mode), width), nn.GELU(), nn.Linear(width, width), nn.GELU(),
-                         nn.Linear(width, width), nn.GELU(), nn.Linear(width, HORIZON * 7))
+def build(mode: str, width: int = 512, objective: str = "mse") -> nn.Module:
+    """The MLP: inputs -> the chunk (`mse`), or inputs, a noisy chunk and its flow time -> the velocity (`flow`)."""
+    extra = HORIZON * 7 + 1 if objective != "mse" else 0
+    net = nn.Sequential(nn.Linear(in_dim(mode) + extra, width), nn.GELU(), nn.Linear(width, width), nn.GELU(),
+                        nn.Linear(width, width), nn.GELU(), nn.Linear(width, HORIZON * 7))
+    net.objective = objective
+    return net
+
+
+def chunk_loss(net: nn.Module, x: torch.Tensor, y: torch.Tensor, objective: str) -> torch.Tensor:
+    """MSE on the chunk, or the policy's flow matching (pi0, `policies.model.flow_loss`): x_t = t eps +
+    (1 - t) a with t ~ Beta(1.5, 1), target velocity eps - a."""
+    if objective == "mse":
+        return nn.functional.mse_loss(net(x), y)
+    noise = torch.randn(y.shape)
+    if objective == "flow1":  # the flow at t = 1 only: one Euler step is the regression of the mean chunk
+        t = torch.ones(len(y), 1)
+        return nn.functional.mse_loss(net(torch.cat([x, noise, t], 1)), noise - y)
+    t = torch.distributions.Beta(1.5, 1.0).sample((len(y), 1)) * 0.999 + 0.001
+    return nn.functional.mse_loss(net(torch.cat([x, t * noise + (1 - t) * y, t], 1)), noise - y)
+
+
+def sample_chunk(net: nn.Module, x: torch.Tensor, noise: torch.Tensor, objective: str, steps: int = 10) -> torch.Tensor:
+    """The chunk (B, H * 7): the MLP's output, or Euler integration of its flow from noise at t = 1 to t = 0
+    in `steps` steps (the policy's 10)."""
+    if objective == "mse":
+        return net(x)
+    steps = 1 if objective == "flow1" else steps
+    a, dt = noise, -1.0 / steps
+    for i in range(steps):
+        t = torch.full((len(x), 1), 1.0 + i * dt)
+        a = a + dt * net(torch.cat([x, a, t], 1))
+    return a
 
 
 def dataset(mode: str, demos_per_task: int, size: int = 64, grasp: str = "strict"):
@@ -105,13 +136,13 @@ def dataset(mode: str, demos_per_task: int, size: int = 64, grasp: str = "strict
 
 
 def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batch: int = 256, lr: float = 1e-3,
-          grasp: str = "strict"):
+          grasp: str = "strict", objective: str = "mse"):
     from predroute.io import atomic_json, atomic_path
 
     folder = out / mode
     if (folder / "model.pt").exists():
         saved = torch.load(folder / "model.pt", weights_only=False)
-        net = build(mode)
+        net = build(mode, objective=saved.get("objective", "mse"))
         net.load_state_dict(saved["model"])
         return net.eval(), saved["stats"]
     folder.mkdir(parents=True, exist_ok=True)
@@ -119,7 +150,7 @@ def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batc
     torch.set_num_threads(1)
     x, y, stats, n_eps = dataset(mode, demos_per_task, grasp=grasp)
     x_t, y_t = torch.from_numpy(x), torch.from_numpy(y)
-    net = build(mode)
+    net = build(mode, objective=objective)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     rng = np.random.default_rng(seed)
     start, window, curve = time.process_time(), [], []
@@ -128,7 +159,7 @@ def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batc
         for group in opt.param_groups:
             group["lr"] = lr * min(1.0, step / 200) * 0.5 * (1 + math.cos(math.pi * step / steps))
         rows = torch.from_numpy(rng.integers(0, len(x), batch))
-        loss = nn.functional.mse_loss(net(x_t[rows]), y_t[rows])
+        loss = chunk_loss(net, x_t[rows], y_t[rows], objective)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -138,10 +169,10 @@ def train(mode: str, out: Path, steps: int, demos_per_task: int, seed: int, batc
             window = []
             print(json.dumps(curve[-1]), flush=True)
     with atomic_path(folder / "model.pt") as tmp:
-        torch.save({"model": net.state_dict(), "stats": stats, "mode": mode}, tmp)
+        torch.save({"model": net.state_dict(), "stats": stats, "mode": mode, "objective": objective}, tmp)
     atomic_json(folder / "train.json", {"mode": mode, "steps": steps, "batch": batch, "lr": lr, "seed": seed,
                                         "demos_per_task": demos_per_task, "frames": len(x), "episodes": n_eps,
-                                        "grasp": grasp,
+                                        "grasp": grasp, "objective": objective,
                                         "curve": curve})
     return net.eval(), stats
 
@@ -171,7 +202,10 @@ class MLPPolicy:
         rows = [features(self.mode, self.state_n(obs["state"][j]), eps[i].world.eef,
                          eps[i].world.centers() + self.offsets[i], task_row(self.env.suite, self.env.tasks[i]))
                 for j, i in enumerate(obs["index"])]
-        pred = self.net(torch.from_numpy(np.stack(rows))).numpy().reshape(len(rows), HORIZON, 7)
+        noise = torch.from_numpy(np.stack([np.random.default_rng([int(s), int(t)]).standard_normal(HORIZON * 7)
+                                           for s, t in zip(obs["seed"], obs["t"], strict=True)]).astype(np.float32))
+        pred = sample_chunk(self.net, torch.from_numpy(np.stack(rows)), noise, self.net.objective)
+        pred = pred.numpy().reshape(len(rows), HORIZON, 7)
         return self.action_n.inverse(pred)
 
 
@@ -199,20 +233,20 @@ def summarize(out: Path) -> dict:
         mode, error = results.parts[-3], float(results.parts[-2][len("eval_"):].split("mm")[0])
         cells = {s: r["cells"][s]["none"] for s in r["config"]["suites"]}
         trained = json.loads((results.parents[1] / "train.json").read_text())
-        rows.append({"mode": mode, "error_mm": error, "cells": cells, "backend": r["config"]["backend"],
+        rows.append({"mode": mode, "error_mm": error, "objective": trained.get("objective", "mse"), "cells": cells, "backend": r["config"]["backend"],
                      "replan": r["config"]["replan"] or REPLAN,
                      "mean": float(np.mean([c["estimate"] for c in cells.values()])),
-                     "train_steps": trained["steps"], "train_cpu_s": trained["curve"][-1]["cpu_s"],
+                     "train_steps": trained["steps"], "train_batch": trained["batch"], "train_cpu_s": trained["curve"][-1]["cpu_s"],
                      "final_loss": trained["curve"][-1]["loss"], "eval_commit": r["commit"]})
     if not rows:
         raise SystemExit(f"{out}: no finished evaluations (run without --summarize first)")
     rows.sort(key=lambda r: (r["mode"], -r["replan"], r["error_mm"]))
     suites = list(rows[0]["cells"])
     lines = ["| inputs | backend | replan | belief error (mm, per axis) | " + " | ".join(suites)
-             + " | mean | train steps | train CPU min | final loss |", "|---|---|---:|---:|" + "---:|" * (len(suites) + 4)]
+             + " | mean | train steps x batch | train CPU min | final loss |", "|---|---|---:|---:|" + "---:|" * (len(suites) + 4)]
     for r in rows:
         cells = " | ".join(f"{c['estimate']:.1f} [{c['low']:.1f}, {c['high']:.1f}]" for c in r["cells"].values())
-        lines.append(f"| {r['mode']} | {r['backend']} | {r['replan']} | {r['error_mm']:g} | {cells} | {r['mean']:.1f} | {r['train_steps']} | "
+        lines.append(f"| {r['mode']}{'' if r['objective'] == 'mse' else ' (' + r['objective'] + ')'} | {r['backend']} | {r['replan']} | {r['error_mm']:g} | {cells} | {r['mean']:.1f} | {r['train_steps']} x {r['train_batch']} | "
                      f"{r['train_cpu_s'] / 60:.1f} | {r['final_loss']:.4f} |")
     result = {"rows": rows, "commit": git_commit()}
     lines += ["", "Closed-loop success (%) on the unperturbed tabletop suites with 95% episode-bootstrap intervals, "
@@ -230,6 +264,10 @@ def main(argv=None) -> None:
     ap.add_argument("--out", type=Path)
     ap.add_argument("--modes", nargs="+", default=["blind", "privileged"], choices=["blind", "privileged"])
     ap.add_argument("--steps", type=int, default=6000)
+    ap.add_argument("--batch", type=int, default=256, help="samples per step (the cpu VLA preset's is 32)")
+    ap.add_argument("--objective", default="mse", choices=["mse", "flow", "flow1"],
+                    help="regress the chunk; learn its flow (the VLA's objective, 10 Euler steps at inference); "
+                         "or the flow at t = 1 only, sampled in one Euler step (a regression through the flow's interface)")
     ap.add_argument("--demos-per-task", type=int, default=25)
     ap.add_argument("--eval-errors", type=float, nargs="+", default=[0.0],
                     help="belief errors (mm per axis) of the privileged positions at evaluation")
@@ -249,7 +287,8 @@ def main(argv=None) -> None:
         if args.out is None:
             ap.error("give --out (train and evaluate) or --summarize (collect)")
         for mode in args.modes:
-            net, stats = train(mode, args.out, args.steps, args.demos_per_task, args.seed, grasp=args.grasp)
+            net, stats = train(mode, args.out, args.steps, args.demos_per_task, args.seed, batch=args.batch,
+                               grasp=args.grasp, objective=args.objective)
             for replan in args.replan:
                 for e in (args.eval_errors if mode == "privileged" else [0.0]):
                     evaluate_mlp(net, stats, mode, e, args.out, args.suites, args.trials, args.seed, args.grasp, replan)

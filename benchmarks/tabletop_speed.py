@@ -10,6 +10,10 @@ per suite is excluded (it fills the gripper-sprite and table-map caches that lat
 With --wrist a second table times each camera's render call alone on the same expert rollouts
 (issue 13): the main camera's fast path, the wrist camera's fast path (its per-episode set-up
 included) and the wrist camera's reference full ray cast (`render_full`, on every Nth frame).
+A third table times them as the closed-loop evaluator calls them: all `--episodes` episodes of a
+suite stepped together by their experts, observed every `--every` steps (the policies' replanning),
+the main camera and the wrist camera one frame per call, and the wrist camera of all live episodes
+in one `wrist.render_many` call (what `eval policy` does; the frames are the same bytes).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np  # noqa: E402
 from predroute.data.tabletop import SUITES, ScriptedExpert, TabletopEnv, generate_episode  # noqa: E402
 from predroute.data.tabletop.agentview import MainRenderer  # noqa: E402
 from predroute.data.tabletop.render import render_full, wrist_camera  # noqa: E402
-from predroute.data.tabletop.wrist import WristRenderer  # noqa: E402
+from predroute.data.tabletop.wrist import WristRenderer, render_many  # noqa: E402
 
 
 def measure(suite: str, episodes: int, size: int, wrist: bool = False) -> dict:
@@ -80,6 +84,39 @@ def camera_rates(suite: str, episodes: int, size: int, ref_every: int) -> dict:
             "ref": refs / spent["ref"] if refs else float("nan")}
 
 
+def batched_rates(suite: str, episodes: int, size: int, every: int) -> dict:
+    """CPU frames/s of the main camera and of the wrist camera one frame per call, and of the wrist
+    camera in one `render_many` call per observation of all live episodes (module docstring)."""
+    clock = time.process_time
+    generate_episode(suite, 0, 10_000, size=size, wrist=True)  # warm-up: sprite and table-map caches
+    envs = [TabletopEnv(suite, i % len(SUITES[suite]), size) for i in range(episodes)]
+    for i, env in enumerate(envs):
+        env.reset(i)
+    experts = [ScriptedExpert(env.scene, i) for i, env in enumerate(envs)]
+    mains = [MainRenderer(size, e.scene.style) for e in envs]
+    single = [WristRenderer(size, e.scene.style) for e in envs]
+    batch = [WristRenderer(size, e.scene.style) for e in envs]
+    spent = {"main": 0.0, "wrist": 0.0, "batched": 0.0}
+    frames = step = 0
+    while live := [i for i, e in enumerate(envs) if not e.world.success() and e.t < e.max_steps]:
+        if step % every == 0:
+            t0 = clock()
+            for i in live:
+                mains[i].render(envs[i].world)
+            t1 = clock()
+            for i in live:
+                single[i].render(envs[i].world)
+            t2 = clock()
+            render_many([batch[i] for i in live], [envs[i].world for i in live])
+            spent["main"], spent["wrist"], spent["batched"] = (spent["main"] + t1 - t0, spent["wrist"] + t2 - t1,
+                                                              spent["batched"] + clock() - t2)
+            frames += len(live)
+        for i in live:
+            envs[i].step(experts[i].act(envs[i].world))
+        step += 1
+    return {k: frames / v for k, v in spent.items()}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=50, help="episodes per suite (tasks in turn)")
@@ -87,6 +124,8 @@ def main() -> None:
     p.add_argument("--wrist", action="store_true", help="also render the wrist camera, and time the cameras alone")
     p.add_argument("--reference-every", type=int, default=10,
                    help="with --wrist: time the wrist camera's reference ray cast on every Nth frame (0: never)")
+    p.add_argument("--every", type=int, default=8,
+                   help="with --wrist: the batched table observes every Nth step (the policies replan every 8)")
     args = p.parse_args()
     print(f"threads: 1 (single Python thread, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})  "
           f"size: {args.size}  episodes/suite: {args.episodes}  wrist: {args.wrist}")
@@ -106,6 +145,13 @@ def main() -> None:
         cams = {s: camera_rates(s, args.episodes, args.size, args.reference_every) for s in SUITES}
         for s, r in {**cams, "mean": {k: np.mean([c[k] for c in cams.values()]) for k in ("main", "wrist", "ref")}}.items():
             print(f"{s:<9}{r['main']:>10.0f}{r['wrist']:>10.0f}{r['ref']:>11.0f}{r['main'] / r['wrist']:>11.1f}x")
+        print(f"as the evaluator renders: {args.episodes} episodes per suite stepped together, observed every "
+              f"{args.every} steps; CPU frames/s")
+        print(f"{'suite':<9}{'main':>10}{'wrist':>10}{'batched':>10}{'batched/main':>14}{'speed-up':>10}")
+        many = {s: batched_rates(s, args.episodes, args.size, args.every) for s in SUITES}
+        for s, r in {**many, "mean": {k: np.mean([c[k] for c in many.values()]) for k in ("main", "wrist", "batched")}}.items():
+            print(f"{s:<9}{r['main']:>10.0f}{r['wrist']:>10.0f}{r['batched']:>10.0f}{r['main'] / r['batched']:>13.1f}x"
+                  f"{r['batched'] / r['wrist']:>9.2f}x")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

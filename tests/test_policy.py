@@ -646,3 +646,30 @@ def test_grasp_flag_reaches_the_demonstrations_and_the_evaluator_checks_it(tmp_p
     check_grasp(str(run), load_backend("tabletop"))
     with pytest.raises(UserError, match="--backend tabletop\\b"):
         check_grasp(str(run), load_backend("tabletop-centring"))
+
+
+def test_regression_action_loss_overfits_one_tiny_batch_and_reads_no_noise():
+    """`action_loss="regression"`: the expert regresses the chunk (MSE) in one pass; the actions do not
+    depend on the noise, and one tiny batch is fit."""
+    m = model("none", time_conditioning="adanorm", action_loss="regression")
+    x = batch(m.cfg, b=2)
+    gen = torch.Generator().manual_seed(0)
+    noise_a, noise_b = torch.randn(2, 4, 7, generator=gen), torch.randn(2, 4, 7, generator=gen)
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+    torch.manual_seed(0)
+    for _ in range(200):
+        loss, _ = m(**x)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        a = m.sample_actions(x["images"], x["tokens"], x["state"], noise_a, x["wrist"])
+        b = m.sample_actions(x["images"], x["tokens"], x["state"], noise_b, x["wrist"])
+        assert torch.equal(a, b)
+        assert (a - x["actions"]).pow(2).mean() < 0.01
+        assert torch.allclose(m(**x)[0], (a - x["actions"]).pow(2).mean(), atol=1e-6)  # the loss is the chunk's MSE
+
+
+def test_an_unknown_action_loss_is_refused():
+    with pytest.raises(UserError, match="action_loss"):
+        PolicyConfig(action_loss="diffusion")

@@ -109,3 +109,33 @@ def test_wrist_frames_do_not_depend_on_cache_state():
     env.reset(2)
     fresh = WristRenderer(32, env.scene.style)  # no casts, overlays or baked shadows yet
     assert fresh.render(env.world)[0].tobytes() == a.wrist[0].tobytes()
+
+
+def test_frames_rendered_together_equal_frames_rendered_alone():
+    """`render_many` (the evaluator's path: the live episodes' wrist cameras in one call) gives each
+    episode the bytes it gets alone, whichever episodes share the call: different suites' bodies,
+    styles under `environment`, held bodies (cached casts) and off-table views mixed in one batch."""
+    scenes = [("object", 0, None, 3), ("spatial", 1, "environment", 4), ("goal", 2, "object", 5),
+              ("long", 3, None, 6), ("object", 5, "environment", 7)]
+    envs, experts = [], []
+    for suite, task, perturb, seed in scenes:
+        env = TabletopEnv(suite, task, size=32, wrist=True, perturb=perturb)
+        env.reset(seed)
+        envs.append(env)
+        experts.append(ScriptedExpert(env.scene, seed))
+    alone = [WristRenderer(32, e.scene.style) for e in envs]
+    together = [WristRenderer(32, e.scene.style) for e in envs]
+    pairs = held = 0
+    for step in range(160):
+        live = [i for i, e in enumerate(envs) if e.t < e.max_steps and not e.world.success()]
+        if step % 3 == 0 and live:
+            subset = live if step % 2 == 0 else live[::2]  # batches of varying composition
+            shots = wrist_mod.render_many([together[i] for i in subset], [envs[i].world for i in subset])
+            for i, (rgb, ids) in zip(subset, shots, strict=True):
+                ref = alone[i].render(envs[i].world)
+                assert rgb.tobytes() == ref[0].tobytes() and ids.tobytes() == ref[1].tobytes(), (i, step)
+                pairs += 1
+                held += envs[i].world.grasped is not None
+        for i in live:
+            envs[i].step(experts[i].act(envs[i].world))
+    assert pairs > 100 and held > 10

@@ -41,6 +41,10 @@ class EpisodeBatch:
         """{"agentview": (S, S, 3) uint8 upright[, "wrist"]} of the current step."""
         raise NotImplementedError
 
+    def _render_many(self, episodes: list) -> list[dict]:
+        """`_render` of several episodes; a backend that renders a batch faster together overrides it."""
+        return [self._render(e) for e in episodes]
+
     def _advance(self, episode, action: np.ndarray) -> tuple[bool, bool]:
         """Step one episode: (succeeded, hit its limit)."""
         raise NotImplementedError
@@ -72,7 +76,10 @@ class EpisodeBatch:
                "instruction": [self._instruction(e) for e in eps],
                "state": np.array([self._state(e) for e in eps], np.float32).reshape(len(eps), 7)}
         if images:
-            shots = [self._rendered(int(i)) for i in idx]
+            missing = [int(i) for i in idx if int(i) not in self._cache]
+            if missing:  # rendered together: a backend may batch its cameras (`_render_many`)
+                self._cache.update(zip(missing, self._render_many([self.episodes[i] for i in missing]), strict=True))
+            shots = [self._cache[int(i)] for i in idx]
             s = self.size
             obs["agentview"] = np.array([o["agentview"] for o in shots], np.uint8).reshape(len(idx), s, s, 3)
             if self.wrist:

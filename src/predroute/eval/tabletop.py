@@ -14,6 +14,7 @@ import numpy as np
 
 from predroute.data.tabletop import SUITES, ScriptedExpert, TabletopEnv, parse_perturbation
 from predroute.data.tabletop.expert import belief_offset
+from predroute.data.tabletop.wrist import render_many
 from predroute.errors import UserError
 from predroute.eval.batch import EpisodeBatch
 from predroute.eval.protocol import DEFAULT_IMAGE_SIZE
@@ -40,8 +41,9 @@ class _Episode(TabletopEnv):
     def _observe(self) -> None:
         self._success = self.world.success()
 
-    def render(self) -> dict:
-        return TabletopEnv._observe(self)
+    def render(self, wrist: tuple | None = None) -> dict:
+        """The obs of the current state; `wrist`: its wrist frame and ids, already rendered (`render_many`)."""
+        return TabletopEnv._observe(self, wrist)
 
 
 class TabletopBatchEnv(EpisodeBatch):
@@ -70,6 +72,13 @@ class TabletopBatchEnv(EpisodeBatch):
 
     def _render(self, episode: _Episode) -> dict:
         return episode.render()
+
+    def _render_many(self, episodes: list[_Episode]) -> list[dict]:
+        """The main cameras one by one, the wrist cameras in one `wrist.render_many` call (the same frames)."""
+        if not self.wrist:
+            return [e.render() for e in episodes]
+        shots = render_many([e.wrist_renderer for e in episodes], [e.world for e in episodes])
+        return [e.render(shot) for e, shot in zip(episodes, shots, strict=True)]
 
     def _advance(self, episode: _Episode, action: np.ndarray) -> tuple[bool, bool]:
         _, _, terminated, truncated, _ = episode.step(action)

@@ -9,6 +9,7 @@ from predroute.errors import UserError
 
 INTERFACES = ("none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled")
 TIME_CONDITIONING = ("adanorm", "concat")
+ACTION_LOSSES = ("flow", "regression")  # the action expert's objective (`PolicyConfig.action_loss`)
 PRECISIONS = ("fp32", "bf16", "int8")  # inference precisions of a trained policy (`runner.PolicyRunner`)
 
 
@@ -62,6 +63,7 @@ class PolicyConfig:
     action_horizon: int = 16  # H: actions per chunk
     time_conditioning: str = "adanorm"  # "adanorm" (pi0.5) | "concat" (pi0)
     num_steps: int = 10  # Euler steps of the flow at inference
+    action_loss: str = "flow"  # "flow" (pi0's flow matching) | "regression" (MSE on the chunk, no noise)
     interface: str = "none"  # prediction interface, one of INTERFACES
     horizon: int = 16  # h: frames between the current and the forecast main-camera frame
     forecast_weight: float = 0.1  # lambda: weight of L_fut added to the flow-matching loss
@@ -76,6 +78,8 @@ class PolicyConfig:
         if self.time_conditioning not in TIME_CONDITIONING:
             raise UserError(f"PolicyConfig.time_conditioning: got {self.time_conditioning!r}, "
                             f"expected one of {', '.join(TIME_CONDITIONING)}")
+        if self.action_loss not in ACTION_LOSSES:
+            raise UserError(f"PolicyConfig.action_loss: got {self.action_loss!r}, expected one of {', '.join(ACTION_LOSSES)}")
         if self.image_size % self.patch_size:
             raise UserError(f"PolicyConfig: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.width % self.heads or (self.width // self.heads) % 2:

@@ -23,6 +23,10 @@ The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`
   integration from t = 1 to 0 in `num_steps` steps at inference. Time conditioning is one switch:
   "adanorm" (pi0.5: the expert's LayerNorms are scaled and shifted by an MLP of the time embedding) or
   "concat" (pi0: the time embedding is concatenated with each action token's embedding).
+  `action_loss="regression"` (not pi0's; an ablation of the objective) trains the same expert as a
+  regression head instead: its H action tokens start from zeros at time 1 and it outputs the chunk itself
+  (MSE), one pass at inference, no noise (`benchmarks/policy_privileged.py` measured the two objectives
+  on one MLP at the `cpu` preset's budget).
 - State: one prefix token, a linear projection of the normalized proprioceptive state. pi0.5 writes the
   state as discretized text tokens of its pretrained vocabulary; a model trained from scratch on CPU
   has no such vocabulary to reuse, and a projection keeps sub-millimetre precision that 256 bins over
@@ -329,8 +333,14 @@ class VLAPolicy(nn.Module):
         return main, acts, out, kv, valid, pos
 
     def flow_loss(self, actions: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
-        """Flow matching (pi0): MSE between the expert's velocity and u = eps - a at x_t = t eps + (1 - t) a."""
+        """Flow matching (pi0): MSE between the expert's velocity and u = eps - a at x_t = t eps + (1 - t) a.
+        With `action_loss="regression"`: MSE between the expert's output from zero inputs at time 1 and a."""
         b = actions.shape[0]
+        if self.cfg.action_loss == "regression":
+            joint = JointKV(kv, valid, self.cfg.action_horizon)
+            out = self.run_suffix(torch.zeros_like(actions), torch.ones(b, device=actions.device), joint,
+                                  self._rope(positions))
+            return F.mse_loss(out, actions)
         noise = torch.randn(actions.shape, device=actions.device)
         time = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(actions.device) * 0.999 + 0.001
         t = time[:, None, None]
@@ -451,7 +461,8 @@ class VLAPolicy(nn.Module):
     @torch.inference_mode()
     def sample_actions(self, images, tokens: Tensor, state: Tensor, noise: Tensor, wrist=None,
                        num_steps: int | None = None) -> Tensor:
-        """Euler integration of the flow from noise (B, H, action_dim) at t = 1 to actions at t = 0.
+        """Euler integration of the flow from noise (B, H, action_dim) at t = 1 to actions at t = 0
+        (`action_loss="regression"`: the expert's one pass from zeros at time 1; the noise is not read).
 
         The prefix is computed once, and only as far as its per-layer keys and values (nothing at
         inference reads its output tokens; special tokens are never run, since nothing reads them), over
@@ -465,6 +476,9 @@ class VLAPolicy(nn.Module):
         pos = self.positions(valid, n_visual)
         _, kv = self.run_prefix(x, valid, pos[0], output=False)
         joint, rope = JointKV(kv, valid, self.cfg.action_horizon), self._rope(pos[2])  # 16 rows: per head is faster
+        if self.cfg.action_loss == "regression":  # one pass; the noise is not read
+            return self.run_suffix(torch.zeros_like(noise, device=self._device.device),
+                                   torch.ones(1, device=self._device.device), joint, rope)
         steps = int(num_steps or self.cfg.num_steps)
         x, dt = noise.to(self._device.device), -1.0 / steps
         for i in range(steps):

@@ -122,6 +122,7 @@ def policy(
     patch_size: Preset(int, "INT") = None,
     forecast_weight: Preset(float, "FLOAT") = None,
     time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
+    action_loss: Preset(Literal["flow", "regression"], "{flow,regression}") = None,
     steps: Preset(int, "INT") = None,
     batch_size: Preset(int, "INT") = None,
     lr: Preset(float, "FLOAT") = None,
@@ -170,6 +171,8 @@ def policy(
         patch_size: vision-tower patch side p; N = (S / p)^2 tokens per camera.
         forecast_weight: lambda, the weight of the forecast loss added to flow matching.
         time_conditioning: adanorm (pi0.5) | concat (pi0).
+        action_loss: flow (pi0's flow matching, the default) | regression (the action expert regresses the
+            chunk with MSE in one pass, no noise: an ablation of the objective, not pi0's).
         steps: optimizer steps.
         batch_size: global batch (split over --nproc ranks).
         lr: peak learning rate.
@@ -194,7 +197,8 @@ def policy(
     cfg = get_policy_preset(preset)
     model_over = dict(interface=interface, wrist=wrist, state_history=state_history,
                       vision_positions=vision_positions, forecast_weight=forecast_weight,
-                      time_conditioning=time_conditioning, image_size=image_size, patch_size=patch_size)
+                      time_conditioning=time_conditioning, action_loss=action_loss, image_size=image_size,
+                      patch_size=patch_size)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
                       demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise, grasp=grasp,

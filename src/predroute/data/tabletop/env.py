@@ -97,7 +97,9 @@ class TabletopEnv:
                                                                      for i in range(len(self.world.goals)))}
         return obs, float(success), success, (not success) and self.t >= self.max_steps, info
 
-    def _observe(self) -> dict:
+    def _observe(self, wrist: tuple | None = None) -> dict:
+        """The obs of the current step; `wrist`: the wrist camera's (frame, ids) if already rendered
+        (`wrist.render_many`, which the evaluator calls for its live episodes together)."""
         w = self.world
         img, self.ids = self.renderer.render(w)
         if self.scene.blur > 0:
@@ -106,7 +108,7 @@ class TabletopEnv:
         state = np.array([*w.eef, *EEF_AXIS_ANGLE, w.opening], np.float32)
         obs = {"agentview": img, "state": state, "instruction": self.scene.instruction}
         if self.wrist:
-            obs["wrist"], self.wrist_ids = self.wrist_renderer.render(w)
+            obs["wrist"], self.wrist_ids = wrist if wrist is not None else self.wrist_renderer.render(w)
         return obs
 
     def ground_truth(self) -> dict:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -39,8 +40,6 @@ from predroute.data.tabletop.render import (
     WRIST_OFFSET,
     Camera,
     Style,
-    _box_slabs,
-    _cyl_depth,
     _spot,
     _wrist_fingers,
     _wrist_template,
@@ -52,9 +51,7 @@ from predroute.data.tabletop.render import (
     cyl_v,
     light_direction,
     lit_table,
-    part_bounds,
     part_extents,
-    part_frame,
     pattern_alt,
     pixel_boxes,
     shade_table,
@@ -101,12 +98,13 @@ def _pack_planes(v: np.ndarray) -> np.ndarray:
     return u[0] | u[1] | u[2]
 
 
-def _unpack(img: np.ndarray, size: int) -> np.ndarray:
-    """(H*W,) packed uint32 -> (H, W, 3) uint8 (three strided byte copies: the fast way in numpy)."""
+def _unpack(img: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """(n,) packed uint32 -> (*shape, 3) uint8 with prod(shape) = n (three strided byte copies: the fast
+    way in numpy)."""
     b = img.view(np.uint8)
-    out = np.empty(size * size * 3, np.uint8)
+    out = np.empty(img.size * 3, np.uint8)
     out[0::3], out[1::3], out[2::3] = b[0::4], b[1::4], b[2::4]
-    return out.reshape(size, size, 3)
+    return out.reshape(*shape, 3)
 
 
 def _texel_centres(iy0: int, iy1: int, ix0: int, ix1: int) -> tuple[np.ndarray, np.ndarray]:
@@ -302,117 +300,9 @@ class WristRenderer:
             self._fingers[level] = (pix, fd.reshape(-1)[pix], _packed(_quantize(fc.reshape(-1, 3)[pix])))
         return self._fingers[level]
 
-    def _depth_pass(self, body: Body, base, o, box, pboxes):
-        """Depth of each primitive inside its pixel box (pboxes (P, 4), clipped to the body's box),
-        from row and column terms, and the nearest over the body's box: -> best (h, w) (inf = miss),
-        owner (h, w) int8 (part + 1, 0 = none; None for a single primitive) and per part
-        (row0, col0, width, terms) for the shading."""
-        x, y, z = self.rays
-        r0, r1, c0, c1 = box
-        single = len(body.parts) == 1
-        if not single:
-            best = np.full((r1 - r0, c1 - c0), np.inf)
-            owner = np.zeros(best.shape, np.int8)
-        geo = []
-        for q, part in enumerate(body.parts):
-            a0, a1, b0, b1 = (int(v) for v in pboxes[q])
-            if a0 >= a1 or b0 >= b1:
-                geo.append(None)
-                continue
-            lo, hi = part_bounds(part, base)
-            cols, ys, zs = x[None, b0:b1], y[a0:a1, None], z[a0:a1, None]
-            if part.kind == "box":
-                t, _, tn = _box_slabs(o, cols, ys, zs, lo, hi)
-                terms = (lo, hi, tn)
-            else:
-                fr = part_frame(part, base)
-                t, *terms = _cyl_depth(o, cols, ys, zs, *fr, part.hx)
-                terms = (fr, *terms)
-            geo.append((a0, b0, b1 - b0, terms))
-            if single:
-                return t, None, geo
-            win = best[a0 - r0:a1 - r0, b0 - c0:b1 - c0]
-            closer = t < win
-            np.copyto(win, t, where=closer)
-            np.copyto(owner[a0 - r0:a1 - r0, b0 - c0:b1 - c0], np.int8(q + 1), where=closer)
-        return (best, owner, geo) if not single else (np.full((r1 - r0, c1 - c0), np.inf), None, geo)
-
-    def _cast(self, key: tuple, body: Body, base: np.ndarray, o: np.ndarray, box, pboxes) -> _Cast:
-        """Cast a body inside its pixel box: the depth pass, then the reference shading terms
-        (box_axis, box_uv, cyl_u, cyl_v, _pattern, the Lambert term) on the pixels each primitive wins.
-        Per-pixel arrays are planar ((3, n), not (n, 3)): numpy is slow on a last axis of three."""
-        x, y, _ = self.rays
-        best, owner, geo = self._depth_pass(body, base, o, box, pboxes)
-        local = np.flatnonzero(best < np.inf)
-        w = best.shape[1]
-        rows = ((local + 0.5) * (1.0 / w)).astype(np.intp)  # local // w (integer division is slow)
-        cols = local - rows * w
-        depth = best.reshape(-1)[local]
-        who = None if owner is None else owner.reshape(-1)[local]
-        if owner is None:  # a single primitive: its own box
-            box = (geo[0][0], 0, geo[0][1]) if geo[0] is not None else box
-        rows += box[0]
-        cols += box[2]
-        off = np.stack([depth * x[cols], depth * y[rows]])  # (2, n) hit point - camera, x and y
-        color, lam = np.empty((3, len(depth)), np.float32), np.empty(len(depth))
-        for q, part in enumerate(body.parts):
-            if geo[q] is None:
-                continue
-            sel = slice(None) if who is None else np.flatnonzero(who == q + 1)
-            shade = self._box_shading if part.kind == "box" else self._cyl_shading
-            color[:, sel], lam[sel] = shade(part, geo[q], rows[sel], cols[sel], o, depth[sel])
-        color *= self._tint255
-        return _Cast(key, rows * self.size + cols, depth, off, color, 0.42 + 0.62 * lam)
-
-    def _box_shading(self, part, geo, rr, cc, o, t) -> tuple[np.ndarray, np.ndarray]:
-        """Colour (3, m) and Lambert term (m,) of a box primitive's hits at image rows rr, columns cc."""
-        a0, b0, _, (lo, hi, (tnx, tny, tnz)) = geo
-        axis = box_axis(tnx[0, cc - b0], tny[rr - a0, 0], tnz[rr - a0, 0])
-        lx, ly, lz = self._lam
-        lam = np.where(axis == 0, lx[cc], np.where(axis == 1, ly[rr], lz[rr]))
-        if part.pattern == "plain":  # only top versus side matters
-            return _colour(part, None, axis == 2), lam
-        x, y, z = self.rays
-        u, v = box_uv(o[0] + t * x[cc], o[1] + t * y[rr], o[2] + t * z[rr], axis, lo, hi)
-        return _colour(part, pattern_alt(part, u, v), v < 0), lam
-
-    def _cyl_shading(self, part, geo, rr, cc, o, t) -> tuple[np.ndarray, np.ndarray]:
-        """Colour (3, m) and Lambert term (m,) of a cylinder primitive's hits."""
-        a0, b0, pw, ((cx, cy, z0, z1), ts, use_top, rad2, zs) = geo
-        li = (rr - a0) * pw + (cc - b0)
-        ts, use_top = ts.reshape(-1)[li], use_top.reshape(-1)[li]
-        x, y, _ = self.rays
-        ld, r = light_direction(self.style), part.hx
-        sx, sy = (o[0] - cx) + ts * x[cc], (o[1] - cy) + ts * y[rr]
-        lam = np.maximum(0.0, np.where(use_top, -ld[2], -(sx / r * ld[0] + sy / r * ld[1])))
-        if part.pattern == "plain":
-            return _colour(part, None, use_top), lam
-        v = cyl_v(use_top, rad2.reshape(-1)[li], zs.reshape(-1)[li], z0, z1)
-        return _colour(part, pattern_alt(part, cyl_u(sx, sy) if part.pattern in PATTERNS_WITH_U else v, v), use_top), lam
-
-    def _body(self, k: int, body: Body, base: np.ndarray, cam: Camera, boxes, img, ids, zbuf) -> None:
-        """Draw body k where it is nearer than what is drawn (flat img (H*W,) packed, ids, zbuf);
-        boxes (1 + P, 4): the body's pixel box, then its primitives' (clipped to it)."""
-        o = cam.pos
-        key = (id(body), tuple(np.round(base - o, 9)))
-        cast = self._casts.get(k)
-        if cast is None or cast.key != key:
-            box = tuple(int(v) for v in boxes[0])
-            cast = self._casts[k] = self._cast(key, body, base, o, box, boxes[1:])
-        m = cast.depth < zbuf[cast.pix]
-        sel = slice(None) if m.all() else np.flatnonzero(m)
-        pix = cast.pix[sel]
-        if len(pix) == 0:
-            return
-        zbuf[pix], ids[pix] = cast.depth[sel], k + 1
-        off = cast.offset[:, sel]
-        shade = (cast.light[sel] * _spot(self.style, off[0] + o[0], off[1] + o[1])).astype(np.float32)
-        v = cast.color[:, sel] * shade
-        v += np.float32(0.5)
-        img[pix] = _pack_planes(np.minimum(v, np.float32(255.5), out=v))
-
-    def render(self, world) -> tuple[np.ndarray, np.ndarray]:
-        """-> (H, W, 3) uint8 frame and (H, W) uint8 id mask (0 table, k + 1 body k, GRIPPER_ID)."""
+    def _setup(self, world) -> tuple:
+        """The frame's camera, its table and finger layers (flat packed colour, float32 depth, ids) and the
+        bodies to draw: (k, base, pixel boxes (1 + P, 4): the body's, then its primitives' clipped to it)."""
         self.cam = cam = wrist_camera(world.eef, self.size)
         img, zbuf = self._table(world, cam)
         ids = np.zeros(self.size * self.size, np.uint8)
@@ -424,12 +314,313 @@ class WristRenderer:
         _, corners, owner, starts = self._extents
         boxes, ok = pixel_boxes(cam, corners + world.base[owner][:, None], 1)  # bodies, then primitives
         boxes[~ok] = 0
-        for k in np.flatnonzero(ok[:len(world.bodies)]):
-            rows = boxes[[k, *range(starts[k], starts[k + 1])]]
-            rows[1:, 0::2] = np.maximum(rows[1:, 0::2], rows[0, 0::2])  # primitives inside the body's box
-            rows[1:, 1::2] = np.minimum(rows[1:, 1::2], rows[0, 1::2])
-            self._body(int(k), world.bodies[k], world.base[k], cam, rows, img, ids, zbuf)
-        return _unpack(img, self.size), ids.reshape(self.size, self.size)
+        k_bodies = len(world.bodies)
+        prim = boxes[k_bodies:]  # primitives inside their body's box
+        outer = boxes[owner[k_bodies:]]
+        prim[:, 0::2] = np.maximum(prim[:, 0::2], outer[:, 0::2])
+        prim[:, 1::2] = np.minimum(prim[:, 1::2], outer[:, 1::2])
+        draw = [(int(k), world.base[k], boxes[[k, *range(starts[k], starts[k + 1])]])
+                for k in np.flatnonzero(ok[:k_bodies])]
+        return cam, img, zbuf, ids, draw
+
+    def render(self, world) -> tuple[np.ndarray, np.ndarray]:
+        """-> (H, W, 3) uint8 frame and (H, W) uint8 id mask (0 table, k + 1 body k, GRIPPER_ID)."""
+        return render_many([self], [world])[0]
 
 
-__all__ = ["WRIST_OFFSET", "WristRenderer"]
+def render_many(renderers, worlds) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The wrist frames of B episodes at once (each renderer with its own episode's world): the frames
+    each `WristRenderer.render` gives, which is this with B = 1. Every body to cast in any of the frames
+    is cast in one flat pass over all their pixels, and the frames are composited together, so the
+    per-body work is a few numpy calls per frame batch rather than per body (the evaluator observes
+    its live episodes together). The arithmetic is the single-frame cast's, element by element, so the
+    frames do not depend on which episodes share the call (tests/test_tabletop_wrist.py)."""
+    if len(renderers) != len(worlds):
+        raise ValueError(f"render_many: {len(renderers)} renderers for {len(worlds)} worlds")
+    if not renderers:
+        return []
+    size = renderers[0].size
+    if any(r.size != size for r in renderers):
+        raise ValueError("render_many: every renderer must have the same image size")
+    hw = size * size
+    frames = [r._setup(w) for r, w in zip(renderers, worlds, strict=True)]
+    jobs, drawn = [], []  # bodies to cast: (frame, k, key, base, o, boxes); what each frame draws
+    for i, (r, (cam, _, _, _, draw)) in enumerate(zip(renderers, frames, strict=True)):
+        o = cam.pos
+        for k, base, boxes in draw:
+            key = (id(worlds[i].bodies[k]), tuple(np.round(base - o, 9)))
+            cast = r._casts.get(k)
+            if cast is None or cast.key != key:
+                jobs.append((i, k, key, base, o, boxes))
+            drawn.append((i, k))
+    if jobs:
+        for (i, k, _, _, _, _), cast in zip(jobs, _cast_many(renderers, worlds, jobs), strict=True):
+            renderers[i]._casts[k] = cast
+    img = np.concatenate([f[1] for f in frames])
+    zbuf = np.concatenate([f[2] for f in frames])
+    ids = np.concatenate([f[3] for f in frames])
+    if drawn:
+        _composite(renderers, frames, drawn, hw, img, ids, zbuf)
+    rgb = _unpack(img, (len(renderers), size, size))
+    ids = ids.reshape(len(renderers), size, size)
+    return [(rgb[i], ids[i]) for i in range(len(renderers))]
+
+
+_PATTERN_NAMES: list[str] = ["plain"]  # pattern code -> name (code 0 is plain), grown as patterns appear
+
+
+@lru_cache(maxsize=4096)
+def _body_rows(body: Body) -> tuple[np.ndarray, ...]:
+    """A body's primitives as numbers, one row each: (P, 7) float64 (is box, dx, dy, z0, z1, hx, hy),
+    (P, 3) float32 colour, colour2 and top colour (zeros if none), (P,) has a top colour, (P,) pattern code."""
+    geo = np.array([(p.kind == "box", p.dx, p.dy, p.z0, p.z1, p.hx, p.hy) for p in body.parts], np.float64)
+    col, col2, top = (np.array([getattr(p, f) if getattr(p, f) is not None else (0.0, 0.0, 0.0) for p in body.parts],
+                               np.float32) for f in ("color", "color2", "top"))
+    for p in body.parts:
+        if p.pattern not in _PATTERN_NAMES:
+            _PATTERN_NAMES.append(p.pattern)
+    code = np.array([_PATTERN_NAMES.index(p.pattern) for p in body.parts], np.int64)
+    return geo, col, col2, top, np.array([p.top is not None for p in body.parts]), code
+
+
+@lru_cache(maxsize=64)
+def _pattern_part(pattern: str) -> SimpleNamespace:
+    """A stand-in part for `pattern_alt`, which reads only the pattern's name."""
+    return SimpleNamespace(pattern=pattern)
+
+
+class _Prims:
+    """The primitives to cast in one call, one row each (each with a non-empty pixel box): their job and
+    place in the body, pixel box, placed geometry (`part_frame` / `part_bounds` arithmetic), appearance."""
+
+    def __init__(self, renderers, worlds, jobs):
+        rows = [_body_rows(worlds[i].bodies[k]) for i, k, *_ in jobs]
+        counts = np.array([len(r[0]) for r in rows], np.int64)
+        job = np.repeat(np.arange(len(jobs)), counts)
+        box = np.concatenate([b[1:] for *_, b in jobs]).astype(np.int64)  # a0, a1, b0, b1
+        keep = np.flatnonzero((box[:, 0] < box[:, 1]) & (box[:, 2] < box[:, 3]))
+        self.n = len(keep)
+        self.job, self.box = job[keep], box[keep]
+        self.index = (np.arange(len(job)) - np.repeat(np.cumsum(counts) - counts, counts))[keep]
+        geo, self.color, self.color2, self.top, self.has_top, self.pattern = (
+            np.concatenate([r[m] for r in rows])[keep] for m in range(6))
+        self.frame = np.array([j[0] for j in jobs], np.int64)[self.job]
+        self.is_box = geo[:, 0] > 0
+        dx, dy, z0, z1, self.hx, hy = geo[:, 1:].T
+        base = np.array([j[3] for j in jobs])[self.job]
+        self.o = np.array([j[4] for j in jobs])[self.job]
+        self.cx, self.cy = base[:, 0] + dx, base[:, 1] + dy  # part_frame
+        self.z0, self.z1 = base[:, 2] + z0, base[:, 2] + z1
+        self.lo = np.stack([self.cx - self.hx, self.cy - hy, self.z0], 1)  # part_bounds
+        self.hi = np.stack([self.cx + self.hx, self.cy + hy, self.z1], 1)
+        self.ld = np.array([light_direction(r.style) for r in renderers])[self.frame]
+
+
+def _cast_many(renderers, worlds, jobs) -> list[_Cast]:
+    """Cast every job's body (render_many): the depth of each primitive inside its pixel box, the nearest
+    primitive per pixel of the body's box (the first on ties), then the reference shading terms
+    (box_axis, box_uv, cyl_u, cyl_v, pattern_alt, the Lambert term) on the pixels each primitive wins.
+    The primitives of all jobs share one flat array per term; per-pixel arrays are planar ((3, n))."""
+    x, y, z = renderers[0].rays
+    prims = _Prims(renderers, worlds, jobs)
+    body = np.array([b[0] for *_, b in jobs], np.int64)  # each job's body box r0, r1, c0, c1
+    bh, bw = body[:, 1] - body[:, 0], body[:, 3] - body[:, 2]
+    buf_start = np.concatenate([[0], np.cumsum(bw * bh)])  # one flat buffer per job over its body box
+    best = np.full(int(buf_start[-1]), np.inf)
+    src = np.full(len(best), -1, np.int64)  # the primitive pixel that holds each cell
+    if prims.n:
+        ph, pw = prims.box[:, 1] - prims.box[:, 0], prims.box[:, 3] - prims.box[:, 2]
+        n = ph * pw
+        pid = np.repeat(np.arange(prims.n), n)
+        local = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        w = pw[pid]
+        lr = local // w
+        rr = prims.box[pid, 0] + lr
+        cc = prims.box[pid, 2] + (local - lr * w)
+        job = prims.job[pid]
+        cell = buf_start[job] + (rr - body[job, 0]) * bw[job] + (cc - body[job, 2])
+        t, terms = _prim_depths(prims, pid, rr, cc, x, y, z)
+        order = prims.index[pid]
+        for q in range(int(order.max()) + 1):  # primitives in body order: the first nearest wins
+            sel = np.flatnonzero(order == q)
+            g, tq = cell[sel], t[sel]
+            closer = tq < best[g]
+            best[g[closer]] = tq[closer]
+            src[g[closer]] = sel[closer]
+    won = np.flatnonzero(best < np.inf)
+    counts = np.diff(np.searchsorted(won, buf_start))
+    if not len(won):
+        return [_Cast(key, np.zeros(0, np.intp), np.zeros(0), np.zeros((2, 0)), np.zeros((3, 0), np.float32),
+                      np.zeros(0)) for _, _, key, *_ in jobs]
+    p = src[won]
+    rows, cols, depth = rr[p], cc[p], best[won]
+    off = np.stack([depth * x[cols], depth * y[rows]])  # (2, n) hit point - camera, x and y
+    color, lam = _prim_shading(prims, pid[p], p, rows, cols, depth, terms, x, y, z)
+    frame = np.repeat(np.array([j[0] for j in jobs], np.int64), counts)
+    color *= np.concatenate([r._tint255 for r in renderers], 1)[:, frame]
+    light = 0.42 + 0.62 * lam
+    pix = rows * renderers[0].size + cols
+    ends = np.cumsum(counts).tolist()
+    return [_Cast(key, pix[a:b].copy(), depth[a:b].copy(), off[:, a:b].copy(), color[:, a:b].copy(), light[a:b].copy())
+            for (_, _, key, *_), a, b in zip(jobs, [0, *ends[:-1]], ends, strict=True)]
+
+
+def _ragged(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For runs [starts[i], starts[i] + counts[i]) laid end to end: (run index, value) of each element."""
+    run = np.repeat(np.arange(len(counts)), counts)
+    first = np.cumsum(counts) - counts
+    return run, np.repeat(starts - first, counts) + np.arange(int(counts.sum()))
+
+
+def _prim_depths(prims: _Prims, pid, rr, cc, x, y, z) -> tuple[np.ndarray, dict]:
+    """Depth (inf = miss) of each primitive pixel and the terms the shading reads. The arithmetic is
+    `_box_slabs`'s and `_cyl_depth`'s on a separable grid (the original per-primitive cast's), laid out
+    ragged: the terms of one ray component are computed once per column or row of a primitive's pixel
+    box, then read per pixel ("ci", "ri": each pixel's column and row entry; box entry parameters
+    "tn0" per column, "tn1", "tn2" per row; the cylinders' "ts", "use_top", "rad2", "zs" per pixel)."""
+    a0, a1, b0, b1 = prims.box.T
+    col_prim, col = _ragged(b0, b1 - b0)  # one entry per (primitive, column of its box)
+    row_prim, row = _ragged(a0, a1 - a0)
+    n_pix = (a1 - a0) * (b1 - b0)
+    ci = np.repeat(np.cumsum(b1 - b0) - (b1 - b0) - b0, n_pix) + cc  # each pixel's column entry
+    ri = np.repeat(np.cumsum(a1 - a0) - (a1 - a0) - a0, n_pix) + rr
+    o, lo, hi = prims.o, prims.lo, prims.hi
+    n = len(pid)
+    t = np.empty(n)
+    terms = {"ci": ci, "ri": ri}
+    is_box = prims.is_box[pid]
+    sel = np.flatnonzero(is_box)
+    if len(sel):  # _box_slabs: x terms per column, y and z terms per row
+        dx, dy, dz = x[col], y[row], z[row]
+        t1, t2 = (lo[col_prim, 0] - o[col_prim, 0]) / dx, (hi[col_prim, 0] - o[col_prim, 0]) / dx
+        tn0, tf0 = np.minimum(t1, t2), np.maximum(t1, t2)
+        t1, t2 = (lo[row_prim, 1] - o[row_prim, 1]) / dy, (hi[row_prim, 1] - o[row_prim, 1]) / dy
+        tn1, tf1 = np.minimum(t1, t2), np.maximum(t1, t2)
+        t1, t2 = (lo[row_prim, 2] - o[row_prim, 2]) / dz, (hi[row_prim, 2] - o[row_prim, 2]) / dz
+        tn2, tf2 = np.minimum(t1, t2), np.maximum(t1, t2)
+        c, r = ci[sel], ri[sel]
+        tmax = np.minimum(tf0[c], np.minimum(tf1, tf2)[r])
+        tmin = np.maximum(tn0[c], np.maximum(tn1, tn2)[r])
+        hit = (tmax >= tmin) & (tmin > 1e-6)
+        t[sel] = np.where(hit, tmin, np.inf)
+        terms.update(tn0=tn0, tn1=tn1, tn2=tn2)
+    sel = np.flatnonzero(~is_box)
+    if len(sel):  # _cyl_depth: per column, per row, per primitive, then per pixel
+        ox, oy = o[:, 0] - prims.cx, o[:, 1] - prims.cy
+        rad = prims.hx
+        c0 = ox * ox + oy * oy - rad * rad
+        dx, dy, dz = x[col], y[row], z[row]
+        tt_row = (prims.z1[row_prim] - o[row_prim, 2]) / dz
+        py_row = oy[row_prim] + tt_row * dy
+        c, r, q = ci[sel], ri[sel], pid[sel]
+        a = (dx * dx)[c] + (dy * dy)[r]
+        bq = (ox[col_prim] * dx)[c] + (oy[row_prim] * dy)[r]
+        disc = bq * bq - a * c0[q]
+        ts = (-bq - np.sqrt(np.maximum(disc, 0.0))) / a
+        zs = o[q, 2] + ts * dz[r]
+        side = (disc >= 0) & (zs >= prims.z0[q]) & (zs <= prims.z1[q]) & (ts > 1e-6)
+        tt = tt_row[r]
+        px = ox[q] + tt * dx[c]
+        rad2 = (px * px + (py_row * py_row)[r]) / (rad * rad)[q]
+        top = (tt > 1e-6) & (rad2 <= 1.0)
+        tc = np.where(side, ts, np.inf)
+        use_top = top & (tt < tc)
+        t[sel] = np.where(use_top, tt, tc)
+        for name, value in (("ts", ts), ("use_top", use_top), ("rad2", rad2), ("zs", zs)):
+            full = np.zeros(n, value.dtype)
+            full[sel] = value
+            terms[name] = full
+    return t, terms
+
+
+def _prim_shading(prims: _Prims, prim, p, rr, cc, t, terms, x, y, z) -> tuple[np.ndarray, np.ndarray]:
+    """Colour (3, n) float32 and Lambert term (n,) of the pixels each primitive won (`prim` its row,
+    `p` the primitive pixel, image row rr and column cc, depth t), as the single-body reference shades them."""
+    n = len(p)
+    ld = prims.ld[prim].T  # (3, n)
+    o = prims.o[prim].T
+    is_box = prims.is_box[prim]
+    pattern = prims.pattern[prim]  # codes, 0 = plain
+    patterned = pattern != 0
+    lam, top = np.empty(n), np.empty(n, bool)
+    u, v = np.zeros(n), np.zeros(n)
+    sel = np.flatnonzero(is_box)
+    if len(sel):
+        pc, pr_ = terms["ci"][p[sel]], terms["ri"][p[sel]]
+        axis = box_axis(terms["tn0"][pc], terms["tn1"][pr_], terms["tn2"][pr_])
+        c, r = cc[sel], rr[sel]
+        lam[sel] = np.where(axis == 0, np.maximum(0.0, np.sign(x[c]) * ld[0, sel]),
+                            np.where(axis == 1, np.maximum(0.0, np.sign(y[r]) * ld[1, sel]),
+                                     np.maximum(0.0, np.sign(z[r]) * ld[2, sel])))
+        top[sel] = axis == 2
+        m = np.flatnonzero(patterned[sel])
+        if len(m):
+            s, pr, ts = sel[m], prim[sel[m]], t[sel[m]]
+            u[s], v[s] = box_uv(o[0, s] + ts * x[cc[s]], o[1, s] + ts * y[rr[s]], o[2, s] + ts * z[rr[s]],
+                                axis[m], prims.lo[pr].T, prims.hi[pr].T)
+            top[s] = v[s] < 0
+    sel = np.flatnonzero(~is_box)
+    if len(sel):
+        q, pr = p[sel], prim[sel]
+        ts, use_top, r = terms["ts"][q], terms["use_top"][q], prims.hx[pr]
+        sx = (o[0, sel] - prims.cx[pr]) + ts * x[cc[sel]]
+        sy = (o[1, sel] - prims.cy[pr]) + ts * y[rr[sel]]
+        lam[sel] = np.maximum(0.0, np.where(use_top, -ld[2, sel], -(sx / r * ld[0, sel] + sy / r * ld[1, sel])))
+        top[sel] = use_top
+        m = np.flatnonzero(patterned[sel])
+        if len(m):
+            s, pm = sel[m], pr[m]
+            vc = cyl_v(use_top[m], terms["rad2"][q[m]], terms["zs"][q[m]], prims.z0[pm], prims.z1[pm])
+            with_u = np.isin(pattern[s], [c for c, name in enumerate(_PATTERN_NAMES) if name in PATTERNS_WITH_U])
+            u[s] = vc
+            if with_u.any():
+                u[s[with_u]] = cyl_u(sx[m][with_u], sy[m][with_u])
+            v[s] = vc
+    alt = np.zeros(n, bool)
+    for code in np.unique(prims.pattern):
+        if code:
+            s = np.flatnonzero(pattern == code)
+            alt[s] = pattern_alt(_pattern_part(_PATTERN_NAMES[code]), u[s], v[s])
+    col = np.where(alt, prims.color2[prim].T, prims.color[prim].T)
+    has_top = prims.has_top[prim]
+    if has_top.any():
+        col = np.where(top & has_top, prims.top[prim].T, col)
+    return col, lam
+
+
+def _composite(renderers, frames, drawn, hw, img, ids, zbuf) -> None:
+    """Draw each frame's bodies over its table and fingers, body k where it is nearer than what is
+    drawn, k in order (as one frame would draw them; the depth buffer keeps float32), then shade the
+    pixels each body holds at the end: the lamp falloff of the frame's camera position and style."""
+    casts = [renderers[i]._casts[k] for i, k in drawn]
+    sizes = np.array([len(c.depth) for c in casts], np.int64)
+    gpix = np.concatenate([c.pix + i * hw for (i, _), c in zip(drawn, casts, strict=True)])
+    depth = np.concatenate([c.depth for c in casts])
+    body = np.repeat(np.array([k for _, k in drawn], np.int64), sizes)
+    owner = np.full(len(zbuf), -1, np.int64)  # the cast pixel that holds each image pixel
+    for k in np.unique(body):  # body by body, as one frame draws them (one cast per frame and body)
+        rows = np.flatnonzero(body == k)
+        g = gpix[rows]
+        m = depth[rows] < zbuf[g]
+        g, rows = g[m], rows[m]
+        zbuf[g], ids[g], owner[g] = depth[rows], k + 1, rows
+    g = np.flatnonzero(owner >= 0)
+    if not len(g):
+        return
+    e = owner[g]
+    cast_of = np.repeat(np.arange(len(casts)), sizes)[e]
+    frame = np.array([d[0] for d in drawn], np.int64)[cast_of]
+    off = np.concatenate([c.offset for c in casts], 1)[:, e]
+    color = np.concatenate([c.color for c in casts], 1)[:, e]
+    light = np.concatenate([c.light for c in casts])[e]
+    cams = np.array([f[0].pos for f in frames])[frame].T
+    styles = [r.style for r in renderers]
+    lamps = SimpleNamespace(spot=np.array([st.spot for st in styles])[frame].T,  # each pixel's frame's lamp
+                            light=np.array([st.light for st in styles])[frame])
+    shade = (light * _spot(lamps, off[0] + cams[0], off[1] + cams[1])).astype(np.float32)
+    v = color * shade
+    v += np.float32(0.5)
+    img[g] = _pack_planes(np.minimum(v, np.float32(255.5), out=v))
+
+
+__all__ = ["WRIST_OFFSET", "WristRenderer", "render_many"]
