@@ -213,18 +213,23 @@ def test_ema_target_receives_no_gradient_and_moves_by_the_momentum():
         torch.testing.assert_close(t, 0.996 * b + 0.004 * o)
 
 
+def fit(m, x: dict, steps: int) -> None:
+    """Adam (lr 2e-3) on one batch for `steps` steps, seeded."""
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+    torch.manual_seed(0)
+    for _ in range(steps):
+        loss, _ = m(**x)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
 def test_flow_matching_overfits_one_tiny_batch():
     m = model("none", time_conditioning="adanorm")
     x = batch(m.cfg, b=2)
     noise = torch.randn(2, 4, 7, generator=torch.Generator().manual_seed(0))
     before = (m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]) - x["actions"]).pow(2).mean()
-    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
-    torch.manual_seed(0)
-    for _ in range(300):
-        loss, _ = m(**x)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    fit(m, x, 300)
     after = (m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]) - x["actions"]).pow(2).mean()
     assert after < 0.05 < before, (float(before), float(after))
 
@@ -655,13 +660,7 @@ def test_regression_action_loss_overfits_one_tiny_batch_and_reads_no_noise():
     x = batch(m.cfg, b=2)
     gen = torch.Generator().manual_seed(0)
     noise_a, noise_b = torch.randn(2, 4, 7, generator=gen), torch.randn(2, 4, 7, generator=gen)
-    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
-    torch.manual_seed(0)
-    for _ in range(200):
-        loss, _ = m(**x)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    fit(m, x, 200)
     with torch.no_grad():
         a = m.sample_actions(x["images"], x["tokens"], x["state"], noise_a, x["wrist"])
         b = m.sample_actions(x["images"], x["tokens"], x["state"], noise_b, x["wrist"])

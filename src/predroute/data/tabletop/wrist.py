@@ -13,11 +13,15 @@ and columns then separate:
 - the fingers are fixed in the camera frame: one cached layer per opening level
   (`render._wrist_fingers`, the same one the reference draws);
 - a body is cast only if its bounding box projects into the image, each primitive only inside its
-  own pixel box, first for depth alone from row and column terms (`render._box_slabs`, `_cyl_depth`
-  on broadcast rays), then shaded with the reference terms (`box_axis`, `box_uv`, `cyl_u`, `cyl_v`,
-  `pattern_alt`, the Lambert and lamp factors) on the pixels it covers. A held body keeps its pose
-  relative to the camera, so its cast is kept while it is held; only the lamp falloff, a function
-  of the world point, is applied per frame.
+  own pixel box, first for depth alone (the arithmetic of `render._box_slabs` and `_cyl_depth` on a
+  separable grid: the terms of one ray component once per column or row of the box), then shaded with
+  the reference terms (`box_axis`, `box_uv`, `cyl_u`, `cyl_v`, `pattern_alt`, the Lambert and lamp
+  factors) on the pixels it covers. A held body keeps its pose relative to the camera, so its cast is
+  kept while it is held; only the lamp falloff, a function of the world point, is applied per frame;
+- `render_many` does this for the frames of many episodes at once (the evaluator's live episodes):
+  all their bodies' primitives in one ragged flat pass, then the frames composited together, body by
+  body. `WristRenderer.render` is the same call with one frame, so a frame's bytes do not depend on
+  which frames share the call.
 
 A frame whose view leaves the table top (its edge, the wall, the floor) takes the reference table
 layer (`render.table_image`, `shade_table`). `render.render_full(..., fingers_only=True)` stays the
