@@ -457,11 +457,10 @@ def _cast_many(renderers, worlds, jobs) -> list[_Cast]:
         return [_Cast(key, np.zeros(0, np.intp), np.zeros(0), np.zeros((2, 0)), np.zeros((3, 0), np.float32),
                       np.zeros(0)) for _, _, key, *_ in jobs]
     p = src[won]
-    rows, cols, depth = rr[p], cc[p], best[won]
+    prim, rows, cols, depth = pid[p], rr[p], cc[p], best[won]
     off = np.stack([depth * x[cols], depth * y[rows]])  # (2, n) hit point - camera, x and y
-    color, lam = _prim_shading(prims, pid[p], p, rows, cols, depth, terms, x, y, z)
-    frame = np.repeat(np.array([j[0] for j in jobs], np.int64), counts)
-    color *= np.concatenate([r._tint255 for r in renderers], 1)[:, frame]
+    color, lam = _prim_shading(prims, prim, p, rows, cols, depth, terms, x, y, z)
+    color *= np.concatenate([r._tint255 for r in renderers], 1)[:, prims.frame[prim]]
     light = 0.42 + 0.62 * lam
     pix = rows * renderers[0].size + cols
     ends = np.cumsum(counts).tolist()
@@ -469,11 +468,12 @@ def _cast_many(renderers, worlds, jobs) -> list[_Cast]:
             for (_, _, key, *_), a, b in zip(jobs, [0, *ends[:-1]], ends, strict=True)]
 
 
-def _ragged(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For runs [starts[i], starts[i] + counts[i]) laid end to end: (run index, value) of each element."""
+def _ragged(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For runs [starts[i], starts[i] + counts[i]) laid end to end: (run index, value) of each element,
+    and per run the offset that takes a value to its element's index (index = value + offset)."""
     run = np.repeat(np.arange(len(counts)), counts)
-    first = np.cumsum(counts) - counts
-    return run, np.repeat(starts - first, counts) + np.arange(int(counts.sum()))
+    offset = np.cumsum(counts) - counts - starts
+    return run, np.arange(int(counts.sum())) - np.repeat(offset, counts), offset
 
 
 def _prim_depths(prims: _Prims, pid, rr, cc, x, y, z) -> tuple[np.ndarray, dict]:
@@ -483,19 +483,19 @@ def _prim_depths(prims: _Prims, pid, rr, cc, x, y, z) -> tuple[np.ndarray, dict]
     box, then read per pixel ("ci", "ri": each pixel's column and row entry; box entry parameters
     "tn0" per column, "tn1", "tn2" per row; the cylinders' "ts", "use_top", "rad2", "zs" per pixel)."""
     a0, a1, b0, b1 = prims.box.T
-    col_prim, col = _ragged(b0, b1 - b0)  # one entry per (primitive, column of its box)
-    row_prim, row = _ragged(a0, a1 - a0)
+    col_prim, col, col_off = _ragged(b0, b1 - b0)  # one entry per (primitive, column of its box)
+    row_prim, row, row_off = _ragged(a0, a1 - a0)
     n_pix = (a1 - a0) * (b1 - b0)
-    ci = np.repeat(np.cumsum(b1 - b0) - (b1 - b0) - b0, n_pix) + cc  # each pixel's column entry
-    ri = np.repeat(np.cumsum(a1 - a0) - (a1 - a0) - a0, n_pix) + rr
+    ci = np.repeat(col_off, n_pix) + cc  # each pixel's column entry
+    ri = np.repeat(row_off, n_pix) + rr
     o, lo, hi = prims.o, prims.lo, prims.hi
+    dx, dy, dz = x[col], y[row], z[row]  # ray components per column / row entry
     n = len(pid)
     t = np.empty(n)
     terms = {"ci": ci, "ri": ri}
     is_box = prims.is_box[pid]
     sel = np.flatnonzero(is_box)
     if len(sel):  # _box_slabs: x terms per column, y and z terms per row
-        dx, dy, dz = x[col], y[row], z[row]
         t1, t2 = (lo[col_prim, 0] - o[col_prim, 0]) / dx, (hi[col_prim, 0] - o[col_prim, 0]) / dx
         tn0, tf0 = np.minimum(t1, t2), np.maximum(t1, t2)
         t1, t2 = (lo[row_prim, 1] - o[row_prim, 1]) / dy, (hi[row_prim, 1] - o[row_prim, 1]) / dy
@@ -513,7 +513,6 @@ def _prim_depths(prims: _Prims, pid, rr, cc, x, y, z) -> tuple[np.ndarray, dict]
         ox, oy = o[:, 0] - prims.cx, o[:, 1] - prims.cy
         rad = prims.hx
         c0 = ox * ox + oy * oy - rad * rad
-        dx, dy, dz = x[col], y[row], z[row]
         tt_row = (prims.z1[row_prim] - o[row_prim, 2]) / dz
         py_row = oy[row_prim] + tt_row * dy
         c, r, q = ci[sel], ri[sel], pid[sel]
