@@ -10,6 +10,7 @@ from predroute.errors import UserError
 INTERFACES = ("none", "special16", "special_full", "anchored_full", "vision", "vision_shuffled")
 TIME_CONDITIONING = ("adanorm", "concat")
 ACTION_LOSSES = ("flow", "regression")  # the action expert's objective (`PolicyConfig.action_loss`)
+STATE_SITES = ("prefix", "expert")  # where the state token enters (`PolicyConfig.state_site`)
 PRECISIONS = ("fp32", "bf16", "int8")  # inference precisions of a trained policy (`runner.PolicyRunner`)
 
 
@@ -59,6 +60,8 @@ class PolicyConfig:
     wrist: bool = True  # the eye-in-hand camera enters the prefix
     state_dim: int = 7  # proprioceptive state (eef xyz, axis-angle, gripper opening)
     state_history: int = 0  # k > 0: the state token also reads the state's change over the last k steps
+    state_site: str = "prefix"  # "prefix" (pi0.5: a prefix token) | "expert" (pi0: the action expert's first token)
+    blind: bool = False  # no camera enters the prefix (language and state only): an ablation, interface none only
     action_dim: int = 7  # LIBERO delta end-effector actions
     action_horizon: int = 16  # H: actions per chunk
     time_conditioning: str = "adanorm"  # "adanorm" (pi0.5) | "concat" (pi0)
@@ -80,6 +83,11 @@ class PolicyConfig:
                             f"expected one of {', '.join(TIME_CONDITIONING)}")
         if self.action_loss not in ACTION_LOSSES:
             raise UserError(f"PolicyConfig.action_loss: got {self.action_loss!r}, expected one of {', '.join(ACTION_LOSSES)}")
+        if self.state_site not in STATE_SITES:
+            raise UserError(f"PolicyConfig.state_site: got {self.state_site!r}, expected one of {', '.join(STATE_SITES)}")
+        if self.blind and self.interface != "none":
+            raise UserError(f"PolicyConfig.blind: a blind policy has no camera to forecast, so its interface must "
+                            f"be 'none', not {self.interface!r}")
         if self.image_size % self.patch_size:
             raise UserError(f"PolicyConfig: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.width % self.heads or (self.width // self.heads) % 2:
@@ -113,6 +121,11 @@ class PolicyConfig:
     def state_inputs(self) -> int:
         """Width of the state token's input: the state, and with `state_history` its change (`with_history`)."""
         return self.state_dim * (2 if self.state_history else 1)
+
+    @property
+    def suffix_length(self) -> int:
+        """Tokens of the action expert: the H action tokens, after the state token where `state_site` is expert."""
+        return self.action_horizon + (self.state_site == "expert")
 
     @property
     def forecasts(self) -> bool:

@@ -27,12 +27,18 @@ The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`
   regression head instead: its H action tokens start from zeros at time 1 and it outputs the chunk itself
   (MSE), one pass at inference, no noise (`benchmarks/policy_privileged.py` measured the two objectives
   on one MLP at the `cpu` preset's budget).
-- State: one prefix token, a linear projection of the normalized proprioceptive state. pi0.5 writes the
+- State: one token, a linear projection of the normalized proprioceptive state. pi0.5 writes the
   state as discretized text tokens of its pretrained vocabulary; a model trained from scratch on CPU
   has no such vocabulary to reuse, and a projection keeps sub-millimetre precision that 256 bins over
   the workspace (about 2 mm) would lose, where grasp success turns on millimetres. With
   `state_history` k > 0 (off by default, and not in pi0.5) the token also reads the state's change over
-  the last k steps, a one-number memory of the motion (`normalize.with_history`).
+  the last k steps, a one-number memory of the motion (`normalize.with_history`). Where the token sits is
+  one switch, `state_site`: "prefix" (pi0.5's place, the last prefix token, read by every prefix and
+  suffix token) or "expert" (pi0's: the action expert's first token, at expert width, reading the prefix
+  and itself; the action tokens read it directly, and nothing in the prefix does).
+- `blind=True` (an ablation, interface `none` only): no camera enters the prefix and there is no vision
+  tower; the policy reads the instruction and the state, as the blind MLP of
+  `benchmarks/policy_privileged.py` reads a task one-hot and the state.
 
 Prediction interfaces (`INTERFACES`), all through `predroute.interfaces`, `targets` and `objective`:
 `none` (no forecast parameters), `special16` (16 tokens, 4x4 region-pooled targets), `special_full`
@@ -126,11 +132,17 @@ class JointKV:
     tokens' keys and values into the tail, so the `num_steps` Euler steps of one chunk reuse one buffer
     instead of concatenating the prefix anew in every layer of every step."""
 
-    def __init__(self, kv: list, valid: Tensor, n: int):
+    def __init__(self, kv: list, valid: Tensor, n: int, own: Tensor | None = None):
+        """own: optional (n, n) bool, own[i, j] whether own token i reads own token j (default: all do); the
+        mask is then (B, 1, n, n_prefix + n) instead of one row shared by every query."""
         b, h, self.n_prefix, dh = kv[0][0].shape
         self.k = [torch.cat((k, k.new_empty(b, h, n, dh)), 2) for k, _ in kv]
         self.v = [torch.cat((v, v.new_empty(b, h, n, dh)), 2) for _, v in kv]
         self.mask = key_mask(torch.cat((valid, valid.new_ones(b, n)), dim=1))
+        if own is not None:
+            blocked = torch.zeros(n, self.n_prefix + n, device=valid.device)
+            blocked[:, self.n_prefix:].masked_fill_(~own.to(valid.device), float("-inf"))
+            self.mask = self.mask + blocked
 
     def attend(self, layer: int, q: Tensor, k: Tensor, v: Tensor, weights: list | None = None) -> Tensor:
         """q (B, h, n, dh) over the prefix and the n own keys k, v (B, h, n, dh) of this layer. With a
@@ -183,12 +195,13 @@ class VLAPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.cfg = cfg
-        self.vision = VisionTransformer(cfg.image_size, cfg.patch_size, cfg.vision_depth, cfg.vision_width,
-                                        cfg.vision_heads, cfg.vision_positions, cfg.mlp_ratio)
+        self.vision = None if cfg.blind else VisionTransformer(
+            cfg.image_size, cfg.patch_size, cfg.vision_depth, cfg.vision_width, cfg.vision_heads,
+            cfg.vision_positions, cfg.mlp_ratio)
         w, we, head_dim = cfg.width, cfg.expert_width, cfg.width // cfg.heads
-        self.vision_proj = Linear(cfg.vision_width, w)
+        self.vision_proj = None if cfg.blind else Linear(cfg.vision_width, w)
         self.lang_embed = nn.Embedding(cfg.vocab_size, w)
-        self.state_proj = Linear(cfg.state_inputs, w)
+        self.state_proj = Linear(cfg.state_inputs, w if cfg.state_site == "prefix" else we)
         self.blocks = nn.ModuleList(Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(w)
         adanorm = cfg.time_conditioning == "adanorm"
@@ -201,7 +214,8 @@ class VLAPolicy(nn.Module):
         self.action_out = Linear(we, cfg.action_dim)
         for module in (self.vision_proj, self.state_proj, self.blocks, self.norm, self.expert, self.expert_norm,
                        self.action_in, self.time_mlp, self.action_out):
-            init_weights(module)
+            if module is not None:
+                init_weights(module)
         nn.init.trunc_normal_(self.lang_embed.weight, std=0.02)
         for block in self.expert:  # adaptive norms start as plain norms
             if block.modulation is not None:
@@ -223,19 +237,24 @@ class VLAPolicy(nn.Module):
                      ) -> tuple[Tensor, Tensor, Tensor, int]:
         """-> (tokens x (B, Lp, D), valid (B, Lp) bool, main image tokens (B, N, D), D_visual valid count).
 
-        images / wrist float (B, 3, S, S); tokens (B, L) int64 (0 = padding); state (B, cfg.state_inputs)
-        normalized. The main image tokens are the policy's vision tokens (the credit site of Table D.3).
+        images / wrist float (B, 3, S, S) (not read by a `blind` policy: main image tokens None, D = 0);
+        tokens (B, L) int64 (0 = padding); state (B, cfg.state_inputs) normalized (read here where
+        `state_site` is prefix). The main image tokens are the policy's vision tokens (the credit site of
+        Table D.3).
         """
-        b, n = images.shape[0], self.cfg.num_patches
-        cams = images if wrist is None else torch.cat((images, wrist))
-        visual = self.vision_proj(self.vision(cams))  # one tower pass for both cameras
-        main = visual[:b]
-        parts = [visual[:b], visual[b:]] if wrist is not None else [main]
+        b, n = tokens.shape[0], self.cfg.num_patches
+        parts, main = [], None
+        if not self.cfg.blind:
+            cams = images if wrist is None else torch.cat((images, wrist))
+            visual = self.vision_proj(self.vision(cams))  # one tower pass for both cameras
+            main = visual[:b]
+            parts = [visual[:b], visual[b:]] if wrist is not None else [main]
         lang = self.lang_embed(tokens)
-        x = torch.cat([*parts, lang, self.state_proj(state)[:, None]], dim=1)
+        own_state = [self.state_proj(state)[:, None]] if self.cfg.state_site == "prefix" else []
+        x = torch.cat([*parts, lang, *own_state], dim=1)
         n_visual = n * len(parts)
         valid = torch.cat((torch.ones(b, n_visual, dtype=torch.bool, device=x.device), tokens != 0,
-                           torch.ones(b, 1, dtype=torch.bool, device=x.device)), dim=1)
+                           torch.ones(b, len(own_state), dtype=torch.bool, device=x.device)), dim=1)
         return x, valid, main, n_visual
 
     def positions(self, valid: Tensor, n_visual: int) -> tuple[Tensor, Tensor | None, Tensor]:
@@ -255,7 +274,7 @@ class VLAPolicy(nn.Module):
             special = special_positions(scheme, m, n_visual, native_start=count, device=valid.device)
             special = special.expand(valid.shape[0], m) if special.dim() == 1 else special
             last = torch.maximum(last, special.max(dim=1, keepdim=True).values)
-        suffix = last + 1 + torch.arange(self.cfg.action_horizon, device=valid.device)
+        suffix = last + 1 + torch.arange(self.cfg.suffix_length, device=valid.device)
         return prefix, special, suffix
 
     def _rope(self, positions: Tensor, flat: bool = False):  # (B, L) -> cos, sin (B, 1, L, dh / 2)
@@ -297,6 +316,16 @@ class VLAPolicy(nn.Module):
         return self.norm(xs)
 
     # ------------------------------------------------------------------ suffix
+    def suffix_kv(self, kv: list, valid: Tensor) -> JointKV:
+        """The action expert's `JointKV` over one prefix: H action tokens, after the state token where
+        `state_site` is expert (pi0's blocks: the state token reads the prefix and itself, not the actions)."""
+        n = self.cfg.suffix_length
+        if self.cfg.state_site == "prefix":
+            return JointKV(kv, valid, n)
+        own = torch.ones(n, n, dtype=torch.bool)
+        own[0, 1:] = False
+        return JointKV(kv, valid, n, own)
+
     def embed_suffix(self, noisy_actions: Tensor, time: Tensor) -> tuple[Tensor, Tensor | None]:
         """-> (action tokens (B, H, We), time condition (B, We) for the adaptive norms, or None)."""
         x = self.action_in(noisy_actions)
@@ -306,46 +335,55 @@ class VLAPolicy(nn.Module):
         x = self.time_mlp(torch.cat((x, emb[:, None].expand(*x.shape[:2], -1)), dim=-1))
         return x, None
 
-    def run_suffix(self, noisy_actions: Tensor, time: Tensor, joint: JointKV, rope: tuple[Tensor, Tensor]) -> Tensor:
-        """Action expert over the cached prefix keys/values (`JointKV`) at the suffix's rotary angles
+    def run_suffix(self, noisy_actions: Tensor, time: Tensor, joint: JointKV, rope: tuple[Tensor, Tensor],
+                   state: Tensor | None = None) -> Tensor:
+        """Action expert over the cached prefix keys/values (`suffix_kv`) at the suffix's rotary angles
         (`_rope` of the suffix positions): -> predicted velocity v (B, H, action_dim). time is (B,) or,
-        when every sample shares it (inference), (1,): the time condition is then computed once."""
+        when every sample shares it (inference), (1,): the time condition is then computed once. state
+        (B, state_inputs), normalized: read here where `state_site` is expert (its token goes first)."""
         x, cond = self.embed_suffix(noisy_actions, time)
+        if self.cfg.state_site == "expert":
+            x = torch.cat((self.state_proj(state)[:, None], x), dim=1)
         for i, blk in enumerate(self.expert):
             x = blk.attn_out(x, joint.attend(i, *blk.attn_in(x, rope, cond)), cond)
         h = self.expert_norm(x)
         if self.final_modulation is not None:
             shift, scale = self.final_modulation(cond).chunk(2, dim=-1)
             h = h * (1 + scale[:, None]) + shift[:, None]
-        return self.action_out(h)
+        return self.action_out(h[:, -self.cfg.action_horizon:])
 
     # ------------------------------------------------------------------ losses
-    def _inputs(self, images, wrist) -> tuple[Tensor, Tensor | None]:
+    def _inputs(self, images, wrist) -> tuple[Tensor | None, Tensor | None]:
+        """Model inputs of the main and wrist cameras (None where the policy does not read them)."""
         device, size = self._device.device, self.cfg.image_size
+        if self.cfg.blind:
+            return None, None
         main = to_model_input(images, size, device)
         return main, (to_model_input(wrist, size, device) if self.cfg.wrist else None)
 
     def _encode(self, images, tokens, state, wrist, tap=None):
         main, cam = self._inputs(images, wrist)
-        x, valid, acts, n_visual = self.embed_prefix(main, tokens.to(main.device), state.to(main.device), cam)
+        device = self._device.device
+        x, valid, acts, n_visual = self.embed_prefix(main, tokens.to(device), state.to(device), cam)
         pos = self.positions(valid, n_visual)
         out, kv = self.run_prefix(x, valid, pos[0], tap)
         return main, acts, out, kv, valid, pos
 
-    def flow_loss(self, actions: Tensor, kv: list, valid: Tensor, positions: Tensor) -> Tensor:
+    def flow_loss(self, actions: Tensor, kv: list, valid: Tensor, positions: Tensor,
+                  state: Tensor | None = None) -> Tensor:
         """Flow matching (pi0): MSE between the expert's velocity and u = eps - a at x_t = t eps + (1 - t) a.
-        With `action_loss="regression"`: MSE between the expert's output from zero inputs at time 1 and a."""
+        With `action_loss="regression"`: MSE between the expert's output from zero inputs at time 1 and a.
+        state: the normalized state, read where `state_site` is expert."""
         b = actions.shape[0]
         if self.cfg.action_loss == "regression":
-            joint = JointKV(kv, valid, self.cfg.action_horizon)
-            out = self.run_suffix(torch.zeros_like(actions), torch.ones(b, device=actions.device), joint,
-                                  self._rope(positions))
+            out = self.run_suffix(torch.zeros_like(actions), torch.ones(b, device=actions.device),
+                                  self.suffix_kv(kv, valid), self._rope(positions), state)
             return F.mse_loss(out, actions)
         noise = torch.randn(actions.shape, device=actions.device)
         time = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(actions.device) * 0.999 + 0.001
         t = time[:, None, None]
-        joint = JointKV(kv, valid, self.cfg.action_horizon)
-        v = self.run_suffix(t * noise + (1 - t) * actions, time, joint, self._rope(positions))
+        v = self.run_suffix(t * noise + (1 - t) * actions, time, self.suffix_kv(kv, valid),
+                            self._rope(positions), state)
         return F.mse_loss(v, noise - actions)
 
     def forecast_pair(self, main: Tensor, future, prefix_out: Tensor, kv: list, valid: Tensor,
@@ -392,7 +430,8 @@ class VLAPolicy(nn.Module):
         t + h; tokens (B, L) int64; state (B, cfg.state_inputs) and actions (B, H, action_dim) normalized.
         """
         main, _, out, kv, valid, pos = self._encode(images, tokens, state, wrist)
-        action_loss = self.flow_loss(actions.to(main.device), kv, valid, pos[2])
+        device = self._device.device
+        action_loss = self.flow_loss(actions.to(device), kv, valid, pos[2], state.to(device))
         parts = {"action_loss": action_loss.detach()}
         loss = action_loss
         if self.cfg.forecasts:
@@ -437,6 +476,8 @@ class VLAPolicy(nn.Module):
                       layers=None) -> dict[int, Tensor]:
         """Main-camera tokens {l: (B, N, D)} at prefix layers `layers` (default 0..depth; 0 the prefix
         input, l the output of block l before the final norm), for the layer probes (Appendix D.4)."""
+        if self.cfg.blind:
+            raise UserError("probes: a blind policy has no main-camera tokens to probe")
         layers = range(self.cfg.depth + 1) if layers is None else layers
         bad = [x for x in layers if not 0 <= x <= self.cfg.depth]
         if bad:
@@ -471,17 +512,18 @@ class VLAPolicy(nn.Module):
         samples share the step's time). Returns normalized actions (B, H, action_dim).
         """
         main, cam = self._inputs(images, wrist)
-        tokens = trim_padding(tokens.to(main.device))
-        x, valid, _, n_visual = self.embed_prefix(main, tokens, state.to(main.device), cam)
+        device = self._device.device
+        tokens, state = trim_padding(tokens.to(device)), state.to(device)
+        x, valid, _, n_visual = self.embed_prefix(main, tokens, state, cam)
         pos = self.positions(valid, n_visual)
         _, kv = self.run_prefix(x, valid, pos[0], output=False)
-        joint, rope = JointKV(kv, valid, self.cfg.action_horizon), self._rope(pos[2])  # 16 rows: per head is faster
+        joint, rope = self.suffix_kv(kv, valid), self._rope(pos[2])  # 16 rows: per head is faster
         if self.cfg.action_loss == "regression":  # one pass; the noise is not read
-            return self.run_suffix(torch.zeros_like(noise, device=self._device.device),
-                                   torch.ones(1, device=self._device.device), joint, rope)
+            return self.run_suffix(torch.zeros_like(noise, device=device), torch.ones(1, device=device), joint,
+                                   rope, state)
         steps = int(num_steps or self.cfg.num_steps)
-        x, dt = noise.to(self._device.device), -1.0 / steps
+        x, dt = noise.to(device), -1.0 / steps
         for i in range(steps):
             time = torch.full((1,), 1.0 + i * dt, device=x.device)
-            x = x + dt * self.run_suffix(x, time, joint, rope)
+            x = x + dt * self.run_suffix(x, time, joint, rope, state)
         return x

@@ -126,7 +126,7 @@ def quantized(model: nn.Module) -> nn.Module:
     if why := int8_unsupported(next(model.parameters()).device.type):
         raise UserError(why)
     out = copy.deepcopy(model).eval()
-    blocks = [*out.vision.blocks, *out.blocks, *out.expert]
+    blocks = [*(out.vision.blocks if out.vision is not None else ()), *out.blocks, *out.expert]
     for block in blocks:
         for parent, name in _block_linears(block):
             setattr(parent, name, Int8Linear(getattr(parent, name)))

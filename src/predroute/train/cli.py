@@ -123,6 +123,8 @@ def policy(
     forecast_weight: Preset(float, "FLOAT") = None,
     time_conditioning: Preset(Literal["adanorm", "concat"], "{adanorm,concat}") = None,
     action_loss: Preset(Literal["flow", "regression"], "{flow,regression}") = None,
+    state_site: Preset(Literal["prefix", "expert"], "{prefix,expert}") = None,
+    blind: Preset(bool, "{True,False}") = None,
     steps: Preset(int, "INT") = None,
     batch_size: Preset(int, "INT") = None,
     lr: Preset(float, "FLOAT") = None,
@@ -173,6 +175,10 @@ def policy(
         time_conditioning: adanorm (pi0.5) | concat (pi0).
         action_loss: flow (pi0's flow matching, the default) | regression (the action expert regresses the
             chunk with MSE in one pass, no noise: an ablation of the objective, not pi0's).
+        state_site: where the state token enters: prefix (pi0.5's place, the default) | expert (pi0's: the
+            action expert's first token, read directly by the action tokens).
+        blind: no camera enters the policy (instruction and state only; no vision tower): an ablation
+            beside the blind MLP of benchmarks/policy_privileged.py, interface none only.
         steps: optimizer steps.
         batch_size: global batch (split over --nproc ranks).
         lr: peak learning rate.
@@ -198,7 +204,7 @@ def policy(
     model_over = dict(interface=interface, wrist=wrist, state_history=state_history,
                       vision_positions=vision_positions, forecast_weight=forecast_weight,
                       time_conditioning=time_conditioning, action_loss=action_loss, image_size=image_size,
-                      patch_size=patch_size)
+                      patch_size=patch_size, state_site=state_site, blind=blind)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
                       demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise, grasp=grasp,

@@ -121,6 +121,9 @@ class PolicyTrainConfig(TrainConfig):
             raise UserError(f"PolicyTrainConfig.grasp: expected one of {', '.join(GRASP_RULES)}, got {self.grasp!r}")
         if not self.data_suites:
             raise UserError("PolicyTrainConfig.data_suites: expected at least one tabletop suite")
+        if self.model.blind and (self.init_vision is not None or self.freeze_vision):
+            raise UserError("PolicyTrainConfig: a blind policy has no vision tower to initialize or freeze "
+                            "(init_vision / freeze_vision)")
 
 
 # The policy presets (Appendix D.1). `paper` holds the paper's schedule (10,000 steps, batch 32, peak lr
