@@ -672,3 +672,62 @@ def test_regression_action_loss_overfits_one_tiny_batch_and_reads_no_noise():
 def test_an_unknown_action_loss_is_refused():
     with pytest.raises(UserError, match="action_loss"):
         PolicyConfig(action_loss="diffusion")
+
+
+def test_state_in_the_expert_is_read_by_the_actions_and_not_by_the_prefix():
+    """state_site="expert" (pi0's layout): the prefix's keys and values do not depend on the state and the
+    actions do; the state token reads the prefix and itself, never the action tokens; the suffix (state,
+    then H actions) follows the prefix; the layout fits one tiny batch."""
+    m = model("none", state_site="expert")
+    x = batch(m.cfg)
+    other = x["state"].flip(0)
+    _, _, _, kv, valid, pos = m._encode(x["images"], x["tokens"], x["state"], x["wrist"])
+    _, _, _, kv_other, _, _ = m._encode(x["images"], x["tokens"], other, x["wrist"])
+    assert all(torch.equal(a, b) for layer, layer_other in zip(kv, kv_other, strict=True)
+               for a, b in zip(layer, layer_other, strict=True))
+    noise = torch.randn(3, 4, 7, generator=torch.Generator().manual_seed(0))
+    acts = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"])
+    assert (acts - m.sample_actions(x["images"], x["tokens"], other, noise, x["wrist"])).abs().max() > 1e-4
+    assert pos[2].shape[1] == m.cfg.action_horizon + 1 and torch.equal(pos[2][:, 0], pos[0].max(dim=1).values + 1)
+    # the state token's keys in every expert layer are the same whatever the noisy actions are
+    rope, n = m._rope(pos[2]), valid.shape[1]
+    keys = []
+    with torch.no_grad():
+        for a in (noise, noise + 1.0):
+            joint = m.suffix_kv(kv, valid)
+            m.run_suffix(a, torch.full((3,), 0.5), joint, rope, x["state"])
+            keys.append([k.clone() for k in joint.k])
+    assert all(torch.equal(a[:, :, n], b[:, :, n]) for a, b in zip(*keys, strict=True))
+    assert not torch.equal(keys[0][-1][:, :, n + 1:], keys[1][-1][:, :, n + 1:])  # the actions' own keys move
+    prefix_site = model("none")  # the contrast: pi0.5's prefix token is read by the prefix
+    _, _, _, kv_p, _, _ = prefix_site._encode(x["images"], x["tokens"], x["state"], x["wrist"])
+    _, _, _, kv_q, _, _ = prefix_site._encode(x["images"], x["tokens"], other, x["wrist"])
+    assert not torch.equal(kv_p[-1][0], kv_q[-1][0])
+    fitted = model("none", state_site="expert", action_loss="regression")
+    fit(fitted, batch(fitted.cfg, b=2), 200)
+    assert fitted(**batch(fitted.cfg, b=2))[0] < 0.01
+    with pytest.raises(UserError, match="state_site"):
+        PolicyConfig(state_site="suffix")
+
+
+def test_a_blind_policy_has_no_tower_ignores_the_cameras_and_trains_through_the_loop(tmp_path, cache):
+    m = model("none", blind=True)
+    assert m.vision is None and not [name for name, _ in m.named_parameters() if name.startswith("vision")]
+    x = batch(m.cfg)
+    noise = torch.randn(3, 4, 7, generator=torch.Generator().manual_seed(0))
+    acts = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"])
+    assert torch.equal(acts, m.sample_actions(x["future"], x["tokens"], x["state"], noise, x["future"]))
+    assert not torch.equal(acts, m.sample_actions(x["images"], x["tokens"], x["state"].flip(0), noise, x["wrist"]))
+    _, valid, main, n_visual = m.embed_prefix(None, x["tokens"], x["state"])
+    assert main is None and n_visual == 0 and torch.equal(valid.sum(1), (x["tokens"] != 0).sum(1) + 1)
+    with pytest.raises(UserError, match="blind"):
+        PolicyConfig(blind=True, interface="vision")
+    with pytest.raises(UserError, match="blind"):
+        smoke_cfg(blind=True, freeze_vision=True)
+    run = train(smoke_cfg(blind=True, state_site="expert", steps=2), tmp_path / "run")
+    for precision in ("fp32", "int8"):
+        policy = load_policy(run, precision=precision)
+        obs = {"agentview": x["images"].numpy(), "wrist": x["wrist"].numpy(), "state": np.zeros((3, 7), np.float32),
+               "instruction": ["pick up the ketchup", "put the bowl on the plate", "zzz"],
+               "seed": np.array([0, 1, 2]), "t": np.array([0, 5, 9])}
+        assert policy.act(obs).shape == (3, 4, 7)
