@@ -725,6 +725,7 @@ def test_a_blind_policy_has_no_tower_ignores_the_cameras_and_trains_through_the_
     with pytest.raises(UserError, match="blind"):
         smoke_cfg(blind=True, freeze_vision=True)
     run = train(smoke_cfg(blind=True, state_site="expert", steps=2), tmp_path / "run")
+    assert not load_policy(run).wrist  # the evaluator renders no wrist camera for it
     for precision in ("fp32", "int8"):
         policy = load_policy(run, precision=precision)
         obs = {"agentview": x["images"].numpy(), "wrist": x["wrist"].numpy(), "state": np.zeros((3, 7), np.float32),

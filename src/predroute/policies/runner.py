@@ -66,7 +66,7 @@ class PolicyRunner:
         check_number("noise_scale", noise_scale, low=0)
         self.precision, self.device_type = precision, next(model.parameters()).device.type
         self.noise_scale = float(noise_scale)  # 1: pi0's standard-normal start; 0: a deterministic flow
-        self.image_size, self.wrist = cfg.image_size, cfg.wrist
+        self.image_size, self.wrist = cfg.image_size, cfg.wrist and not cfg.blind  # a blind policy reads no camera
         self.horizon = cfg.action_horizon
         if cfg.state_history and self.replan != cfg.state_history:
             raise UserError(f"replan {self.replan}: this policy reads the state {cfg.state_history} steps back "
