@@ -732,3 +732,38 @@ def test_a_blind_policy_has_no_tower_ignores_the_cameras_and_trains_through_the_
                "instruction": ["pick up the ketchup", "put the bowl on the plate", "zzz"],
                "seed": np.array([0, 1, 2]), "t": np.array([0, 5, 9])}
         assert policy.act(obs).shape == (3, 4, 7)
+
+
+def test_blank_cameras_keep_the_tokens_and_drop_their_content():
+    m = model("none", blank_cameras=True)
+    x = batch(m.cfg)
+    noise = torch.randn(3, 4, 7, generator=torch.Generator().manual_seed(0))
+    acts = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"])
+    assert torch.equal(acts, m.sample_actions(x["future"], x["tokens"], x["state"], noise, x["future"]))
+    seeing = model("none")  # the same weights without the switch read the frames
+    assert not torch.equal(seeing.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]),
+                           seeing.sample_actions(x["future"], x["tokens"], x["state"], noise, x["future"]))
+
+
+def test_camera_dropout_masks_a_share_of_samples_at_training_only():
+    m = model("none", camera_dropout=0.5)
+    x = batch(m.cfg, b=64, n_words=(5,))
+    n_cam = 2 * m.cfg.num_patches
+    m.train()
+    torch.manual_seed(0)
+    _, _, _, kv, valid, pos = m._encode(x["images"], x["tokens"], x["state"], x["wrist"])
+    seen = valid[:, :n_cam]
+    assert torch.equal(seen.all(1), seen.any(1))  # a sample keeps both cameras or neither
+    dropped = ~seen[:, 0]
+    assert 16 < int(dropped.sum()) < 48
+    assert torch.equal(pos[0][dropped, n_cam], torch.zeros(int(dropped.sum()), dtype=pos[0].dtype))  # words start at 0
+    torch.manual_seed(0)  # the same draw: dropped samples' language keys do not see the frames, kept ones' do
+    other = m._encode(x["future"], x["tokens"], x["state"], x["future"])[3]
+    k, k_other = kv[-1][0][:, :, n_cam:], other[-1][0][:, :, n_cam:]
+    assert torch.equal(k[dropped], k_other[dropped]) and not torch.equal(k[~dropped], k_other[~dropped])
+    m.eval()
+    assert m._encode(x["images"], x["tokens"], x["state"], x["wrist"])[4][:, :n_cam].all()
+    with pytest.raises(UserError, match="camera_dropout"):
+        PolicyConfig(camera_dropout=0.5, interface="vision")
+    with pytest.raises(UserError, match="camera_dropout"):
+        PolicyConfig(camera_dropout=1.0)

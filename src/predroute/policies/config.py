@@ -62,6 +62,8 @@ class PolicyConfig:
     state_history: int = 0  # k > 0: the state token also reads the state's change over the last k steps
     state_site: str = "prefix"  # "prefix" (pi0.5: a prefix token) | "expert" (pi0: the action expert's first token)
     blind: bool = False  # no camera enters the prefix (language and state only): an ablation, interface none only
+    blank_cameras: bool = False  # the camera frames are replaced by grey (training and inference): tokens, no content
+    camera_dropout: float = 0.0  # training only: share of samples whose camera tokens are masked out (interface none)
     action_dim: int = 7  # LIBERO delta end-effector actions
     action_horizon: int = 16  # H: actions per chunk
     time_conditioning: str = "adanorm"  # "adanorm" (pi0.5) | "concat" (pi0)
@@ -88,6 +90,11 @@ class PolicyConfig:
         if self.blind and self.interface != "none":
             raise UserError(f"PolicyConfig.blind: a blind policy has no camera to forecast, so its interface must "
                             f"be 'none', not {self.interface!r}")
+        if not 0.0 <= self.camera_dropout < 1.0:
+            raise UserError(f"PolicyConfig.camera_dropout: expected a share in [0, 1), got {self.camera_dropout}")
+        if self.camera_dropout and self.interface != "none":
+            raise UserError(f"PolicyConfig.camera_dropout: a forecast is read from the camera tokens, so camera "
+                            f"dropout needs interface 'none', not {self.interface!r}")
         if self.image_size % self.patch_size:
             raise UserError(f"PolicyConfig: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.width % self.heads or (self.width // self.heads) % 2:

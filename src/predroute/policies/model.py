@@ -38,7 +38,10 @@ The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`
   and itself; the action tokens read it directly, and nothing in the prefix does).
 - `blind=True` (an ablation, interface `none` only): no camera enters the prefix and there is no vision
   tower; the policy reads the instruction and the state, as the blind MLP of
-  `benchmarks/policy_privileged.py` reads a task one-hot and the state.
+  `benchmarks/policy_privileged.py` reads a task one-hot and the state. Two more ablations of the cameras
+  (interface `none`): `blank_cameras` feeds mid-grey frames at training and inference, so the camera
+  tokens are there and carry nothing; `camera_dropout` p masks out both cameras' tokens (as keys, and in
+  the rotary count) for a share p of the training samples, so the policy also learns to act without them.
 
 Prediction interfaces (`INTERFACES`), all through `predroute.interfaces`, `targets` and `objective`:
 `none` (no forecast parameters), `special16` (16 tokens, 4x4 region-pooled targets), `special_full`
@@ -233,14 +236,15 @@ class VLAPolicy(nn.Module):
         self.register_buffer("_device", torch.zeros(()), persistent=False)
 
     # ------------------------------------------------------------------ prefix
-    def embed_prefix(self, images: Tensor, tokens: Tensor, state: Tensor, wrist: Tensor | None = None
-                     ) -> tuple[Tensor, Tensor, Tensor, int]:
+    def embed_prefix(self, images: Tensor, tokens: Tensor, state: Tensor, wrist: Tensor | None = None,
+                     cameras: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, int]:
         """-> (tokens x (B, Lp, D), valid (B, Lp) bool, main image tokens (B, N, D), D_visual valid count).
 
         images / wrist float (B, 3, S, S) (not read by a `blind` policy: main image tokens None, D = 0);
         tokens (B, L) int64 (0 = padding); state (B, cfg.state_inputs) normalized (read here where
         `state_site` is prefix). The main image tokens are the policy's vision tokens (the credit site of
-        Table D.3).
+        Table D.3). cameras: optional (B,) bool, False where a sample's camera tokens are masked out
+        (`camera_dropout`); they are then no key and advance no rotary index.
         """
         b, n = tokens.shape[0], self.cfg.num_patches
         parts, main = [], None
@@ -253,8 +257,10 @@ class VLAPolicy(nn.Module):
         own_state = [self.state_proj(state)[:, None]] if self.cfg.state_site == "prefix" else []
         x = torch.cat([*parts, lang, *own_state], dim=1)
         n_visual = n * len(parts)
-        valid = torch.cat((torch.ones(b, n_visual, dtype=torch.bool, device=x.device), tokens != 0,
-                           torch.ones(b, len(own_state), dtype=torch.bool, device=x.device)), dim=1)
+        seen = torch.ones(b, n_visual, dtype=torch.bool, device=x.device)
+        if cameras is not None:
+            seen = seen & cameras.to(x.device)[:, None]
+        valid = torch.cat((seen, tokens != 0, torch.ones(b, len(own_state), dtype=torch.bool, device=x.device)), dim=1)
         return x, valid, main, n_visual
 
     def positions(self, valid: Tensor, n_visual: int) -> tuple[Tensor, Tensor | None, Tensor]:
@@ -359,12 +365,18 @@ class VLAPolicy(nn.Module):
         if self.cfg.blind:
             return None, None
         main = to_model_input(images, size, device)
-        return main, (to_model_input(wrist, size, device) if self.cfg.wrist else None)
+        cam = to_model_input(wrist, size, device) if self.cfg.wrist else None
+        if self.cfg.blank_cameras:  # mid-grey frames: the tokens stay, their content goes
+            main, cam = torch.full_like(main, 0.5), None if cam is None else torch.full_like(cam, 0.5)
+        return main, cam
 
     def _encode(self, images, tokens, state, wrist, tap=None):
         main, cam = self._inputs(images, wrist)
         device = self._device.device
-        x, valid, acts, n_visual = self.embed_prefix(main, tokens.to(device), state.to(device), cam)
+        cameras = None
+        if self.training and self.cfg.camera_dropout:  # the global torch RNG, as the flow noise: resumed exactly
+            cameras = torch.rand(tokens.shape[0]) >= self.cfg.camera_dropout
+        x, valid, acts, n_visual = self.embed_prefix(main, tokens.to(device), state.to(device), cam, cameras)
         pos = self.positions(valid, n_visual)
         out, kv = self.run_prefix(x, valid, pos[0], tap)
         return main, acts, out, kv, valid, pos

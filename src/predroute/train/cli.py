@@ -125,6 +125,8 @@ def policy(
     action_loss: Preset(Literal["flow", "regression"], "{flow,regression}") = None,
     state_site: Preset(Literal["prefix", "expert"], "{prefix,expert}") = None,
     blind: Preset(bool, "{True,False}") = None,
+    blank_cameras: Preset(bool, "{True,False}") = None,
+    camera_dropout: Preset(float, "FLOAT") = None,
     steps: Preset(int, "INT") = None,
     batch_size: Preset(int, "INT") = None,
     lr: Preset(float, "FLOAT") = None,
@@ -179,6 +181,10 @@ def policy(
             action expert's first token, read directly by the action tokens).
         blind: no camera enters the policy (instruction and state only; no vision tower): an ablation
             beside the blind MLP of benchmarks/policy_privileged.py, interface none only.
+        blank_cameras: feed mid-grey frames to the vision tower at training and inference (the camera tokens
+            stay, with no content): an ablation, the counterpart of --blind with the tokens kept.
+        camera_dropout: share of the training samples whose camera tokens are masked out, so the policy also
+            learns to act without them (interface none; evaluation always shows the cameras).
         steps: optimizer steps.
         batch_size: global batch (split over --nproc ranks).
         lr: peak learning rate.
@@ -204,7 +210,8 @@ def policy(
     model_over = dict(interface=interface, wrist=wrist, state_history=state_history,
                       vision_positions=vision_positions, forecast_weight=forecast_weight,
                       time_conditioning=time_conditioning, action_loss=action_loss, image_size=image_size,
-                      patch_size=patch_size, state_site=state_site, blind=blind)
+                      patch_size=patch_size, state_site=state_site, blind=blind,
+                      blank_cameras=blank_cameras, camera_dropout=camera_dropout)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
                       demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise, grasp=grasp,
