@@ -740,6 +740,8 @@ def test_blank_cameras_keep_the_tokens_and_drop_their_content():
     noise = torch.randn(3, 4, 7, generator=torch.Generator().manual_seed(0))
     acts = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"])
     assert torch.equal(acts, m.sample_actions(x["future"], x["tokens"], x["state"], noise, x["future"]))
+    with pytest.raises(UserError, match="blank_cameras"):
+        PolicyConfig(blank_cameras=True, interface="special16")
     seeing = model("none")  # the same weights without the switch read the frames
     assert not torch.equal(seeing.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]),
                            seeing.sample_actions(x["future"], x["tokens"], x["state"], noise, x["future"]))

@@ -90,6 +90,9 @@ class PolicyConfig:
         if self.blind and self.interface != "none":
             raise UserError(f"PolicyConfig.blind: a blind policy has no camera to forecast, so its interface must "
                             f"be 'none', not {self.interface!r}")
+        if self.blank_cameras and (self.blind or self.interface != "none"):
+            raise UserError("PolicyConfig.blank_cameras: grey frames leave nothing to forecast and nothing for "
+                            f"blind to remove; it needs interface 'none' (got {self.interface!r}) and blind off")
         if not 0.0 <= self.camera_dropout < 1.0:
             raise UserError(f"PolicyConfig.camera_dropout: expected a share in [0, 1), got {self.camera_dropout}")
         if self.camera_dropout and self.interface != "none":
