@@ -4,7 +4,8 @@
 `benchmarks/policy_levers.py` trains its variants itself; this script only reads what other commands
 wrote, so runs of any flags and schedules go into one figure:
 - `--curve NAME=RUN`: the learning curve of RUN (`predroute eval curve RUN` wrote RUN/curve/curve.json),
-  each checkpoint at its training minutes (RUN/metrics.jsonl);
+  each checkpoint at its training minutes (recorded in the curve); RUN may also be a curve.json file itself
+  (a copy committed under docs/results, the run no longer at hand);
 - `--point NAME=EVAL@RUN` or `--point NAME=EVAL@MINUTES`: one evaluation (`predroute eval policy`'s output
   folder; its unperturbed cells), at RUN's final training minutes or at the minutes given (a run no
   longer at hand).
@@ -31,10 +32,12 @@ def parse(spec: str, flag: str) -> tuple[str, str]:
 
 
 def curve_points(name: str, run: Path) -> list[dict]:
-    path = run / "curve" / "curve.json"
+    path = run if run.suffix == ".json" else run / "curve" / "curve.json"
     if not path.is_file():
         raise SystemExit(f"--curve {name}={run}: no {path} (run `predroute eval curve {run}` first)")
     curve = json.loads(path.read_text())
+    if not isinstance(curve, dict) or not isinstance(curve.get("points"), list) or "trials" not in curve:
+        raise SystemExit(f"--curve {name}: {path} is not a learning curve (expected 'trials' and a 'points' list)")
     return [{"minutes": p["minutes"], "step": p["step"], "success": p["mean"], "trials": curve["trials"],
              "source": str(path)} for p in curve["points"] if p["minutes"] is not None]
 

@@ -39,6 +39,10 @@ def test_curves_and_points_land_at_their_training_minutes(tmp_path):
     # the point: the mean of the unperturbed cells only, at the run's last logged step (100 x 6 s)
     assert series["p"][0]["minutes"] == 10.0 and series["p"][0]["step"] == 100 and series["p"][0]["success"] == 25.0
     assert series["q"][0]["minutes"] == 12.5 and series["q"][0]["step"] is None
+    # a curve.json given directly (a committed copy, the run gone) reads the same points
+    budget.main(["--out", str(tmp_path / "out2"), "--curve", f"c={run / 'curve' / 'curve.json'}"])
+    again = json.loads((tmp_path / "out2" / "budget.json").read_text())["series"]["c"]
+    assert [(p["minutes"], p["success"]) for p in again] == [(5.0, 5.0), (10.0, 10.0)]
     assert (tmp_path / "out" / "budget.png").stat().st_size > 0 and "| p | 10.0 | 100 | 25.0 | 10 |" in \
         (tmp_path / "out" / "budget.md").read_text()
 
@@ -46,6 +50,9 @@ def test_curves_and_points_land_at_their_training_minutes(tmp_path):
 def test_missing_inputs_are_named(tmp_path):
     with pytest.raises(SystemExit, match="eval curve"):
         budget.main(["--out", str(tmp_path / "o"), "--curve", f"c={tmp_path}"])
+    (tmp_path / "x.json").write_text("[]")
+    with pytest.raises(SystemExit, match="not a learning curve"):
+        budget.main(["--out", str(tmp_path / "o"), "--curve", f"c={tmp_path / 'x.json'}"])
     with pytest.raises(SystemExit, match="EVAL@RUN"):
         budget.main(["--out", str(tmp_path / "o"), "--point", f"p={tmp_path}"])
     with pytest.raises(SystemExit, match="results.json"):
