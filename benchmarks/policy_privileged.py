@@ -198,12 +198,13 @@ class MLPPolicy:
 
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
+        from predroute.policies.runner import episode_noise
+
         eps = self.env.privileged()
         rows = [features(self.mode, self.state_n(obs["state"][j]), eps[i].world.eef,
                          eps[i].world.centers() + self.offsets[i], task_row(self.env.suite, self.env.tasks[i]))
                 for j, i in enumerate(obs["index"])]
-        noise = torch.from_numpy(np.stack([np.random.default_rng([int(s), int(t)]).standard_normal(HORIZON * 7)
-                                           for s, t in zip(obs["seed"], obs["t"], strict=True)]).astype(np.float32))
+        noise = episode_noise(obs["seed"], obs["t"], (HORIZON, 7)).reshape(len(rows), HORIZON * 7)  # the VLA's draws
         pred = sample_chunk(self.net, torch.from_numpy(np.stack(rows)), noise, self.net.objective)
         pred = pred.numpy().reshape(len(rows), HORIZON, 7)
         return self.action_n.inverse(pred)

@@ -1,0 +1,37 @@
+"""benchmarks/policy_privileged.py's MLP policy samples its flow chunks from the VLA runner's noise draws."""
+
+import importlib.util
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+from predroute.policies.normalize import normalizers
+from predroute.policies.runner import episode_noise
+
+spec = importlib.util.spec_from_file_location("policy_privileged",
+                                              Path(__file__).parents[1] / "benchmarks" / "policy_privileged.py")
+priv = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(priv)
+
+
+def test_flow_mlp_starts_from_the_runners_episode_noise():
+    torch.manual_seed(0)
+    net = priv.build("blind", width=16, objective="flow")
+    with torch.no_grad():  # a zero velocity: ten Euler steps return the starting noise itself
+        net[-1].weight.zero_()
+        net[-1].bias.zero_()
+    episode = SimpleNamespace(world=SimpleNamespace(eef=np.zeros(3), centers=lambda: np.zeros((2, 3))))
+    env = SimpleNamespace(privileged=lambda: [episode, episode, episode], suite="goal", tasks=[0, 3, 5])
+    stats = {"actions": {"q01": [-2.0] * 7, "q99": [1.0] * 7}, "state": {"q01": [-1.0] * 7, "q99": [1.0] * 7}}
+    policy = priv.MLPPolicy(env, net, stats, "blind")
+    policy.offsets = [np.zeros((2, 3))] * 3
+    obs = {"state": np.zeros((2, 7), np.float32), "index": [2, 0], "seed": np.array([11, 7]), "t": np.array([8, 0])}
+    chunk = policy.act(obs)
+    want = normalizers(stats)[0].inverse(episode_noise(obs["seed"], obs["t"], (priv.HORIZON, 7)).numpy())
+    assert chunk.shape == (2, priv.HORIZON, 7)
+    np.testing.assert_allclose(chunk, want, rtol=0, atol=1e-6)
+    # another episode's seed or step draws other noise
+    other = policy.act({**obs, "t": np.array([16, 0])})
+    assert not np.allclose(other[0], chunk[0]) and np.allclose(other[1], chunk[1])
