@@ -7,7 +7,9 @@ paired episodes (`predroute eval policy --conditions none`), changing only how a
 - `replan=K`: actions of each chunk executed before the policy is asked again (default: the policy's);
 - `noise=S`: the flow's initial noise multiplied by S (1: pi0's standard normal; 0: the deterministic
   flow from zero, the "temperature 0" sample);
-- `steps=N`: Euler steps of the flow (default: the policy's, 10).
+- `steps=N`: Euler steps of the flow (default: the policy's, 10);
+- `cameras=off`: every camera token masked out (as keys and in the rotary count, as `--camera-dropout`
+  masks them in training): the policy without its images, beside the policy with them.
 
 Settings are comma-joined, e.g. `replan=4,noise=0`; `base` is the policy as trained. Each setting's
 evaluation is in OUT/<setting>/ and is resumed (finished episodes are never rerun); the table goes
@@ -28,7 +30,15 @@ import json  # noqa: E402
 from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-KNOBS = {"replan": int, "noise": float, "steps": int}
+
+def on_off(value: str) -> bool:
+    if value not in ("on", "off"):
+        raise ValueError(value)
+    return value == "on"
+
+
+on_off.__name__ = "switch (on or off)"
+KNOBS = {"replan": int, "noise": float, "steps": int, "cameras": on_off}
 
 
 def parse_setting(text: str) -> dict:
@@ -53,7 +63,7 @@ def make_policy(run: str, knobs: dict, backend, env):
     from predroute.policies.runner import load_policy
 
     return load_policy(run, replan=knobs.get("replan"), num_steps=knobs.get("steps"),
-                       noise_scale=knobs.get("noise", 1.0))
+                       noise_scale=knobs.get("noise", 1.0), cameras=knobs.get("cameras", True))
 
 
 def main() -> None:
@@ -67,6 +77,8 @@ def main() -> None:
     p.add_argument("--suites", default="object,spatial,goal,long")
     p.add_argument("--trials", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", default="tabletop", help="tabletop, or tabletop-centring for a policy trained "
+                   "on centring demonstrations (`--grasp centring`)")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--out", required=True)
     args = p.parse_args()
@@ -77,7 +89,7 @@ def main() -> None:
     rows = {}
     for name, knobs in settings.items():
         cfg = make_config(args.run, None, (args.suites,), ("none",), args.trials, args.seed, knobs.get("replan"),
-                          "tabletop", 0, 0)
+                          args.backend, 0, 0)
         result = evaluate(cfg, root / name.replace(",", "_").replace("=", ""), args.jobs,
                           partial(make_policy, args.run, knobs))
         per_suite = {s: result["success"][s]["none"] for s in result["success"]}
@@ -85,14 +97,15 @@ def main() -> None:
                       "env_steps": result["timing"]["env_steps"]}
     suites = list(next(iter(rows.values()))["per_suite"])
     lines = [f"Closed-loop success (%) of {args.run}, unperturbed, {args.trials} trials per task, evaluation "
-             f"seed {args.seed}: the same episodes under every setting.", "",
+             f"seed {args.seed}, backend {args.backend}: the same episodes under every setting.", "",
              "| setting | " + " | ".join(suites) + " | mean | env steps |",
              "|---|" + "---:|" * (len(suites) + 2)]
     lines += [f"| {name} | " + " | ".join(f"{r['per_suite'][s]:.1f}" for s in suites)
               + f" | {r['mean']:.1f} | {r['env_steps']} |" for name, r in rows.items()]
     atomic_text(root / "inference.md", "\n".join(lines) + "\n")
     atomic_text(root / "inference.json", json.dumps(json_safe(
-        {"run": args.run, "commit": git_commit(), "trials": args.trials, "seed": args.seed, "settings": rows}),
+        {"run": args.run, "commit": git_commit(), "trials": args.trials, "seed": args.seed,
+         "backend": args.backend, "settings": rows}),
         indent=1) + "\n")
     print("\n".join(lines))
 

@@ -747,6 +747,36 @@ def test_blank_cameras_keep_the_tokens_and_drop_their_content():
                            seeing.sample_actions(x["future"], x["tokens"], x["state"], noise, x["future"]))
 
 
+def test_cameras_off_at_inference_is_the_same_policy_without_its_camera_tokens(tmp_path, cache):
+    m = model("none")
+    x = batch(m.cfg)
+    noise = torch.randn(3, 4, 7, generator=torch.Generator().manual_seed(0))
+    off = torch.zeros(3, dtype=torch.bool)
+    acts = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"], cameras=off)
+    assert torch.equal(acts, m.sample_actions(x["future"], x["tokens"], x["state"], noise, x["future"], cameras=off))
+    assert not torch.equal(acts, m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]))
+    # masked out, the camera tokens are no key and no rotary index: the blind policy with the same weights
+    blind = model("none", blind=True)
+    missing, unexpected = blind.load_state_dict(m.state_dict(), strict=False)
+    assert not missing and unexpected and all(k.startswith("vision") for k in unexpected)
+    torch.testing.assert_close(blind.sample_actions(x["images"], x["tokens"], x["state"], noise), acts,
+                               rtol=0, atol=1e-5)
+    one = torch.tensor([True, False, True])  # per sample: the kept ones read their frames as before
+    mixed = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"], cameras=one)
+    torch.testing.assert_close(mixed[1], acts[1], rtol=0, atol=1e-5)
+    run = train(smoke_cfg(interface="none", steps=2), tmp_path / "run")
+    policy = load_policy(run, cameras=False)
+    obs = {"agentview": x["images"].numpy(), "wrist": x["wrist"].numpy(), "state": np.zeros((3, 7), np.float32),
+           "instruction": ["pick up the ketchup", "put the bowl on the plate", "open the drawer"],
+           "seed": np.array([0, 1, 2]), "t": np.array([0, 5, 9])}
+    a = policy.act(obs)
+    np.testing.assert_array_equal(a, policy.act({**obs, "agentview": x["future"].numpy(), "wrist": x["future"].numpy()}))
+    assert not np.array_equal(a, load_policy(run).act(obs))
+    blind_run = train(smoke_cfg(interface="none", blind=True, steps=1), tmp_path / "blind")
+    with pytest.raises(UserError, match="blind"):
+        load_policy(blind_run, cameras=False)
+
+
 def test_camera_dropout_masks_a_share_of_samples_at_training_only():
     m = model("none", camera_dropout=0.5)
     x = batch(m.cfg, b=64, n_words=(5,))

@@ -513,7 +513,7 @@ class VLAPolicy(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()
     def sample_actions(self, images, tokens: Tensor, state: Tensor, noise: Tensor, wrist=None,
-                       num_steps: int | None = None) -> Tensor:
+                       num_steps: int | None = None, cameras: Tensor | None = None) -> Tensor:
         """Euler integration of the flow from noise (B, H, action_dim) at t = 1 to actions at t = 0
         (`action_loss="regression"`: the expert's one pass from zeros at time 1; the noise is not read).
 
@@ -521,12 +521,14 @@ class VLAPolicy(nn.Module):
         inference reads its output tokens; special tokens are never run, since nothing reads them), over
         the instructions' longest length (`trim_padding`). Every Euler step reuses those keys and values in
         place (`JointKV`), the suffix's rotary angles, and one time condition for the whole batch (all
-        samples share the step's time). Returns normalized actions (B, H, action_dim).
+        samples share the step's time). cameras: optional (B,) bool, False where a sample's camera tokens
+        are masked out, as `camera_dropout` masks them in training (an ablation: the policy without its
+        images). Returns normalized actions (B, H, action_dim).
         """
         main, cam = self._inputs(images, wrist)
         device = self._device.device
         tokens, state = trim_padding(tokens.to(device)), state.to(device)
-        x, valid, _, n_visual = self.embed_prefix(main, tokens, state, cam)
+        x, valid, _, n_visual = self.embed_prefix(main, tokens, state, cam, cameras)
         pos = self.positions(valid, n_visual)
         _, kv = self.run_prefix(x, valid, pos[0], output=False)
         joint, rope = self.suffix_kv(kv, valid), self._rope(pos[2])  # 16 rows: per head is faster

@@ -49,8 +49,10 @@ class PolicyRunner:
 
     def __init__(self, model, tokenizer: WordTokenizer, norm_stats: dict, name: str = "policy",
                  replan: int | None = None, num_steps: int | None = None, precision: str = "fp32",
-                 noise_scale: float = 1.0):
+                 noise_scale: float = 1.0, cameras: bool = True):
         cfg = model.cfg
+        if not cameras and cfg.blind:
+            raise UserError("cameras off: this policy is blind (it has no camera tokens to mask out)")
         if precision not in PRECISIONS:
             raise UserError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
         replan = cfg.action_horizon // 2 if replan is None else replan  # 8 of 16 by default
@@ -66,6 +68,7 @@ class PolicyRunner:
         check_number("noise_scale", noise_scale, low=0)
         self.precision, self.device_type = precision, next(model.parameters()).device.type
         self.noise_scale = float(noise_scale)  # 1: pi0's standard-normal start; 0: a deterministic flow
+        self.cameras = bool(cameras)  # False: every camera token masked out (as keys, and in the rotary count)
         self.image_size, self.wrist = cfg.image_size, cfg.wrist and not cfg.blind  # a blind policy reads no camera
         self.horizon = cfg.action_horizon
         if cfg.state_history and self.replan != cfg.state_history:
@@ -116,7 +119,8 @@ class PolicyRunner:
         if self.wrist and wrist is None:
             raise UserError("policy: this policy reads the wrist camera; the environment gave none")
         with torch.autocast(self.device_type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            out = self.model.sample_actions(obs["agentview"], tokens, state, noise, wrist, self.num_steps)
+            cameras = None if self.cameras else torch.zeros(b, dtype=torch.bool)
+            out = self.model.sample_actions(obs["agentview"], tokens, state, noise, wrist, self.num_steps, cameras)
         actions = self.actions.inverse(out.float().cpu().numpy().reshape(b, self.horizon, cfg.action_dim))
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
@@ -153,11 +157,12 @@ def load_model(run_dir: str | Path):
 
 
 def load_policy(run_dir: str | Path, replan: int | None = None, num_steps: int | None = None,
-                device: str = "cpu", precision: str = "fp32", noise_scale: float = 1.0) -> PolicyRunner:
+                device: str = "cpu", precision: str = "fp32", noise_scale: float = 1.0,
+                cameras: bool = True) -> PolicyRunner:
     """The evaluator's policy for a finished run directory (`predroute train policy --out RUN`)."""
     model, _ = load_model(run_dir)
     run, weights = run_and_weights(run_dir)
     name = run.name if weights.parent.name == "final" else f"{run.name}@{weights.parent.name}"
     return PolicyRunner(model.to(device), WordTokenizer.load(run), load_norm_stats(run), name=name,
                         replan=replan, num_steps=num_steps, precision=precision,
-                        noise_scale=noise_scale)
+                        noise_scale=noise_scale, cameras=cameras)
