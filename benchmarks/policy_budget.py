@@ -79,7 +79,7 @@ def plot(series: dict[str, list[dict]], path: Path) -> None:
 
     from predroute.io import save_figure
 
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    fig, ax = plt.subplots(figsize=(9.0, 3.8))
     for name, points in series.items():
         points = sorted(points, key=lambda p: p["minutes"])
         ax.plot([p["minutes"] for p in points], [p["success"] for p in points], marker="o",
@@ -89,7 +89,7 @@ def plot(series: dict[str, list[dict]], path: Path) -> None:
     ax.set_title("closed-loop success against training time, four suites")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))  # off the points
     fig.tight_layout()
     save_figure(fig, path)
 
