@@ -41,7 +41,9 @@ The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`
   `benchmarks/policy_privileged.py` reads a task one-hot and the state. Two more ablations of the cameras
   (interface `none`): `blank_cameras` feeds mid-grey frames at training and inference, so the camera
   tokens are there and carry nothing; `camera_dropout` p masks out both cameras' tokens (as keys, and in
-  the rotary count) for a share p of the training samples, so the policy also learns to act without them.
+  the rotary count) for a share p of the training samples, so the policy also learns to act without them;
+  `sample_actions(cameras=...)` masks them the same way at inference (any policy, evaluated without its
+  images: `load_policy(cameras=False)`).
 
 Prediction interfaces (`INTERFACES`), all through `predroute.interfaces`, `targets` and `objective`:
 `none` (no forecast parameters), `special16` (16 tokens, 4x4 region-pooled targets), `special_full`
