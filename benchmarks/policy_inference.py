@@ -88,8 +88,9 @@ def main() -> None:
     root = Path(args.out)
     rows = {}
     for name, knobs in settings.items():
+        runner = make_policy(args.run, knobs, None, None)  # what the environment renders for it (cameras off: no wrist)
         cfg = make_config(args.run, None, (args.suites,), ("none",), args.trials, args.seed, knobs.get("replan"),
-                          args.backend, 0, 0)
+                          args.backend, 0, 0, needs=(runner.image_size, runner.wrist))
         result = evaluate(cfg, root / name.replace(",", "_").replace("=", ""), args.jobs,
                           partial(make_policy, args.run, knobs))
         per_suite = {s: result["success"][s]["none"] for s in result["success"]}

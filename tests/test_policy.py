@@ -755,6 +755,12 @@ def test_cameras_off_at_inference_is_the_same_policy_without_its_camera_tokens(t
     acts = m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"], cameras=off)
     assert torch.equal(acts, m.sample_actions(x["future"], x["tokens"], x["state"], noise, x["future"], cameras=off))
     assert not torch.equal(acts, m.sample_actions(x["images"], x["tokens"], x["state"], noise, x["wrist"]))
+    tower = m.vision.forward
+    m.vision.forward = lambda *a, **k: pytest.fail("cameras off: the tower ran")
+    assert torch.equal(acts, m.sample_actions(None, x["tokens"], x["state"], noise, None, cameras=off))  # no frames
+    with pytest.raises(ValueError, match="cameras all False"):
+        m.sample_actions(None, x["tokens"], x["state"], noise, None, cameras=torch.tensor([True, False, False]))
+    m.vision.forward = tower
     # masked out, the camera tokens are no key and no rotary index: the blind policy with the same weights
     blind = model("none", blind=True)
     missing, unexpected = blind.load_state_dict(m.state_dict(), strict=False)
@@ -770,7 +776,8 @@ def test_cameras_off_at_inference_is_the_same_policy_without_its_camera_tokens(t
            "instruction": ["pick up the ketchup", "put the bowl on the plate", "open the drawer"],
            "seed": np.array([0, 1, 2]), "t": np.array([0, 5, 9])}
     a = policy.act(obs)
-    np.testing.assert_array_equal(a, policy.act({**obs, "agentview": x["future"].numpy(), "wrist": x["future"].numpy()}))
+    assert not policy.wrist  # the evaluator renders no wrist camera for it
+    np.testing.assert_array_equal(a, policy.act({k: v for k, v in obs.items() if k != "wrist"}))
     assert not np.array_equal(a, load_policy(run).act(obs))
     blind_run = train(smoke_cfg(interface="none", blind=True, steps=1), tmp_path / "blind")
     with pytest.raises(UserError, match="blind"):

@@ -250,7 +250,12 @@ class VLAPolicy(nn.Module):
         """
         b, n = tokens.shape[0], self.cfg.num_patches
         parts, main = [], None
-        if not self.cfg.blind:
+        if not self.cfg.blind and images is None:  # cameras off: every camera token is masked, so no tower pass
+            if cameras is None or bool(cameras.any()):
+                raise ValueError("embed_prefix: images=None needs cameras all False (every camera token masked)")
+            blank = self.lang_embed.weight.new_zeros(b, n, self.cfg.width)  # never a key: any value does
+            parts = [blank, blank] if self.cfg.wrist else [blank]
+        elif not self.cfg.blind:
             cams = images if wrist is None else torch.cat((images, wrist))
             visual = self.vision_proj(self.vision(cams))  # one tower pass for both cameras
             main = visual[:b]
@@ -364,7 +369,7 @@ class VLAPolicy(nn.Module):
     def _inputs(self, images, wrist) -> tuple[Tensor | None, Tensor | None]:
         """Model inputs of the main and wrist cameras (None where the policy does not read them)."""
         device, size = self._device.device, self.cfg.image_size
-        if self.cfg.blind:
+        if self.cfg.blind or images is None:  # images None: cameras off at inference (`sample_actions`)
             return None, None
         main = to_model_input(images, size, device)
         cam = to_model_input(wrist, size, device) if self.cfg.wrist else None
@@ -525,7 +530,8 @@ class VLAPolicy(nn.Module):
         place (`JointKV`), the suffix's rotary angles, and one time condition for the whole batch (all
         samples share the step's time). cameras: optional (B,) bool, False where a sample's camera tokens
         are masked out, as `camera_dropout` masks them in training (an ablation: the policy without its
-        images). Returns normalized actions (B, H, action_dim).
+        images); with every sample's cameras off, images and wrist may be None, and the tower is not run.
+        Returns normalized actions (B, H, action_dim).
         """
         main, cam = self._inputs(images, wrist)
         device = self._device.device

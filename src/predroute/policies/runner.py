@@ -69,7 +69,8 @@ class PolicyRunner:
         self.precision, self.device_type = precision, next(model.parameters()).device.type
         self.noise_scale = float(noise_scale)  # 1: pi0's standard-normal start; 0: a deterministic flow
         self.cameras = bool(cameras)  # False: every camera token masked out (as keys, and in the rotary count)
-        self.image_size, self.wrist = cfg.image_size, cfg.wrist and not cfg.blind  # a blind policy reads no camera
+        # a blind policy, or any policy with its cameras off, reads no camera: the wrist is not rendered for it
+        self.image_size, self.wrist = cfg.image_size, cfg.wrist and not cfg.blind and self.cameras
         self.horizon = cfg.action_horizon
         if cfg.state_history and self.replan != cfg.state_history:
             raise UserError(f"replan {self.replan}: this policy reads the state {cfg.state_history} steps back "
@@ -119,8 +120,8 @@ class PolicyRunner:
         if self.wrist and wrist is None:
             raise UserError("policy: this policy reads the wrist camera; the environment gave none")
         with torch.autocast(self.device_type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            cameras = None if self.cameras else torch.zeros(b, dtype=torch.bool)
-            out = self.model.sample_actions(obs["agentview"], tokens, state, noise, wrist, self.num_steps, cameras)
+            cameras, images = (None, obs["agentview"]) if self.cameras else (torch.zeros(b, dtype=torch.bool), None)
+            out = self.model.sample_actions(images, tokens, state, noise, wrist, self.num_steps, cameras)
         actions = self.actions.inverse(out.float().cpu().numpy().reshape(b, self.horizon, cfg.action_dim))
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
