@@ -238,11 +238,12 @@ class VLAPolicy(nn.Module):
         self.register_buffer("_device", torch.zeros(()), persistent=False)
 
     # ------------------------------------------------------------------ prefix
-    def embed_prefix(self, images: Tensor, tokens: Tensor, state: Tensor, wrist: Tensor | None = None,
+    def embed_prefix(self, images: Tensor | None, tokens: Tensor, state: Tensor, wrist: Tensor | None = None,
                      cameras: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, int]:
         """-> (tokens x (B, Lp, D), valid (B, Lp) bool, main image tokens (B, N, D), D_visual valid count).
 
-        images / wrist float (B, 3, S, S) (not read by a `blind` policy: main image tokens None, D = 0);
+        images / wrist float (B, 3, S, S) (not read by a `blind` policy: main image tokens None, D = 0; None
+        with cameras all False: the camera tokens are zeros that no query reads, main image tokens None);
         tokens (B, L) int64 (0 = padding); state (B, cfg.state_inputs) normalized (read here where
         `state_site` is prefix). The main image tokens are the policy's vision tokens (the credit site of
         Table D.3). cameras: optional (B,) bool, False where a sample's camera tokens are masked out
