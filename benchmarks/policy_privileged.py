@@ -13,11 +13,17 @@ the privileged positions off by a per-episode Gaussian belief error (`--eval-err
 `belief_offset`). `privileged` bounds what this recipe reaches when perception is solved; `blind` is
 the learned counterpart of `--policy expert:blind` (benchmarks/expert_precision.py).
 
+`--vla RUN` asks the same of the VLA itself: a run trained with `predroute train policy --privileged True`
+reads the same body features in its state token (`policies.normalize.body_features`), and is evaluated
+here with the simulator's bodies handed in (the evaluator's observations never carry them).
+
     python benchmarks/policy_privileged.py --out runs/privileged [--modes blind privileged] [--steps 6000]
         [--eval-errors 0 5 10 20] [--trials 10] [--suites object spatial goal long]
     python benchmarks/policy_privileged.py --summarize runs/privileged
     python benchmarks/policy_privileged.py --out runs/privileged_centring --grasp centring
     python benchmarks/policy_privileged.py --out runs/privileged_b32 --grasp centring --steps 4000 --batch 32
+    predroute train policy --preset cpu --grasp centring --privileged True --blind True --out runs/oracle-vla
+    python benchmarks/policy_privileged.py --out runs/privileged_vla --grasp centring --vla runs/oracle-vla
 
 `--grasp centring` trains on demonstrations generated with the world's centring grasp rule and
 evaluates on `--backend tabletop-centring` (fingers that push an off-centre body to their centre
@@ -44,10 +50,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
-MAX_BODIES = 7  # the most bodies a tabletop task has (goal suite)
 HORIZON = 16  # the cpu policy's action chunk
 REPLAN = 8  # ... of which it executes this many
-SCALE = 0.1  # metres: relative positions are divided by this
 SUITES = ("object", "spatial", "goal", "long")
 
 
@@ -59,21 +63,21 @@ def task_row(suite: str, task_id: int) -> int:
 
 def features(mode: str, state_n: np.ndarray, eef: np.ndarray, centers: np.ndarray, row: int) -> np.ndarray:
     """One input row: normalized state (7), task one-hot (40) and, for `privileged`, each body's centre
-    minus the gripper's over SCALE and a presence mask (MAX_BODIES x 4)."""
+    minus the gripper's over BODY_SCALE and a presence mask (`policies.normalize.body_features`)."""
     onehot = np.zeros(40, np.float32)
     onehot[row] = 1
     parts = [np.asarray(state_n, np.float32), onehot]
     if mode == "privileged":
-        rel = np.zeros((MAX_BODIES, 4), np.float32)
-        k = len(centers)
-        rel[:k, :3] = (np.asarray(centers) - np.asarray(eef)) / SCALE
-        rel[:k, 3] = 1
-        parts.append(rel.ravel())
+        from predroute.policies.normalize import body_features
+
+        parts.append(body_features(centers, eef))
     return np.concatenate(parts)
 
 
 def in_dim(mode: str) -> int:
-    return 7 + 40 + (MAX_BODIES * 4 if mode == "privileged" else 0)
+    from predroute.policies.config import BODIES
+
+    return 7 + 40 + (BODIES * 4 if mode == "privileged" else 0)
 
 
 def build(mode: str, width: int = 512, objective: str = "mse") -> nn.Module:
@@ -191,10 +195,7 @@ class MLPPolicy:
         self.name = f"bc-{mode}" + (f"-err{1000 * self.error:g}mm" if self.error else "")
 
     def reset(self, seeds: np.ndarray) -> None:
-        from predroute.data.tabletop.expert import belief_offset
-
-        self.offsets = [np.concatenate([belief_offset(e.scene, int(s), self.error), np.zeros((len(e.scene.bodies), 1))], 1)
-                        for e, s in zip(self.env.privileged(), seeds, strict=True)]
+        self.offsets = belief_offsets(self.env, seeds, self.error)
 
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
@@ -208,6 +209,52 @@ class MLPPolicy:
         pred = sample_chunk(self.net, torch.from_numpy(np.stack(rows)), noise, self.net.objective)
         pred = pred.numpy().reshape(len(rows), HORIZON, 7)
         return self.action_n.inverse(pred)
+
+
+def belief_offsets(env, seeds: np.ndarray, error: float) -> list[np.ndarray]:
+    """Per episode of `env`, its bodies' (K, 3) belief error: the expert's `belief_offset` of that size
+    (metres per axis, horizontal), drawn from the episode seed; zeros for error 0."""
+    from predroute.data.tabletop.expert import belief_offset
+
+    return [np.concatenate([belief_offset(e.scene, int(s), error), np.zeros((len(e.scene.bodies), 1))], 1)
+            for e, s in zip(env.privileged(), seeds, strict=True)]
+
+
+class VLAWithBodies:
+    """A VLA run trained with `--privileged True` through the evaluator: each observation gains the
+    simulator's bodies (`obs["bodies"]`, `policies.normalize.body_features`), optionally off by a
+    per-episode belief error (metres), which the evaluator never hands a policy itself."""
+
+    def __init__(self, env, runner, error: float = 0.0):
+        self.env, self.runner, self.error = env, runner, float(error)
+        self.image_size, self.wrist, self.replan = runner.image_size, runner.wrist, runner.replan
+        self.name = runner.name + (f"-err{1000 * self.error:g}mm" if self.error else "")
+
+    def reset(self, seeds: np.ndarray) -> None:
+        self.offsets = belief_offsets(self.env, seeds, self.error)
+        self.runner.reset(seeds)
+
+    def act(self, obs: dict) -> np.ndarray:
+        from predroute.policies.normalize import body_features
+
+        eps = self.env.privileged()
+        bodies = [body_features(eps[i].world.centers() + self.offsets[i], eps[i].world.eef) for i in obs["index"]]
+        return self.runner.act({**obs, "bodies": np.stack(bodies)})
+
+
+def evaluate_vla(run: Path, error_mm: float, out: Path, suites, trials: int, seed: int, backend: str,
+                 videos: int = 1) -> dict:
+    """Evaluate a `--privileged True` VLA run closed loop (paired episodes, as `predroute eval policy`)."""
+    from predroute.eval.evaluate import evaluate, make_config
+    from predroute.policies.runner import load_policy
+
+    cfg = make_config(run=str(run), policy=None, suites=tuple(suites), conditions=("none",), trials=trials,
+                      seed=seed, replan=None, backend=backend, batch=0, videos=videos)
+    runner = load_policy(run)
+    if not runner.model.cfg.privileged:
+        raise SystemExit(f"--vla {run}: not trained with --privileged True (evaluate it with `predroute eval policy`)")
+    return evaluate(cfg, out / f"vla-{Path(run).name}" / f"eval_{error_mm:g}mm",
+                    make_policy=lambda backend, env: VLAWithBodies(env, runner, error_mm / 1000))
 
 
 def evaluate_mlp(net, stats, mode: str, error_mm: float, out: Path, suites, trials: int, seed: int,
@@ -230,6 +277,8 @@ def summarize(out: Path) -> dict:
 
     rows = []
     for results in sorted(out.glob("*/eval_*mm*/results.json")):
+        if not (results.parents[1] / "train.json").is_file():  # a --vla evaluation: compare it with `predroute eval compare`
+            continue
         r = json.loads(results.read_text())
         mode, error = results.parts[-3], float(results.parts[-2][len("eval_"):].split("mm")[0])
         cells = {s: r["cells"][s]["none"] for s in r["config"]["suites"]}
@@ -279,6 +328,10 @@ def main(argv=None) -> None:
                     help="actions of each 16-action chunk executed before asking again (each one evaluation)")
     ap.add_argument("--grasp", default="strict", choices=["strict", "centring"],
                     help="the world's grasp rule of the demonstrations and of the evaluation")
+    ap.add_argument("--vla", type=Path, nargs="+", default=None, metavar="RUN",
+                    help="instead of training MLPs: evaluate VLA runs trained with `predroute train policy "
+                         "--privileged True` (the same bodies, --eval-errors, --suites, --trials) into OUT/vla-<run>/")
+    ap.add_argument("--backend", default=None, help="with --vla: the evaluation backend (default: the grasp's tabletop)")
     ap.add_argument("--summarize", type=Path)
     args = ap.parse_args(argv)
     from predroute.provenance import git_commit
@@ -287,6 +340,14 @@ def main(argv=None) -> None:
     if args.summarize is None:
         if args.out is None:
             ap.error("give --out (train and evaluate) or --summarize (collect)")
+        if args.vla:
+            from predroute.eval.tabletop import backend_name
+
+            for run in args.vla:
+                for e in args.eval_errors:
+                    evaluate_vla(run, e, args.out, args.suites, args.trials, args.seed,
+                                 args.backend or backend_name(args.grasp))
+            return
         for mode in args.modes:
             net, stats = train(mode, args.out, args.steps, args.demos_per_task, args.seed, batch=args.batch,
                                grasp=args.grasp, objective=args.objective)

@@ -12,6 +12,8 @@ TIME_CONDITIONING = ("adanorm", "concat")
 ACTION_LOSSES = ("flow", "regression")  # the action expert's objective (`PolicyConfig.action_loss`)
 STATE_SITES = ("prefix", "expert")  # where the state token enters (`PolicyConfig.state_site`)
 PRECISIONS = ("fp32", "bf16", "int8")  # inference precisions of a trained policy (`runner.PolicyRunner`)
+BODIES = 7  # `privileged` state: the most bodies a tabletop task has (goal suite); fewer are zero-padded
+BODY_SCALE = 0.1  # metres: `privileged` body offsets from the grip point are divided by this
 
 
 def bf16_unsupported(device: str) -> str | None:
@@ -64,6 +66,8 @@ class PolicyConfig:
     blind: bool = False  # no camera enters the prefix (language and state only): an ablation, interface none only
     blank_cameras: bool = False  # the camera frames are replaced by grey (training and inference): tokens, no content
     camera_dropout: float = 0.0  # training only: share of samples whose camera tokens are masked out (interface none)
+    privileged: bool = False  # oracle perception, an instrument: the state token also reads every body's centre
+    #   relative to the gripper from the simulator (`normalize.body_features`), so perception is solved for it
     action_dim: int = 7  # LIBERO delta end-effector actions
     action_horizon: int = 16  # H: actions per chunk
     time_conditioning: str = "adanorm"  # "adanorm" (pi0.5) | "concat" (pi0)
@@ -129,8 +133,9 @@ class PolicyConfig:
 
     @property
     def state_inputs(self) -> int:
-        """Width of the state token's input: the state, and with `state_history` its change (`with_history`)."""
-        return self.state_dim * (2 if self.state_history else 1)
+        """Width of the state token's input: the state, with `state_history` its change (`with_history`),
+        with `privileged` the simulator's bodies (`normalize.body_features`)."""
+        return self.state_dim * (2 if self.state_history else 1) + (BODIES * 4 if self.privileged else 0)
 
     @property
     def suffix_length(self) -> int:

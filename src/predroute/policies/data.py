@@ -11,7 +11,9 @@ the policy needs no ground truth).
 main frame at min(t + h, T - 1) for the forecast target, the instruction's tokens, the normalized
 state, and the chunk of the next H normalized actions (the last action repeated past the end: after
 success the expert holds still with the gripper open). With `state_history` k the state is
-`with_history(state_t, state_{max(t - k, 0)})`.
+`with_history(state_t, state_{max(t - k, 0)})`. A `privileged` policy's state also holds the
+bodies' centres relative to the grip point at t, from the episode's ground truth (`gt/object_pos`,
+`gt/eef_pos`; `normalize.body_features`).
 
 With `augment_shift` = s > 0 every camera frame is translated by a random offset in [-s, s] pixels
 per axis (DrQ's random shift: edge-padded by s, then cropped back). The current and future main
@@ -28,7 +30,8 @@ import numpy as np
 
 from predroute.data.clips import ClipSampler
 from predroute.errors import UserError
-from predroute.policies.normalize import compute_norm_stats, normalizers, save_norm_stats, with_history
+from predroute.policies.normalize import (body_features, compute_norm_stats, normalizers, save_norm_stats,
+                                          with_history)
 from predroute.policies.tokenizer import WordTokenizer
 
 
@@ -84,6 +87,8 @@ class PolicySampler(ClipSampler):
         self.tokens = tokenizer.encode([ep.instruction for ep in episodes])  # (E, L)
         self.actions = [action_norm(ep.actions) for ep in episodes]
         self.states = [state_norm(ep.state) for ep in episodes]
+        if model_cfg.privileged:  # (T, BODIES * 4) per episode; setup_policy checked every episode has them
+            self.bodies = [body_features(ep.gt.object_pos, ep.gt.eef_pos) for ep in episodes]
 
     def batch(self, clips: np.ndarray) -> dict[str, np.ndarray]:
         eps, ts = clips[:, 0], clips[:, 1]
@@ -98,6 +103,8 @@ class PolicySampler(ClipSampler):
         if self.cfg.state_history:
             before = np.maximum(ts - self.cfg.state_history, 0)
             out["state"] = with_history(out["state"], np.stack([self.states[e][t] for e, t in zip(eps, before, strict=True)]))
+        if self.cfg.privileged:
+            out["state"] = np.concatenate([out["state"], np.stack([self.bodies[e][t] for e, t in clips])], axis=1)
         if self.cfg.wrist:
             out["wrist"] = np.stack([self.episodes[e].wrist[t] for e, t in clips])
         if self.cfg.forecasts:
@@ -131,6 +138,17 @@ def random_shift(frames: np.ndarray, offsets: np.ndarray, pad: int) -> np.ndarra
     return out
 
 
+def check_ground_truth(episodes, paths: list[Path]) -> None:
+    """A `privileged` policy reads the bodies' positions from the data's ground truth: every episode needs
+    `gt/object_pos` and `gt/eef_pos` (generated tabletop demonstrations have them, official LIBERO files not)."""
+    for i, ep in enumerate(episodes):
+        gt = ep.gt
+        if gt is None or gt.object_pos is None or gt.eef_pos is None:
+            raise UserError(f"{', '.join(map(str, paths))}: episode {i} has no ground truth (gt/object_pos and "
+                            "gt/eef_pos); --privileged reads the bodies' positions from it, so it trains on "
+                            "generated tabletop demonstrations (drop --data or --privileged)")
+
+
 def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
     """(model, sampler) of a policy run; rank 0 writes the run's tokenizer.json and norm_stats.json."""
     from predroute.policies.model import build_policy, init_vision_tower
@@ -140,6 +158,8 @@ def setup_policy(cfg, paths: list[Path], run: Path, is_main: bool):
     if dims and dims != {cfg.model.state_dim}:
         raise UserError(f"policy data: states of {sorted(dims)} dims (robot_states); the model expects "
                         f"state_dim={cfg.model.state_dim}")
+    if cfg.model.privileged:
+        check_ground_truth(episodes, paths)
     tokenizer = WordTokenizer.fit([ep.instruction for ep in episodes], cfg.model.max_lang,
                                   cfg.model.vocab_size)
     stats = compute_norm_stats(episodes)

@@ -16,6 +16,7 @@ import numpy as np
 
 from predroute.errors import UserError
 from predroute.io import atomic_json
+from predroute.policies.config import BODIES, BODY_SCALE
 
 FILE = "norm_stats.json"
 EPS = 1e-6
@@ -80,3 +81,21 @@ def with_history(now: np.ndarray, before: np.ndarray) -> np.ndarray:
     so the change is 0; training clamps t - k at the episode's first step the same way."""
     now, before = np.asarray(now, np.float32), np.asarray(before, np.float32)
     return np.concatenate([now, now - before], axis=-1)
+
+
+def body_features(centers: np.ndarray, eef: np.ndarray) -> np.ndarray:
+    """The `privileged` state's extra inputs: (..., K, 3) body centres and (..., 3) grip points (metres)
+    -> (..., BODIES * 4) float32, for each body its centre minus the grip point over BODY_SCALE and a
+    presence flag 1; rows past K are zero (tasks have up to BODIES bodies). The MLP of
+    `benchmarks/policy_privileged.py` reads the same features."""
+    centers, eef = np.asarray(centers, np.float64), np.asarray(eef, np.float64)
+    k = centers.shape[-2]
+    if centers.shape[-1] != 3 or eef.shape[-1] != 3 or centers.shape[:-2] != eef.shape[:-1]:
+        raise UserError(f"body_features: expected (..., K, 3) centres and (..., 3) grip points, "
+                        f"got {centers.shape} and {eef.shape}")
+    if k > BODIES:
+        raise UserError(f"body_features: {k} bodies, more than the {BODIES} the privileged state holds")
+    out = np.zeros((*eef.shape[:-1], BODIES, 4), np.float32)
+    out[..., :k, :3] = (centers - eef[..., None, :]) / BODY_SCALE
+    out[..., :k, 3] = 1.0
+    return out.reshape(*eef.shape[:-1], BODIES * 4)

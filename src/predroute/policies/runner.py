@@ -18,6 +18,10 @@ A policy trained with `state_history` k also reads the state k steps earlier. Th
 each episode's state from its previous call (keyed by episode seed; `reset` forgets it), so it must
 replan every k steps; an episode's first call uses its own state (no change yet). Callers that hold
 the earlier state themselves (teacher forcing) pass it as obs["state_before"].
+
+A `privileged` policy (oracle perception, an instrument) also reads obs["bodies"], (B, BODIES * 4)
+`normalize.body_features` of the simulator's bodies. The evaluator's observations never carry them
+(a policy sees what its cameras see); `benchmarks/policy_privileged.py --vla RUN` adds them.
 """
 
 from __future__ import annotations
@@ -83,7 +87,23 @@ class PolicyRunner:
             self._before.pop(int(seed), None)
 
     def state_inputs(self, obs: dict) -> np.ndarray:
-        """(B, state_inputs) normalized state token inputs, with the history a state_history policy reads."""
+        """(B, state_inputs) normalized state token inputs: with the history a state_history policy reads,
+        and the bodies a privileged one reads."""
+        state = self.proprio_inputs(obs)
+        if not self.model.cfg.privileged:
+            return state
+        if "bodies" not in obs:
+            raise UserError(f"policy {self.name}: trained with --privileged True (oracle perception), it reads "
+                            "the simulator's bodies, which an evaluation's observations never carry; evaluate "
+                            f"it with `python benchmarks/policy_privileged.py --vla RUN`")
+        bodies = np.asarray(obs["bodies"], np.float32)
+        if bodies.shape != (len(state), self.model.cfg.state_inputs - state.shape[1]):
+            raise UserError(f"policy {self.name}: obs['bodies'] has shape {bodies.shape}, expected "
+                            f"{(len(state), self.model.cfg.state_inputs - state.shape[1])} (normalize.body_features)")
+        return np.concatenate([state, bodies], axis=1)
+
+    def proprio_inputs(self, obs: dict) -> np.ndarray:
+        """(B, state_dim or 2 * state_dim) normalized state, with its change where state_history is set."""
         now = np.asarray(obs["state"], np.float32)
         k = self.model.cfg.state_history
         if not k:

@@ -127,6 +127,7 @@ def policy(
     blind: Preset(bool, "{True,False}") = None,
     blank_cameras: Preset(bool, "{True,False}") = None,
     camera_dropout: Preset(float, "FLOAT") = None,
+    privileged: Preset(bool, "{True,False}") = None,
     steps: Preset(int, "INT") = None,
     batch_size: Preset(int, "INT") = None,
     lr: Preset(float, "FLOAT") = None,
@@ -185,6 +186,10 @@ def policy(
             stay, with no content): an ablation, the counterpart of --blind with the tokens kept.
         camera_dropout: share of the training samples whose camera tokens are masked out, so the policy also
             learns to act without them (interface none; evaluation always shows the cameras).
+        privileged: oracle perception, an instrument rather than a policy: the state token also reads every
+            body's centre relative to the gripper (from the demonstrations' ground truth; at evaluation from
+            the simulator, through `benchmarks/policy_privileged.py --vla RUN`), so it measures what this VLA
+            reaches once perception is solved.
         steps: optimizer steps.
         batch_size: global batch (split over --nproc ranks).
         lr: peak learning rate.
@@ -211,7 +216,7 @@ def policy(
                       vision_positions=vision_positions, forecast_weight=forecast_weight,
                       time_conditioning=time_conditioning, action_loss=action_loss, image_size=image_size,
                       patch_size=patch_size, state_site=state_site, blind=blind,
-                      blank_cameras=blank_cameras, camera_dropout=camera_dropout)
+                      blank_cameras=blank_cameras, camera_dropout=camera_dropout, privileged=privileged)
     train_over = dict(steps=steps, batch_size=batch_size, lr=lr, warmup=warmup, device=device,
                       checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints, num_threads=num_threads,
                       demos_per_task=demos_per_task, augment_shift=augment_shift, demo_noise=demo_noise, grasp=grasp,
