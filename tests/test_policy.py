@@ -806,3 +806,53 @@ def test_camera_dropout_masks_a_share_of_samples_at_training_only():
         PolicyConfig(camera_dropout=0.5, interface="vision")
     with pytest.raises(UserError, match="camera_dropout"):
         PolicyConfig(camera_dropout=1.0)
+
+
+def test_body_features_are_offsets_from_the_grip_point_padded_with_a_presence_flag():
+    from predroute.policies.config import BODIES, BODY_SCALE
+    from predroute.policies.normalize import body_features
+
+    centers = np.array([[[0.1, 0.2, 0.3], [0.0, -0.1, 0.05]]])  # (T=1, K=2, 3)
+    eef = np.array([[0.1, 0.0, 0.25]])
+    f = body_features(centers, eef).reshape(1, BODIES, 4)
+    np.testing.assert_allclose(f[0, 0], [0.0, 0.2 / BODY_SCALE, 0.05 / BODY_SCALE, 1.0], atol=1e-6)
+    np.testing.assert_allclose(f[0, 1], [-0.1 / BODY_SCALE, -0.1 / BODY_SCALE, -0.2 / BODY_SCALE, 1.0], atol=1e-6)
+    assert not f[0, 2:].any()  # absent bodies: zeros, flag 0
+    assert body_features(centers[0], eef[0]).shape == (BODIES * 4,)
+    with pytest.raises(UserError, match="bodies"):
+        body_features(np.zeros((BODIES + 1, 3)), np.zeros(3))
+    assert PolicyConfig(privileged=True, state_history=2).state_inputs == 14 + BODIES * 4
+
+
+def test_a_privileged_policy_reads_the_bodies_from_gt_in_training_and_from_obs_at_inference(tmp_path, cache):
+    from predroute.data.hdf5 import read_episodes
+    from predroute.policies.data import PolicySampler, check_ground_truth, policy_data_paths
+    from predroute.policies.normalize import body_features, load_norm_stats
+
+    cfg = smoke_cfg(privileged=True, blind=True, steps=2)
+    run = train(cfg, tmp_path / "run")
+    episodes = read_episodes(policy_data_paths(cfg)[0], image_size=32, wrist=True)
+    sampler = PolicySampler(episodes, cfg.model, WordTokenizer.load(run), load_norm_stats(run), seed=0)
+    clips = np.array([[0, 0], [0, 7], [len(episodes) - 1, 3]])
+    state = sampler.batch(clips)["state"]
+    assert state.shape == (3, cfg.model.state_inputs)
+    for row, (e, t) in zip(state, clips, strict=True):
+        gt = episodes[e].gt
+        np.testing.assert_array_equal(row[7:], body_features(gt.object_pos[t], gt.eef_pos[t]))
+    bare = [dataclasses.replace(ep, gt=None) for ep in episodes[:1]]
+    with pytest.raises(UserError, match="episode 0 has no ground truth"):
+        check_ground_truth(bare, [tmp_path / "official.hdf5"])
+
+    policy = load_policy(run)
+    state = np.stack([episodes[0].state[0], episodes[-1].state[0]]).astype(np.float32)  # in the training range
+    obs = {"agentview": np.zeros((2, 32, 32, 3), np.uint8), "state": state,
+           "instruction": ["pick up the ketchup", "zzz"], "seed": np.array([0, 1]), "t": np.array([0, 0])}
+    with pytest.raises(UserError, match="--privileged True"):
+        policy.act(obs)  # `predroute eval policy` never hands it the bodies
+    with pytest.raises(UserError, match="bodies"):
+        policy.act({**obs, "bodies": np.zeros((2, 5), np.float32)})
+    bodies = np.stack([body_features(gt.object_pos[0], gt.eef_pos[0]) for gt in (episodes[0].gt, episodes[-1].gt)])
+    a = policy.act({**obs, "bodies": bodies})
+    b = policy.act({**obs, "bodies": bodies[::-1].copy()})
+    assert a.shape == (2, 4, 7) and not np.allclose(a, b)  # the actions read the bodies
+    np.testing.assert_allclose(a[0], policy.act({k: v[:1] for k, v in {**obs, "bodies": bodies}.items()})[0], atol=1e-5)

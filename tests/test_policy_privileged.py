@@ -35,3 +35,29 @@ def test_flow_mlp_starts_from_the_runners_episode_noise():
     # another episode's seed or step draws other noise
     other = policy.act({**obs, "t": np.array([16, 0])})
     assert not np.allclose(other[0], chunk[0]) and np.allclose(other[1], chunk[1])
+
+
+def test_vla_with_bodies_hands_the_simulators_bodies_plus_the_belief_offsets_to_the_runner():
+    from predroute.policies.normalize import body_features
+
+    centers = [np.array([[0.1, 0.0, 0.0], [0.2, 0.1, 0.0]]), np.array([[0.0, 0.3, 0.0], [0.1, 0.1, 0.1]])]
+    eps = [SimpleNamespace(world=SimpleNamespace(eef=np.array([0.0, 0.0, 0.2]), centers=lambda c=c: c)) for c in centers]
+    env = SimpleNamespace(privileged=lambda: eps)
+    seen = {}
+
+    class Runner:
+        name, image_size, wrist, replan = "oracle", None, False, 8
+
+        def reset(self, seeds):
+            seen["reset"] = list(seeds)
+
+        def act(self, obs):
+            seen["bodies"] = obs["bodies"]
+            return np.zeros((len(obs["bodies"]), 16, 7), np.float32)
+
+    policy = priv.VLAWithBodies(env, Runner(), error=0.01)
+    assert policy.name == "oracle-err10mm" and policy.replan == 8
+    policy.offsets = [np.full((2, 3), 0.01), np.zeros((2, 3))]  # as reset draws them from the episode seeds
+    policy.act({"index": [1, 0]})
+    want = np.stack([body_features(centers[1], eps[1].world.eef), body_features(centers[0] + 0.01, eps[0].world.eef)])
+    np.testing.assert_array_equal(seen["bodies"], want)

@@ -30,8 +30,13 @@ import numpy as np
 
 from predroute.data.clips import ClipSampler
 from predroute.errors import UserError
-from predroute.policies.normalize import (body_features, compute_norm_stats, normalizers, save_norm_stats,
-                                          with_history)
+from predroute.policies.normalize import (
+    body_features,
+    compute_norm_stats,
+    normalizers,
+    save_norm_stats,
+    with_history,
+)
 from predroute.policies.tokenizer import WordTokenizer
 
 

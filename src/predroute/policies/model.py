@@ -35,7 +35,10 @@ The model follows openpi's split (`embed_prefix`, `embed_suffix`, `compute_loss`
   the last k steps, a one-number memory of the motion (`normalize.with_history`). Where the token sits is
   one switch, `state_site`: "prefix" (pi0.5's place, the last prefix token, read by every prefix and
   suffix token) or "expert" (pi0's: the action expert's first token, at expert width, reading the prefix
-  and itself; the action tokens read it directly, and nothing in the prefix does).
+  and itself; the action tokens read it directly, and nothing in the prefix does). `privileged=True`
+  (oracle perception, an instrument, not a policy) widens the token's input with every body's centre
+  relative to the gripper (`normalize.body_features`), the privileged MLP's inputs: what this VLA
+  reaches once perception is solved.
 - `blind=True` (an ablation, interface `none` only): no camera enters the prefix and there is no vision
   tower; the policy reads the instruction and the state, as the blind MLP of
   `benchmarks/policy_privileged.py` reads a task one-hot and the state. Two more ablations of the cameras
