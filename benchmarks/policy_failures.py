@@ -56,6 +56,10 @@ def episode(policy, suite: str, task: int, trial: int, ep_seed: int, limit: int,
                      "seed": np.array([ep_seed]), "t": np.array([t])}
             if policy.wrist:
                 batch["wrist"] = obs["wrist"][None]
+            if getattr(policy, "privileged", False):  # oracle perception (`--privileged True`): the simulator's bodies
+                from predroute.policies.normalize import body_features
+
+                batch["bodies"] = body_features(env.world.centers(), env.world.eef)[None]
             chunk = list(policy.act(batch)[0][:policy.replan])
         obs, _, success, _, info = env.step(chunk.pop(0))
         t += 1

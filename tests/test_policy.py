@@ -844,6 +844,7 @@ def test_a_privileged_policy_reads_the_bodies_from_gt_in_training_and_from_obs_a
         check_ground_truth(bare, [tmp_path / "official.hdf5"])
 
     policy = load_policy(run)
+    assert policy.privileged and not load_policy(train(smoke_cfg(blind=True, steps=1), tmp_path / "plain")).privileged
     state = np.stack([episodes[0].state[0], episodes[-1].state[0]]).astype(np.float32)  # in the training range
     obs = {"agentview": np.zeros((2, 32, 32, 3), np.uint8), "state": state,
            "instruction": ["pick up the ketchup", "zzz"], "seed": np.array([0, 1]), "t": np.array([0, 0])}

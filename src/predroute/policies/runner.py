@@ -76,6 +76,7 @@ class PolicyRunner:
         # a blind policy, or any policy with its cameras off, reads no camera: the wrist is not rendered for it
         self.image_size, self.wrist = cfg.image_size, cfg.wrist and not cfg.blind and self.cameras
         self.horizon = cfg.action_horizon
+        self.privileged = bool(cfg.privileged)  # its obs must carry "bodies" (oracle perception, an instrument)
         if cfg.state_history and self.replan != cfg.state_history:
             raise UserError(f"replan {self.replan}: this policy reads the state {cfg.state_history} steps back "
                             f"(state_history), so it replans every {cfg.state_history} steps")
