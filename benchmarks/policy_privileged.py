@@ -23,7 +23,7 @@ here with the simulator's bodies handed in (the evaluator's observations never c
     python benchmarks/policy_privileged.py --out runs/privileged_centring --grasp centring
     python benchmarks/policy_privileged.py --out runs/privileged_b32 --grasp centring --steps 4000 --batch 32
     predroute train policy --preset cpu --grasp centring --privileged True --blind True --out runs/oracle-vla
-    python benchmarks/policy_privileged.py --out runs/privileged_vla --grasp centring --vla runs/oracle-vla
+    python benchmarks/policy_privileged.py --out runs/privileged_vla --grasp centring --vla runs/oracle-vla [--curve]
 
 `--grasp centring` trains on demonstrations generated with the world's centring grasp rule and
 evaluates on `--backend tabletop-centring` (fingers that push an off-centre body to their centre
@@ -242,19 +242,34 @@ class VLAWithBodies:
         return self.runner.act({**obs, "bodies": np.stack(bodies)})
 
 
+def oracle_factory(where: Path, error_mm: float):
+    """The evaluator's `make_policy` for a `--privileged True` VLA run (or one of its checkpoints)."""
+    from predroute.policies.runner import load_policy
+
+    runner = load_policy(where)
+    if not runner.privileged:
+        raise SystemExit(f"--vla {where}: not trained with --privileged True (evaluate it with `predroute eval policy`)")
+    return lambda backend, env: VLAWithBodies(env, runner, error_mm / 1000)
+
+
 def evaluate_vla(run: Path, error_mm: float, out: Path, suites, trials: int, seed: int, backend: str,
                  videos: int = 1) -> dict:
     """Evaluate a `--privileged True` VLA run closed loop (paired episodes, as `predroute eval policy`)."""
     from predroute.eval.evaluate import evaluate, make_config
-    from predroute.policies.runner import load_policy
 
     cfg = make_config(run=str(run), policy=None, suites=tuple(suites), conditions=("none",), trials=trials,
                       seed=seed, replan=None, backend=backend, batch=0, videos=videos)
-    runner = load_policy(run)
-    if not runner.model.cfg.privileged:
-        raise SystemExit(f"--vla {run}: not trained with --privileged True (evaluate it with `predroute eval policy`)")
     return evaluate(cfg, out / f"vla-{Path(run).name}" / f"eval_{error_mm:g}mm",
-                    make_policy=lambda backend, env: VLAWithBodies(env, runner, error_mm / 1000))
+                    make_policy=oracle_factory(run, error_mm))
+
+
+def vla_curve(run: Path, error_mm: float, out: Path, suites, trials: int, seed: int) -> dict:
+    """`predroute eval curve`'s learning curve (every kept checkpoint and the final weights, the same
+    episodes at each) of a `--privileged True` VLA run, into OUT/vla-<run>/curve_<error>mm/."""
+    from predroute.eval.curve import write_curve
+
+    return write_curve(Path(run), trials, tuple(suites), seed, out / f"vla-{Path(run).name}" / f"curve_{error_mm:g}mm",
+                       policy_for=lambda where: oracle_factory(where, error_mm))
 
 
 def evaluate_mlp(net, stats, mode: str, error_mm: float, out: Path, suites, trials: int, seed: int,
@@ -332,6 +347,8 @@ def main(argv=None) -> None:
                     help="instead of training MLPs: evaluate VLA runs trained with `predroute train policy "
                          "--privileged True` (the same bodies, --eval-errors, --suites, --trials) into OUT/vla-<run>/")
     ap.add_argument("--backend", default=None, help="with --vla: the evaluation backend (default: the grasp's tabletop)")
+    ap.add_argument("--curve", action="store_true",
+                    help="with --vla: the learning curve over every kept checkpoint instead (as `predroute eval curve`)")
     ap.add_argument("--summarize", type=Path)
     args = ap.parse_args(argv)
     from predroute.provenance import git_commit
@@ -345,8 +362,11 @@ def main(argv=None) -> None:
 
             for run in args.vla:
                 for e in args.eval_errors:
-                    evaluate_vla(run, e, args.out, args.suites, args.trials, args.seed,
-                                 args.backend or backend_name(args.grasp))
+                    if args.curve:  # the grasp rule is the run's own, as in `predroute eval curve`
+                        vla_curve(run, e, args.out, args.suites, args.trials, args.seed)
+                    else:
+                        evaluate_vla(run, e, args.out, args.suites, args.trials, args.seed,
+                                     args.backend or backend_name(args.grasp))
             return
         for mode in args.modes:
             net, stats = train(mode, args.out, args.steps, args.demos_per_task, args.seed, batch=args.batch,

@@ -61,3 +61,32 @@ def test_vla_with_bodies_hands_the_simulators_bodies_plus_the_belief_offsets_to_
     policy.act({"index": [1, 0]})
     want = np.stack([body_features(centers[1], eps[1].world.eef), body_features(centers[0] + 0.01, eps[0].world.eef)])
     np.testing.assert_array_equal(seen["bodies"], want)
+
+
+def test_vla_curve_evaluates_every_checkpoint_of_an_oracle_run_with_the_bodies(tmp_path, monkeypatch):
+    import dataclasses
+    import json
+
+    from predroute.train.loop import train
+    from predroute.train.presets import POLICY_PRESETS
+
+    monkeypatch.setenv("PREDROUTE_CACHE", str(tmp_path / "cache"))
+    cfg = POLICY_PRESETS["smoke"]
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, privileged=True, blind=True), steps=4,
+                              checkpoint_every=2, keep_checkpoints=4)
+    run = train(cfg, tmp_path / "run")
+    handed = []
+    real = priv.VLAWithBodies.act
+    monkeypatch.setattr(priv.VLAWithBodies, "act", lambda self, obs: handed.append(len(obs["index"])) or real(self, obs))
+    curve = priv.vla_curve(run, 0.0, tmp_path / "out", ["object"], trials=1, seed=0)
+    assert [p["step"] for p in curve["points"]] == [2, 4] and handed  # every point, through the bodies
+    written = json.loads((tmp_path / "out" / "vla-run" / "curve_0mm" / "curve.json").read_text())
+    assert written["points"] == json.loads(json.dumps(curve["points"]))
+    plain = train(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, privileged=False), steps=1),
+                  tmp_path / "plain")
+    try:
+        priv.oracle_factory(plain, 0.0)
+    except SystemExit as err:
+        assert "--privileged True" in str(err)
+    else:
+        raise AssertionError("a run without --privileged was accepted")

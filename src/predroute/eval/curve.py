@@ -11,6 +11,7 @@ training minutes).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -65,11 +66,19 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         every: evaluate only the checkpoints whose step is a multiple of this (and the final weights).
         precision: the policy's inference precision (fp32; bf16 autocast or int8: faster, not bit for bit).
     """
+    return write_curve(Path(run), trials, suites, seed, out, jobs, replan, every, precision)
+
+
+def write_curve(run: Path, trials: int = 2, suites: tuple[str, ...] = ("object", "spatial", "goal", "long"),
+                seed: int = 0, out: Path | None = None, jobs: int = 1, replan: int | None = None, every: int = 1,
+                precision: str = "fp32", policy_for: Callable[[Path], Callable] | None = None) -> dict:
+    """`learning_curve`'s work. `policy_for(checkpoint)`: the `make_policy` factory handed to `evaluate`
+    for that checkpoint (a policy the evaluator cannot build from the run alone, such as an oracle's), or
+    None for the run's own policy."""
     from predroute.eval.evaluate import evaluate, make_config, trained_grasp
     from predroute.eval.tabletop import backend_name
     from predroute.provenance import git_commit
 
-    run = Path(run)
     if every < 1:
         raise UserError(f"--every: expected a positive number of steps, got {every}")
     root = Path(out) if out is not None else run / "curve"
@@ -79,7 +88,8 @@ def learning_curve(run: Annotated[Path, tyro.conf.Positional], trials: int = 2,
         backend = backend_name(trained_grasp(where) or "strict")  # the grasp rule it trained under
         cfg = make_config(str(where), None, suites, ("none",), trials, seed, replan, backend, 0, 0,
                           precision=precision)
-        result = evaluate(cfg, root / f"step_{step:07d}", jobs)
+        make_policy = None if policy_for is None else policy_for(where)
+        result = evaluate(cfg, root / f"step_{step:07d}", jobs, make_policy=make_policy)
         per_suite = {s: result["success"][s]["none"] for s in result["success"]}  # percent
         points.append({"step": step, "minutes": minutes.get(step), "per_suite": per_suite,
                        "mean": sum(per_suite.values()) / len(per_suite)})
