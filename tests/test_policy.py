@@ -838,7 +838,8 @@ def test_a_privileged_policy_reads_the_bodies_from_gt_in_training_and_from_obs_a
     assert state.shape == (3, cfg.model.state_inputs)
     for row, (e, t) in zip(state, clips, strict=True):
         gt = episodes[e].gt
-        np.testing.assert_array_equal(row[7:], body_features(gt.object_pos[t], gt.eef_pos[t]))
+        want = body_features(gt.object_pos[t].astype(np.float64), gt.eef_pos[t].astype(np.float64))  # as the simulator's
+        np.testing.assert_array_equal(row[7:], want)
     bare = [dataclasses.replace(ep, gt=None) for ep in episodes[:1]]
     with pytest.raises(UserError, match="episode 0 has no ground truth"):
         check_ground_truth(bare, [tmp_path / "official.hdf5"])

@@ -90,3 +90,16 @@ def test_vla_curve_evaluates_every_checkpoint_of_an_oracle_run_with_the_bodies(t
         assert "--privileged True" in str(err)
     else:
         raise AssertionError("a run without --privileged was accepted")
+
+
+def test_mlp_features_keep_their_float32_arithmetic_on_float32_ground_truth():
+    rng = np.random.default_rng(0)
+    centers = rng.uniform(-0.3, 0.3, (5, 3)).astype(np.float32)
+    eef = rng.uniform(-0.3, 0.3, 3).astype(np.float32)
+    row = priv.features("privileged", np.zeros(7, np.float32), eef, centers, 3)
+    rel = np.zeros((7, 4), np.float32)
+    rel[:5, :3] = (centers - eef) / 0.1  # float32 throughout, as the committed MLP runs computed it
+    rel[:5, 3] = 1
+    np.testing.assert_array_equal(row[47:], rel.ravel())
+    wide = priv.features("privileged", np.zeros(7, np.float32), eef.astype(np.float64), centers.astype(np.float64), 3)
+    assert not np.array_equal(wide[47:], row[47:])  # float64 arithmetic rounds differently: the dtype matters

@@ -93,7 +93,9 @@ class PolicySampler(ClipSampler):
         self.actions = [action_norm(ep.actions) for ep in episodes]
         self.states = [state_norm(ep.state) for ep in episodes]
         if model_cfg.privileged:  # (T, BODIES * 4) per episode; setup_policy checked every episode has them
-            self.bodies = [body_features(ep.gt.object_pos, ep.gt.eef_pos) for ep in episodes]
+            # in float64, as the evaluator computes them from the simulator's state
+            self.bodies = [body_features(ep.gt.object_pos.astype(np.float64), ep.gt.eef_pos.astype(np.float64))
+                           for ep in episodes]
 
     def batch(self, clips: np.ndarray) -> dict[str, np.ndarray]:
         eps, ts = clips[:, 0], clips[:, 1]

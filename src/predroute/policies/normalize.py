@@ -87,8 +87,9 @@ def body_features(centers: np.ndarray, eef: np.ndarray) -> np.ndarray:
     """The `privileged` state's extra inputs: (..., K, 3) body centres and (..., 3) grip points (metres)
     -> (..., BODIES * 4) float32, for each body its centre minus the grip point over BODY_SCALE and a
     presence flag 1; rows past K are zero (tasks have up to BODIES bodies). The MLP of
-    `benchmarks/policy_privileged.py` reads the same features."""
-    centers, eef = np.asarray(centers, np.float64), np.asarray(eef, np.float64)
+    `benchmarks/policy_privileged.py` reads the same features. The arithmetic is in the inputs' own
+    precision (float32 ground truth, float64 simulator state); the result is rounded to float32."""
+    centers, eef = np.asarray(centers), np.asarray(eef)
     k = centers.shape[-2]
     if centers.shape[-1] != 3 or eef.shape[-1] != 3 or centers.shape[:-2] != eef.shape[:-1]:
         raise UserError(f"body_features: expected (..., K, 3) centres and (..., 3) grip points, "
