@@ -243,10 +243,12 @@ class VLAWithBodies:
 
 
 def oracle_factory(where: Path, error_mm: float):
-    """The evaluator's `make_policy` for a `--privileged True` VLA run (or one of its checkpoints)."""
-    from predroute.policies.runner import load_policy
+    """The evaluator's `make_policy` for a `--privileged True` VLA run (or one of its checkpoints). The
+    runner is the one `make_config` loaded to read what the environment renders (`eval.baselines.load_run`
+    keeps it), not a second copy."""
+    from predroute.eval.baselines import load_run
 
-    runner = load_policy(where)
+    runner = load_run(str(where))
     if not runner.privileged:
         raise SystemExit(f"--vla {where}: not trained with --privileged True (evaluate it with `predroute eval policy`)")
     return lambda backend, env: VLAWithBodies(env, runner, error_mm / 1000)

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from predroute.errors import UserError, check_number
-from predroute.policies.config import PRECISIONS
+from predroute.policies.config import BODIES, PRECISIONS
 from predroute.policies.normalize import load_norm_stats, normalizers, with_history
 from predroute.policies.tokenizer import WordTokenizer
 
@@ -91,16 +91,16 @@ class PolicyRunner:
         """(B, state_inputs) normalized state token inputs: with the history a state_history policy reads,
         and the bodies a privileged one reads."""
         state = self.proprio_inputs(obs)
-        if not self.model.cfg.privileged:
+        if not self.privileged:
             return state
         if "bodies" not in obs:
             raise UserError(f"policy {self.name}: trained with --privileged True (oracle perception), it reads "
                             "the simulator's bodies, which an evaluation's observations never carry; evaluate "
-                            f"it with `python benchmarks/policy_privileged.py --vla RUN`")
-        bodies = np.asarray(obs["bodies"], np.float32)
-        if bodies.shape != (len(state), self.model.cfg.state_inputs - state.shape[1]):
-            raise UserError(f"policy {self.name}: obs['bodies'] has shape {bodies.shape}, expected "
-                            f"{(len(state), self.model.cfg.state_inputs - state.shape[1])} (normalize.body_features)")
+                            "it with `python benchmarks/policy_privileged.py --vla RUN`")
+        bodies, want = np.asarray(obs["bodies"], np.float32), (len(state), BODIES * 4)
+        if bodies.shape != want:
+            raise UserError(f"policy {self.name}: obs['bodies'] has shape {bodies.shape}, expected {want} "
+                            "(normalize.body_features)")
         return np.concatenate([state, bodies], axis=1)
 
     def proprio_inputs(self, obs: dict) -> np.ndarray:
